@@ -247,14 +247,15 @@ class Runtime:
         """
         report = RunReport(gait=gait_name, rate_hz=self.config.rate, duration_s=duration)
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        present = self._read_present_pose()
+        present_servo = self._read_present_servo_angles()
+        present = self.calibration.to_joint(present_servo)
         # Reader threads share this process (the IMU's): when the loop wakes, it would wait up
         # to the interpreter's switch interval (5 ms) for the GIL. 0.5 ms keeps jitter low.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, GIL_SWITCH_INTERVAL))
         try:
             if self.stop_reason is None:
-                self._enable_torque()
+                self._enable_torque(present_servo)
                 self._run_phases(present, duration, report)
             else:  # asked to stop before torque was ever on: leave it off
                 report.ended = self.stop_reason
@@ -344,8 +345,8 @@ class Runtime:
                 health.observe(servo_id, feedback, error, t, self.clock.now())
         self.bus_times.append(self.clock.now() - begin)
 
-    def _read_present_pose(self) -> np.ndarray:
-        """Every servo's present position as joint angles; refuses to start if one is missing."""
+    def _read_present_servo_angles(self) -> np.ndarray:
+        """Every servo's present position (servo angles); refuses to start if one is missing."""
         angles, missing = [], []
         for servo_id in self.ids:
             try:
@@ -355,13 +356,16 @@ class Runtime:
         if missing:
             raise HexbotError(f"cannot start: {', '.join(missing)} did not answer; "
                               "check power and wiring, then run 'hexbot scan'")
-        return self.calibration.to_joint(np.array(angles))
+        return np.array(angles)
 
-    def _enable_torque(self) -> None:
+    def _enable_torque(self, present_servo: np.ndarray) -> None:
         # The servos' own speed limit backs up the software cap (a RAM register, not EEPROM).
         units = speed_to_units(self.robot.max_joint_speed)
         for servo_id in self.ids:
             self.bus.write_register(servo_id, "moving_speed", units)
+        # A servo keeps its last goal while limp: one turned by hand since (calibration does
+        # that) would jump back toward it as torque comes on. Hold it where it stands instead.
+        self.bus.write_goals(self.ids, present_servo.tolist())
         self.bus.set_torque(self.ids, True)
 
     def _rest(self) -> np.ndarray:

@@ -148,19 +148,22 @@ def test_rate_loop_counts_missed_deadlines_and_skips_them():
 # --- phases --------------------------------------------------------------------------------
 
 
-def test_safe_start_reads_pose_then_enables_torque_then_ramps_from_there():
+def test_safe_start_reads_pose_holds_it_enables_torque_then_ramps_from_there():
     lying = np.tile([0.0, 1.0, -2.4], 6)
     runtime, bus, _ = make(start=lying)
     report = runtime.run(duration=1.0)
     kinds = [c[0] for c in bus.calls]
     first_torque, first_goal = kinds.index("torque"), kinds.index("goals")
     assert set(c[1] for c in bus.calls[:first_torque] if c[0] == "read") == set(ROBOT.servo_ids)
-    assert first_torque < first_goal
+    # Before torque comes on, every goal is the present pose: a servo turned by hand while limp
+    # must not jump back to a stale goal.
+    assert first_goal == first_torque - 1
     goals = bus.goals()
-    # The first goal is within one speed-capped step of where the robot lay, not a jump.
-    assert np.max(np.abs(goals[0] - lying)) <= ROBOT.max_joint_speed / 50 + 1e-9
+    np.testing.assert_allclose(goals[0], lying, atol=1e-9)
+    # The first ramp goal is within one speed-capped step of where the robot lay, not a jump.
+    assert np.max(np.abs(goals[1] - lying)) <= ROBOT.max_joint_speed / 50 + 1e-9
     assert report.start_ticks >= 50  # at least 1 s at 50 Hz
-    np.testing.assert_allclose(goals[report.start_ticks - 1], SwayGait().angles(0.0), atol=1e-9)
+    np.testing.assert_allclose(goals[report.start_ticks], SwayGait().angles(0.0), atol=1e-9)
 
 
 def test_run_walks_for_the_duration_then_sits_and_disables_torque():
@@ -286,4 +289,5 @@ def test_phase_listener_hears_the_walk_begin_and_the_stop():
     runtime = Runtime(ROBOT, SwayGait(), bus, clock=clock, rest_pose=REST,
                       on_phase=lambda name: heard.append((name, len(bus.goals()))))
     report = runtime.run(duration=1.0)
-    assert heard == [("gait", report.start_ticks), ("stop", report.start_ticks + report.ticks)]
+    held = 1  # the goal write that holds the present pose before torque comes on
+    assert heard == [("gait", held + report.start_ticks), ("stop", held + report.start_ticks + report.ticks)]
