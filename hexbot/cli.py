@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from contextlib import ExitStack
 from dataclasses import asdict
@@ -133,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     from hexbot.errors import HexbotError
 
     try:
-        return args.handler(args)
+        code = args.handler(args)
+        sys.stdout.flush()  # so that a reader gone away is told below, not at interpreter exit
+        return code
     except HexbotError as e:
         print(f"hexbot: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -141,6 +144,10 @@ def main(argv: list[str] | None = None) -> int:
         done = "; torque disabled" if args.command == "run" else ""
         print(f"hexbot: stopped at once{done}", file=sys.stderr)
         return EXIT_ABORTED
+    except BrokenPipeError:
+        # The reader of our output went away (`hexbot scan | head`): stop writing, no traceback.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_FAULT
 
 
 def cmd_run(args) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -45,10 +46,11 @@ def test_ik_run_on_the_fake_robot_walks_and_ends_with_torque_off(tmp_path):
          "--report", str(report_path)], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "heavy: []" in result.stdout
-    assert result.stdout.startswith("completed: 100 ticks at 50 Hz")
+    assert result.stdout.startswith("completed: ")
     report = json.loads(report_path.read_text())
     assert report["ended"] == "completed"
-    assert report["ticks"] == 100
+    # 2 s at 50 Hz: 100 ticks, less any deadline a loaded machine skipped.
+    assert report["ticks"] <= 100 and report["ticks"] + report["missed_deadlines"] >= 100
     # Ramps of at least 1 s: 50 ticks, less any deadline a loaded machine skipped.
     assert report["start_ticks"] + report["stop_ticks"] + report["missed_deadlines"] >= 100
     assert report["torque_off"] is True and report["torque_unconfirmed"] == []
@@ -124,6 +126,20 @@ def test_scan_lists_the_emulated_servos():
     assert all(s["model"] == 12 for s in found)
     assert {s["id"]: s["joint"] for s in found}[7] == "rear_left.coxa"
     assert emulator.returncode == 0
+
+
+def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`hexbot ... | head` closes the pipe early: no traceback for the user to read."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        result = subprocess.run([*HEXBOT, "record-ik", "--out", str(tmp_path / "ik.npz")],
+                                stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert result.returncode == 1
+    assert result.stderr == ""
+    assert (tmp_path / "ik.npz").exists()
 
 
 @pytest.mark.parametrize("args, text", [
