@@ -239,10 +239,17 @@ def test_a_goal_beyond_the_angle_limits_sets_the_angle_limit_bit(bus):
     assert bus.emulator.read_register(1, "goal_position") == 512
 
 
-def test_writing_the_id_register_only_changes_the_table(bus):
-    assert bus.sdk.write1ByteTxRx(bus.port, 3, A["id"], 40) == (COMM_SUCCESS, 0)
-    assert bus.emulator.read_register(3, "id") == 40
-    assert bus.ping(3) == (COMM_SUCCESS, 0)
+def test_writing_the_id_register_readdresses_the_servo(bus):
+    # The answer to the write comes under the new ID, which the SDK does not take for its reply.
+    assert bus.sdk.write1ByteTxRx(bus.port, 3, A["id"], 40) == (COMM_RX_TIMEOUT, 0)
+    assert bus.emulator.read_register(3, "id") == 40  # the accessor names servos as built
+    assert bus.ping(40) == (COMM_SUCCESS, 0)
+    assert bus.ping(3)[0] == COMM_RX_TIMEOUT
+
+
+def test_two_servos_sharing_an_id_garble_their_answers(bus):
+    bus.sdk.write1ByteTxRx(bus.port, 3, A["id"], 5)
+    assert bus.ping(5)[0] == COMM_RX_CORRUPT
 
 
 def test_reg_write_waits_for_action(bus):

@@ -35,6 +35,9 @@ class Plant(Protocol):
     def state(self, servo_id: int, now: float) -> JointState:
         """The servo's position and velocity at time `now`."""
 
+    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
+        """A person turns the limp servo to `position` (rad); ValueError if it holds torque."""
+
 
 @dataclass
 class _Motion:
@@ -85,6 +88,13 @@ class KinematicPlant:
     def state(self, servo_id: int, now: float) -> JointState:
         """Position and velocity of the servo at `now`."""
         return self._motions[servo_id].at(now)
+
+    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
+        """The limp servo now stands at `position`; its goal register is left as it was."""
+        motion = self._motions[servo_id]
+        if motion.torque_on:
+            raise ValueError(f"servo {servo_id} holds its position with torque on; it cannot be moved by hand")
+        self._motions[servo_id] = _Motion(position, now, motion.goal, motion.speed, False)
 
 
 def _achieved_speed(speed: float) -> float:

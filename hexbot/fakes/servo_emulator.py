@@ -10,8 +10,15 @@ What is emulated: PING, READ, WRITE, REG_WRITE + ACTION, SYNC_WRITE, broadcast (
 answered), the status return level, checksum/range/angle-limit/instruction error bits, alarm
 shutdown, and, in wire-time mode, the delays of a 1 Mbps half-duplex bus. Not emulated:
 FACTORY_RESET (answered with the instruction error, so a stray reset cannot wipe a test's
-setup), wheel mode, the EEPROM lock, and re-addressing: a servo keeps answering to the ID it
-was created with even after its ID register is written.
+setup), wheel mode and the EEPROM lock. Writing a servo's ID register re-addresses it: it answers
+the write under its new ID (as an AX-12A may, so the host's SDK sees a timeout) and from then
+on only to the new ID; two servos sharing an ID garble each other's answers.
+
+The servos sit on the fake robot as a `Mounting` (hexbot.fakes.mounting) says: horn offsets and
+mirrored servos make the physical joint angles differ from what the robot file assumes.
+`physical_joint_angles()` and `move_by_hand()` speak those angles. `counts` tallies EEPROM and
+RAM writes and torque-driven commands per servo, so a test can prove that nothing was written
+and nothing moved.
 
 Faults can be switched on at run time (`Faults`) or scheduled from the command line
 (`parse_fault`). `hexbot emulate servos` serves until SIGINT/SIGTERM and prints the device path
@@ -29,13 +36,15 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 
 from hexbot.drivers import ax12
 from hexbot.drivers.ax12 import ACTION, BROADCAST_ID, PING, READ, REG_WRITE, SYNC_WRITE, WRITE
 from hexbot.errors import HexbotError
+from hexbot.fakes.mounting import MOUNTING_FORMS, Mounting, parse_mounting
 from hexbot.fakes.plant import KinematicPlant, Plant
 from hexbot.fakes.pty import PtyServer
 from hexbot.robot import load_robot
@@ -234,6 +243,16 @@ class PacketParser:
 # ---------------------------------------------------------------------------------------------
 # One servo
 
+
+@dataclass
+class Counts:
+    """What the servos were made to do, per servo id as built: writes that landed in EEPROM or RAM
+    registers, and commands that left the motor driving (torque on)."""
+
+    eeprom_writes: Counter = field(default_factory=Counter)
+    ram_writes: Counter = field(default_factory=Counter)
+    driven: Counter = field(default_factory=Counter)
+
 _CHECKSUM_ERROR = ax12.encode_errors({"checksum"})
 _RANGE_ERROR = ax12.encode_errors({"range"})
 _ANGLE_LIMIT_ERROR = ax12.encode_errors({"angle_limit"})
@@ -262,9 +281,10 @@ class _Rejected(Exception):
 class _Servo:
     """One AX-12A: its control table and what it does with an instruction packet."""
 
-    def __init__(self, servo_id: int, plant: Plant, now: float):
-        self.id = servo_id
+    def __init__(self, servo_id: int, plant: Plant, now: float, counts: Counts):
+        self.key = servo_id  # the id it was built with: its place in the plant, the mounting, `counts`
         self._plant = plant
+        self._counts = counts
         self.table = bytearray(ax12.CONTROL_TABLE_SIZE)
         for register in ax12.REGISTERS.values():
             self.set(register.name, register.default)
@@ -274,6 +294,11 @@ class _Servo:
         self.set("goal_position", ax12.angle_to_ticks(plant.state(servo_id, now).position))
         self._registered: list[tuple[ax12.Register, int]] | None = None  # a REG_WRITE awaiting ACTION
         self.refresh_feedback(now)
+
+    @property
+    def id(self) -> int:
+        """The ID it answers to now (its ID register)."""
+        return self.get("id")
 
     def get(self, name: str) -> int:
         register = ax12.REGISTERS[name]
@@ -319,7 +344,7 @@ class _Servo:
 
     def refresh_feedback(self, now: float) -> None:
         """Copy the plant's state into the present position, present speed and moving registers."""
-        state = self._plant.state(self.id, now)
+        state = self._plant.state(self.key, now)
         self.set("present_position", ax12.angle_to_ticks(state.position))
         self.set("present_speed", ax12.word_from_signed(round(state.velocity / ax12.RAD_S_PER_SPEED_UNIT)))
         self.set("moving", int(state.velocity != 0.0))
@@ -367,6 +392,7 @@ class _Servo:
     def _apply(self, values: list[tuple[ax12.Register, int]], now: float) -> None:
         for register, value in values:
             self.set(register.name, value)
+            (self._counts.eeprom_writes if register.eeprom else self._counts.ram_writes)[self.key] += 1
         self._command_plant(now)
 
     def _register(self, values: list[tuple[ax12.Register, int]]) -> None:
@@ -385,7 +411,9 @@ class _Servo:
         torque_on = self.get("torque_enable") == 1 and self.get("torque_limit") > 0
         goal = ax12.ticks_to_angle(self.get("goal_position"))
         speed = self.get("moving_speed") * ax12.RAD_S_PER_SPEED_UNIT
-        self._plant.command(self.id, goal, speed, torque_on, now)
+        if torque_on:
+            self._counts.driven[self.key] += 1
+        self._plant.command(self.key, goal, speed, torque_on, now)
 
 
 def _split_sync_write(packet: Packet) -> list[Packet]:
@@ -460,6 +488,8 @@ class ServoEmulator(PtyServer):
     seed: seeds the random drops of `faults.drop_rate`, so a run can be repeated.
     poll: with wire_time, busy-poll the pty so replies are not late by a wake-up; only for an
         emulator in a process of its own (`hexbot emulate servos` sets it).
+    mounting: how the servos sit on the robot (hexbot.fakes.mounting), for the physical joint
+        angles; None for servos on no particular robot.
     """
 
     label = "servo emulator"
@@ -475,6 +505,7 @@ class ServoEmulator(PtyServer):
         schedule: Iterable[ScheduledFault] = (),
         seed: int = 0,
         poll: bool = False,
+        mounting: Mounting | None = None,
     ):
         self.ids = tuple(ids)
         if not self.ids or len(set(self.ids)) != len(self.ids) or not all(0 <= i <= ax12.MAX_ID for i in self.ids):
@@ -483,12 +514,16 @@ class ServoEmulator(PtyServer):
         self.wire_time = wire_time
         self.poll = poll and wire_time
         self.faults = faults if faults is not None else Faults()
+        self.mounting = mounting
+        self.counts = Counts()
         super().__init__()
         self._clock = clock
         self._pending = sorted(schedule, key=lambda fault: fault.at)
         self._rng = random.Random(seed)
         now = clock()
-        self._servos = {servo_id: _Servo(servo_id, self.plant, now) for servo_id in self.ids}
+        self._servos = {servo_id: _Servo(servo_id, self.plant, now, self.counts) for servo_id in self.ids}
+        self._addressed: dict[int, list[_Servo]] = {}  # current ID -> the servos answering to it
+        self._readdress()
         self._parser = PacketParser()
         self._bus = _BusTimeline()
         self._lock = threading.Lock()  # the serving thread and the test accessors share the servos
@@ -505,11 +540,41 @@ class ServoEmulator(PtyServer):
             return bytes(servo.table)
 
     def read_register(self, servo_id: int, name: str) -> int:
-        """One register of the servo by its ax12.REGISTERS name, feedback as of now."""
+        """One register of the servo (by the id it was built with) by its ax12.REGISTERS name,
+        feedback as of now."""
         with self._lock:
             servo = self._servos[servo_id]
             servo.refresh_feedback(self._clock())
             return servo.get(name)
+
+    def physical_joint_angles(self) -> tuple[float, ...]:
+        """Where every joint physically is now (rad, canonical order), through the mounting."""
+        mounting = self._require_mounting()
+        now = self._clock()
+        with self._lock:
+            return mounting.joint_angles({i: self.plant.state(i, now).position for i in self._servos})
+
+    def move_by_hand(self, joint_angles: Mapping[str, float]) -> None:
+        """Turn limp joints by hand to these physical angles (rad), by joint name.
+
+        Raises ValueError for a joint whose servo holds torque: it would not give way.
+        """
+        mounting = self._require_mounting()
+        now = self._clock()
+        with self._lock:
+            for joint, angle in joint_angles.items():
+                servo_id = mounting.servo_for(joint)
+                self.plant.move_by_hand(servo_id, mounting.servo_angle(servo_id, angle), now)
+
+    def _require_mounting(self) -> Mounting:
+        if self.mounting is None:
+            raise ValueError("this emulator has no mounting: pass mounting=Mounting.build(robot)")
+        return self.mounting
+
+    def _readdress(self) -> None:
+        self._addressed = {}
+        for servo in self._servos.values():
+            self._addressed.setdefault(servo.id, []).append(servo)
 
     def _serve(self) -> None:
         # Normally block in select until the driver writes or stop() pokes the wake-up pipe. With
@@ -559,32 +624,36 @@ class ServoEmulator(PtyServer):
         if packet.servo_id == BROADCAST_ID:
             self._broadcast(packet, now)
             return None
-        servo = self._listening(packet.servo_id)
-        if servo is None:
+        servos = self._listening(packet.servo_id)
+        if not servos:
             return None
         # Decided before executing: a WRITE that lowers the status return level is still answered.
-        replies = servo.replies_to(packet.instruction)
-        status = self._execute(servo, packet, now)
-        if not replies:
+        replies = [servo.replies_to(packet.instruction) for servo in servos]
+        statuses = [self._execute(servo, packet, now) for servo in servos]
+        if not any(replies):
             return None
-        return servo, self._status_packet(servo, packet, status)
+        servo = servos[0]
+        raw = self._status_packet(servo, packet, statuses[0])
+        if len(servos) > 1:  # servos sharing an ID talk at once: the host gets a garbled answer
+            raw = raw[:-1] + bytes([raw[-1] ^ 0xFF])
+        return servo, raw
 
     def _broadcast(self, packet: Packet, now: float) -> None:
         """Every listening servo carries it out; none answers, or they would all talk at once."""
         if packet.instruction == SYNC_WRITE:
             for write in _split_sync_write(packet):
-                if (servo := self._listening(write.servo_id)) is not None:
+                for servo in self._listening(write.servo_id):
                     self._execute(servo, write, now)
             return
-        for servo_id in self._servos:
-            if (servo := self._listening(servo_id)) is not None:
+        for servo in list(self._servos.values()):
+            if servo.id not in self.faults.silent:
                 self._execute(servo, packet, now)
 
-    def _listening(self, servo_id: int) -> _Servo | None:
-        """The servo with this id, unless it is absent or silent (as if its cable were cut)."""
+    def _listening(self, servo_id: int) -> list[_Servo]:
+        """The servos answering to this id, unless it is silent (as if its cable were cut)."""
         if servo_id in self.faults.silent:
-            return None
-        return self._servos.get(servo_id)
+            return []
+        return self._addressed.get(servo_id, [])
 
     def _execute(self, servo: _Servo, packet: Packet, now: float) -> Status:
         # The alarm condition holds all the time, so it also overrides what the packet just wrote.
@@ -592,6 +661,8 @@ class ServoEmulator(PtyServer):
         servo.enforce_alarms(active, now)
         status = servo.execute(packet, now)
         servo.enforce_alarms(active, now)
+        if servo not in self._addressed.get(servo.id, ()):  # its ID register was written
+            self._readdress()
         return status
 
     def _status_packet(self, servo: _Servo, packet: Packet, status: Status) -> bytes:
@@ -640,24 +711,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fault", metavar="SPEC", action="append", default=[], help=f"inject a fault, repeatable: {FAULT_FORMS}"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
+    parser.add_argument("--mounting", metavar="SPEC",
+                        help="servos mounted off the robot file: horn offsets in ticks and mirrored servos, "
+                        f"{MOUNTING_FORMS}; e.g. 3:+25,5:mirrored, or random:7 for offsets up to "
+                        "+-40 ticks on every servo and 3 mirrored (default: exactly as the file says)")
+    parser.add_argument("--pose", choices=("centre", "reference"), default="centre",
+                        help="where the limp joints start: every servo at its centre, or the robot in "
+                        "the calibration reference pose (docs/calibration.md); default: centre")
 
 
 def serve(args: argparse.Namespace) -> int:
     """Emulate the servos until SIGINT or SIGTERM; the device path is the first line on stdout."""
-    ids = parse_ids(args.ids) if args.ids else load_robot(args.robot).servo_ids
+    robot = load_robot(args.robot)
+    ids = parse_ids(args.ids) if args.ids else robot.servo_ids
     schedule = [parse_fault(spec) for spec in args.fault]
+    mounting = parse_mounting(args.mounting, robot) if args.mounting else Mounting.build(robot)
+    plant = KinematicPlant(ids, _initial_pose(args.pose, mounting, ids))
     stop_signals = {signal.SIGINT, signal.SIGTERM}
     # Block the signals before the serving thread starts (it inherits the mask) and wait for them
     # here: no handler can race with the start-up, and either signal ends the loop cleanly.
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
-        with ServoEmulator(ids, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True) as emulator:
+        with ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True,
+                           mounting=mounting if set(ids) == set(robot.servo_ids) else None) as emulator:
             print(emulator.device, flush=True)
             print(_describe(emulator, args.fault), file=sys.stderr, flush=True)
+            if args.mounting:
+                print(f"mounting: {mounting.describe()}", file=sys.stderr, flush=True)
             signal.sigwait(stop_signals)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     return 0
+
+
+def _initial_pose(pose: str, mounting: Mounting, ids: Sequence[int]) -> dict[int, float]:
+    """Servo angles by id of the limp robot at start: {} for every servo at its centre."""
+    if pose == "centre":
+        return {}
+    from hexbot.calibrate.reference import reference_angle
+
+    return {servo_id: mounting.servo_angle(servo_id, reference_angle(servo.joint.rsplit(".", 1)[1]))
+            for servo_id, servo in mounting.servos.items() if servo_id in ids}
 
 
 def _describe(emulator: ServoEmulator, faults: Sequence[str]) -> str:
