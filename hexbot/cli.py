@@ -55,6 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "silent 10 s after start); repeatable, see 'hexbot emulate servos --help'")
     run.add_argument("--wire-time", action="store_true",
                      help="fake backend only: delay replies as a 1 Mbps bus would")
+    run.add_argument("--mounting", metavar="SPEC", help="fake backend only: servos mounted off the robot file "
+                     "(horn offsets, mirrored servos), e.g. random:7; see 'hexbot emulate servos --help'")
     run.add_argument("--imu-port", help="serial port of the XSens MTi: the report gains the paper's "
                      "stability indicators over the walk (the fake backend always emulates one)")
     run.add_argument("--imu-baudrate", type=int, default=115_200, help="IMU baud rate (default: 115200)")
@@ -115,6 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate = sub.add_parser("calibrate-camera", help=camera_cli.CALIBRATE_HELP,
                                description=camera_cli.CALIBRATE_DESCRIPTION)
     camera_cli.add_calibrate_camera_arguments(calibrate)
+
+    from hexbot import calibrate_cli  # light: argparse only
+
+    calibrate_cli.add_calibrate_parser(sub)
+    calibrate_cli.add_servo_parser(sub)
     return parser
 
 
@@ -158,8 +165,8 @@ def cmd_run(args) -> int:
         raise HexbotError(f"--report {args.report}: no such directory {args.report.parent}")
     if args.backend == "hardware" and not args.port:
         raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
-    if args.backend == "hardware" and (args.fault or args.wire_time):
-        raise HexbotError("--fault and --wire-time apply to --backend fake only")
+    if args.backend == "hardware" and (args.fault or args.wire_time or args.mounting):
+        raise HexbotError("--fault, --wire-time and --mounting apply to --backend fake only")
 
     with ExitStack() as stack:
         port = args.port if args.backend == "hardware" else _start_emulator(args, stack)
@@ -195,6 +202,8 @@ def _start_emulator(args, stack: ExitStack) -> str:
         emulator_args.append("--wire-time")
     if args.robot:
         emulator_args += ["--robot", str(args.robot)]
+    if args.mounting:
+        emulator_args.append(f"--mounting={args.mounting}")
     emulator = stack.enter_context(EmulatorProcess("servos", emulator_args))
     return emulator.device
 

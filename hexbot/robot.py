@@ -122,7 +122,12 @@ def load_robot(path: str | Path | None = None) -> Robot:
         raise RobotFileError(f"{path}: cannot read: {e.strerror}") from None
     except tomllib.TOMLDecodeError as e:
         raise RobotFileError(f"{path}: not valid TOML: {e}") from None
-    return _Reader(str(path)).robot(data)
+    return parse_robot(data, str(path))
+
+
+def parse_robot(data: dict[str, Any], source: str) -> Robot:
+    """Validate an already parsed description; errors name `source` as the file."""
+    return _Reader(source).robot(data)
 
 
 class _Reader:

@@ -712,7 +712,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
     parser.add_argument("--mounting", metavar="SPEC",
-                        help="servos mounted off the robot file: horn offsets in ticks and mirrored servos, "
+                        help="servos mounted off the shipped robot description (the fake robot's design): "
+                        "horn offsets in ticks and mirrored servos, "
                         f"{MOUNTING_FORMS}; e.g. 3:+25,5:mirrored, or random:7 for offsets up to "
                         "+-40 ticks on every servo and 3 mirrored (default: exactly as the file says)")
     parser.add_argument("--pose", choices=("centre", "reference"), default="centre",
@@ -722,18 +723,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def serve(args: argparse.Namespace) -> int:
     """Emulate the servos until SIGINT or SIGTERM; the device path is the first line on stdout."""
-    robot = load_robot(args.robot)
-    ids = parse_ids(args.ids) if args.ids else robot.servo_ids
+    ids = parse_ids(args.ids) if args.ids else load_robot(args.robot).servo_ids
     schedule = [parse_fault(spec) for spec in args.fault]
-    mounting = parse_mounting(args.mounting, robot) if args.mounting else Mounting.build(robot)
-    plant = KinematicPlant(ids, _initial_pose(args.pose, mounting, ids))
+    # The fake robot is built as the shipped description says, whatever file a run believes
+    # (--robot): a calibrated file must not move the joints of the robot it was measured on.
+    design = load_robot()
+    mounting = None
+    if set(ids) == set(design.servo_ids):
+        mounting = parse_mounting(args.mounting, design) if args.mounting else Mounting.build(design)
+    elif args.mounting or args.pose != "centre":
+        raise HexbotError(f"--mounting and --pose need the servos of {design.source} (ids {sorted(design.servo_ids)})")
+    plant = KinematicPlant(ids, _initial_pose(args.pose, mounting) if mounting else None)
     stop_signals = {signal.SIGINT, signal.SIGTERM}
     # Block the signals before the serving thread starts (it inherits the mask) and wait for them
     # here: no handler can race with the start-up, and either signal ends the loop cleanly.
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
         with ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True,
-                           mounting=mounting if set(ids) == set(robot.servo_ids) else None) as emulator:
+                           mounting=mounting) as emulator:
             print(emulator.device, flush=True)
             print(_describe(emulator, args.fault), file=sys.stderr, flush=True)
             if args.mounting:
@@ -744,14 +751,14 @@ def serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _initial_pose(pose: str, mounting: Mounting, ids: Sequence[int]) -> dict[int, float]:
+def _initial_pose(pose: str, mounting: Mounting) -> dict[int, float]:
     """Servo angles by id of the limp robot at start: {} for every servo at its centre."""
     if pose == "centre":
         return {}
     from hexbot.calibrate.reference import reference_angle
 
     return {servo_id: mounting.servo_angle(servo_id, reference_angle(servo.joint.rsplit(".", 1)[1]))
-            for servo_id, servo in mounting.servos.items() if servo_id in ids}
+            for servo_id, servo in mounting.servos.items()}
 
 
 def _describe(emulator: ServoEmulator, faults: Sequence[str]) -> str:

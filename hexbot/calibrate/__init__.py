@@ -1,0 +1,7 @@
+"""Servo calibration: the session (session.py) from the reference pose (reference.py), writing
+the robot file (robot_file.py), checking the robot against it (check.py), the servos' EEPROM
+settings and IDs (eeprom.py), and the unattended form of the session (answers.py).
+
+The `hexbot calibrate` and `hexbot servo` commands are in hexbot/calibrate_cli.py; nothing in
+this package prompts.
+"""

@@ -1,0 +1,320 @@
+"""The calibration session: zero offsets from the reference pose, directions, ranges.
+
+AX-12A has no homing-offset register, so what calibration finds lives in the robot file and is
+applied in software: servo angle = direction * joint angle + offset. A session finds, joint by
+joint:
+
+- the offset, from the servo's position with the robot in the reference pose
+  (hexbot.calibrate.reference): offset = servo angle - direction * reference joint angle;
+- the direction, either from a person moving the limp joint toward positive (the session sees
+  which way the servo turned), or from a small slow motion at low torque that a person watches
+  (`nudge`: the only step that moves anything, and torque is off again on every way out);
+- optionally the range, from a person moving the limp joint through its free travel.
+
+`CalibrationSession` does each step and never asks anything. `calibrate()` runs the steps in
+order and puts every question to an `Operator`: the interactive one in the CLI prompts a person,
+`hexbot.calibrate.answers.ScriptedOperator` answers from a file or flags, tests answer with the
+emulator's hands and eyes. Consent to move is always the operator's to give.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, Protocol
+
+from hexbot.calibrate.reference import reference_angle
+from hexbot.drivers import ax12
+from hexbot.errors import HexbotError, ServoError
+from hexbot.robot import Joint, Robot
+
+NUDGE_ANGLE = math.radians(10.0)  # how far a nudge turns the servo
+NUDGE_SPEED = math.radians(30.0)  # rad/s: slow enough to watch, and to stop a hand
+NUDGE_TORQUE = 0.3  # fraction of max torque: enough to lift a free leg, too little to hurt
+HAND_THRESHOLD = math.radians(8.0)  # a hand motion counts once the servo turned this far
+RANGE_MARGIN = math.radians(2.0)  # recorded limits stay this far inside the hard stops
+MIN_RANGE = math.radians(20.0)  # a recorded range narrower than this is a mistake
+POLL = 0.02  # s between reads while waiting for a hand or a motion
+
+
+class CalibrationAborted(HexbotError):
+    """The operator declined a step the session needs; nothing was written."""
+
+
+class WrongJointMoved(HexbotError):
+    """While the session watched one joint for a hand motion, another one moved."""
+
+
+class CalibrationSession:
+    """The steps of a calibration on an open bus; `joints` holds the calibration as found so far.
+
+    The session never enables torque except inside `nudge`, and never writes EEPROM.
+    """
+
+    def __init__(self, bus, robot: Robot, samples: int = 3):
+        self.bus = bus
+        self.robot = robot
+        self.samples = samples
+        self.joints: dict[str, Joint] = {joint.name: joint for joint in robot.joints}
+        self.reference: dict[str, int] = {}  # present ticks in the reference pose, by joint
+        self.found: set[tuple[str, str]] = set()  # (joint, "direction" | "range") found here
+
+    # --- torque ---------------------------------------------------------------------------------
+
+    def torque_holding(self) -> list[Joint]:
+        """The joints whose servo holds torque now (reads only)."""
+        return [j for j in self.robot.joints if self.bus.read_register(j.servo_id, "torque_enable")]
+
+    def release_torque(self) -> None:
+        """Switch every servo's torque off: the legs go limp (ask first, a standing robot drops)."""
+        self.bus.disable_torque_all()
+
+    # --- offsets ----------------------------------------------------------------------------------
+
+    def read_reference(self) -> dict[str, int]:
+        """Read every servo with the robot in the reference pose (the median of a few reads)."""
+        holding = self.torque_holding()
+        if holding:
+            raise HexbotError(f"{', '.join(j.name for j in holding)} hold torque: release it before posing the robot")
+        self.reference = {j.name: self._ticks(j, self.samples) for j in self.robot.joints}
+        return self.reference
+
+    # --- directions -------------------------------------------------------------------------------
+
+    def hand_probe(self, name: str, threshold: float = HAND_THRESHOLD) -> HandProbe:
+        """Start watching for a person to turn the limp joint `name` toward positive."""
+        return HandProbe(self, self.joints[name], threshold)
+
+    def nudge(self, name: str, observe: Callable[[], bool], angle: float = NUDGE_ANGLE,
+              speed: float = NUDGE_SPEED, torque: float = NUDGE_TORQUE) -> int:
+        """Turn one servo by `angle` toward its centre, slowly at low torque, ask `observe()`
+        whether the joint moved the positive way, turn it back: the joint's direction.
+
+        Only call it with the user's consent. Torque limit and moving speed are RAM registers and
+        are restored; torque is off again on every way out (an error or Ctrl-C in `observe`
+        included), and no EEPROM is written.
+        """
+        joint = self.joints[name]
+        servo_id = joint.servo_id
+        start = self._ticks(joint)
+        step = round(angle / ax12.RAD_PER_TICK) * (1 if start <= ax12.TICK_CENTER else -1)
+        saved = {r: self.bus.read_register(servo_id, r) for r in ("torque_limit", "moving_speed")}
+        timeout = 2.0 * abs(step) * ax12.RAD_PER_TICK / speed + 1.0
+        try:
+            self.bus.write_register(servo_id, "torque_limit", round(torque * ax12.LOAD_FULL_SCALE))
+            self.bus.write_register(servo_id, "moving_speed", ax12.speed_to_units(speed))
+            self.bus.write_register(servo_id, "goal_position", start)  # torque on holds it where it is
+            self.bus.write_register(servo_id, "torque_enable", 1)
+            self.bus.write_register(servo_id, "goal_position", start + step)
+            self._wait_until_at(joint, start + step, timeout)
+            positive = observe()
+            self.bus.write_register(servo_id, "goal_position", start)
+            self._wait_until_at(joint, start, timeout)
+        finally:
+            self._torque_off(joint, saved)
+        return (1 if step > 0 else -1) * (1 if positive else -1)
+
+    def set_direction(self, name: str, direction: int) -> None:
+        if direction not in (1, -1):
+            raise ValueError(f"direction must be 1 or -1, got {direction!r}")
+        self.joints[name] = replace(self.joints[name], direction=direction)
+        self.found.add((name, "direction"))
+
+    # --- ranges -----------------------------------------------------------------------------------
+
+    def range_recorder(self, name: str) -> RangeRecorder:
+        """Record the travel of the limp joint `name` while a person moves it; call sample()."""
+        return RangeRecorder(self, self.joints[name])
+
+    def set_range(self, name: str, low_ticks: int, high_ticks: int) -> None:
+        """The servo travelled low..high ticks by hand: the joint limits, a margin inside that."""
+        joint = self.joints[name]
+        if (high_ticks - low_ticks) * ax12.RAD_PER_TICK < MIN_RANGE:
+            raise HexbotError(f"{name} moved only {math.degrees((high_ticks - low_ticks) * ax12.RAD_PER_TICK):.0f} deg; "
+                              "move it through its whole free range")
+        offset = self._offset(joint)
+        ends = sorted(((ax12.ticks_to_angle(t) - offset) * joint.direction for t in (low_ticks, high_ticks)))
+        self.joints[name] = replace(joint, lower=ends[0] + RANGE_MARGIN, upper=ends[1] - RANGE_MARGIN)
+        self.found.add((name, "range"))
+
+    # --- the result -------------------------------------------------------------------------------
+
+    def result(self) -> tuple[Joint, ...]:
+        """The calibration found, in canonical joint order: offsets from the reference pose (once
+        read) with the directions as they stand now."""
+        if not self.reference:
+            raise HexbotError("the reference pose was not read yet")
+        return tuple(replace(self.joints[j.name], offset=self._offset(self.joints[j.name])) for j in self.robot.joints)
+
+    def _offset(self, joint: Joint) -> float:
+        if not self.reference:
+            return joint.offset
+        servo = ax12.ticks_to_angle(self.reference[joint.name])
+        return servo - joint.direction * reference_angle(joint.segment)
+
+    # --- the bus ----------------------------------------------------------------------------------
+
+    def _ticks(self, joint: Joint, samples: int = 1) -> int:
+        reads = [self.bus.read_register(joint.servo_id, "present_position") for _ in range(samples)]
+        return round(statistics.median(reads))
+
+    def _wait_until_at(self, joint: Joint, target: int, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while abs(self._ticks(joint) - target) > 2:
+            if time.monotonic() > deadline:
+                raise HexbotError(f"{joint.name} did not reach {math.degrees(ax12.ticks_to_angle(target)):.1f} deg "
+                                  f"within {timeout:.1f} s; is it blocked?")
+            time.sleep(POLL)
+
+    def _torque_off(self, joint: Joint, saved: dict[str, int]) -> None:
+        """Torque off for this servo, the broadcast if that write fails; then restore `saved`."""
+        try:
+            self.bus.write_register(joint.servo_id, "torque_enable", 0)
+        except ServoError:
+            self.bus.disable_torque_all()
+        for register, value in saved.items():
+            self.bus.write_register(joint.servo_id, register, value)
+
+
+class HandProbe:
+    """Watches a limp joint until a person has turned it `threshold` away: the joint's direction.
+
+    Every poll reads all servos, so a person turning the wrong joint, or a servo whose ID belongs
+    elsewhere, is told instead of waited for.
+    """
+
+    def __init__(self, session: CalibrationSession, joint: Joint, threshold: float):
+        self.session = session
+        self.joint = joint
+        self.threshold = round(threshold / ax12.RAD_PER_TICK)
+        self.start = {j.name: session._ticks(j) for j in session.robot.joints}
+
+    def poll(self) -> int | None:
+        """The direction once the joint has moved far enough, None before."""
+        moved = {j.name: self.session._ticks(j) - self.start[j.name] for j in self.session.robot.joints}
+        if abs(moved[self.joint.name]) >= self.threshold:
+            return 1 if moved[self.joint.name] > 0 else -1
+        others = [name for name, delta in moved.items() if abs(delta) >= self.threshold]
+        if others:
+            raise WrongJointMoved(f"{others[0]} moved, not {self.joint.name}; move only {self.joint.name} "
+                                  f"(if you did, their servo ids are swapped: check with 'hexbot calibrate --check')")
+        return None
+
+    def wait(self, timeout: float) -> int:
+        """Poll until the joint has moved; HexbotError after `timeout` seconds without it."""
+        deadline = time.monotonic() + timeout
+        while (direction := self.poll()) is None:
+            if time.monotonic() > deadline:
+                raise HexbotError(f"{self.joint.name} did not move within {timeout:g} s")
+            time.sleep(POLL)
+        return direction
+
+
+class RangeRecorder:
+    """The lowest and highest ticks a limp servo has read while a person moved it."""
+
+    def __init__(self, session: CalibrationSession, joint: Joint):
+        self.session = session
+        self.joint = joint
+        self.low = self.high = session._ticks(joint)
+
+    def sample(self) -> None:
+        ticks = self.session._ticks(self.joint)
+        self.low, self.high = min(self.low, ticks), max(self.high, ticks)
+
+
+# ---------------------------------------------------------------------------------------------
+# The session, step by step, with the questions put to an operator
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Which steps a calibration runs: directions keep|hand|motion, ranges keep|hand."""
+
+    directions: str = "keep"
+    ranges: str = "keep"
+    hand_timeout: float = 30.0  # s to wait for a person to move a joint
+
+    def __post_init__(self):
+        if self.directions not in ("keep", "hand", "motion"):
+            raise HexbotError(f"directions must be keep, hand or motion, got {self.directions!r}")
+        if self.ranges not in ("keep", "hand"):
+            raise HexbotError(f"ranges must be keep or hand, got {self.ranges!r}")
+
+
+class Operator(Protocol):
+    """The person (or the script, or the test) at the robot; every question goes here."""
+
+    def consent(self, step: str, question: str) -> bool:
+        """Yes or no to a step that moves the robot ("move") or makes it go limp ("release_torque")."""
+
+    def pose_reference(self) -> None:
+        """Return once the robot stands in the reference pose, torque off."""
+
+    def move_by_hand(self, joint: Joint) -> None:
+        """The session now watches `joint`: have it turned by hand toward positive."""
+
+    def saw_positive(self, joint: Joint) -> bool:
+        """`joint` was just nudged and is held there: did it move the positive way?"""
+
+    def sweep_by_hand(self, joint: Joint) -> None:
+        """The session now records `joint`: have it moved through its whole free range."""
+
+    def sweep_done(self, joint: Joint) -> bool:
+        """Polled while recording: whether the sweep of `joint` is over."""
+
+    def note(self, message: str) -> None:
+        """Something the person should know (a retry, a step starting)."""
+
+
+def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> tuple[Joint, ...]:
+    """Run a whole calibration: release torque (with consent), read the reference pose, find the
+    directions and ranges as the plan says; the new joints, in canonical order.
+
+    Raises CalibrationAborted when the operator declines a step it needs. Writes nothing: the
+    caller writes the file (hexbot.calibrate.robot_file) once the operator agrees.
+    """
+    session = CalibrationSession(bus, robot)
+    holding = session.torque_holding()
+    if holding:
+        if not operator.consent("release_torque", f"{len(holding)} servos hold torque; switch it off? (the legs go limp: "
+                                "support the robot)"):
+            raise CalibrationAborted("torque left on: a posed robot needs limp joints")
+        session.release_torque()
+    operator.pose_reference()
+    session.read_reference()
+    if plan.directions == "motion" and not operator.consent(
+            "move", f"move each joint in turn by {math.degrees(NUDGE_ANGLE):g} deg and back, slowly, at "
+            f"{NUDGE_TORQUE:.0%} torque? (the robot must stand on a stand, legs free)"):
+        raise CalibrationAborted("no consent to move the joints; use directions hand or keep")
+    for joint in robot.joints:
+        if plan.directions == "hand":
+            session.set_direction(joint.name, _direction_by_hand(session, joint, plan, operator))
+        elif plan.directions == "motion":
+            session.set_direction(joint.name, session.nudge(joint.name, lambda: operator.saw_positive(joint)))
+    if plan.ranges == "hand":
+        for joint in robot.joints:
+            recorder = session.range_recorder(joint.name)
+            operator.sweep_by_hand(joint)
+            while not operator.sweep_done(joint):
+                recorder.sample()
+                time.sleep(POLL)
+            recorder.sample()
+            session.set_range(joint.name, recorder.low, recorder.high)
+    return session.result()
+
+
+def _direction_by_hand(session: CalibrationSession, joint: Joint, plan: Plan, operator: Operator,
+                       attempts: int = 3) -> int:
+    for attempt in range(attempts):
+        probe = session.hand_probe(joint.name)
+        operator.move_by_hand(joint)
+        try:
+            return probe.wait(plan.hand_timeout)
+        except WrongJointMoved as e:
+            if attempt == attempts - 1:
+                raise
+            operator.note(f"{e}; put it back and try again")
+    raise AssertionError("unreachable")

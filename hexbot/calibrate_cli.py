@@ -1,0 +1,230 @@
+"""The servo calibration commands: `hexbot calibrate` and `hexbot servo setup|set-id`.
+
+Light at import (argparse only), so hexbot/cli.py can build its parser from it; the work is in
+hexbot.calibrate, imported when a command runs. Every prompt of a calibration lives here, in
+`_Prompter`; the library asks its questions through hexbot.calibrate.session.Operator.
+
+Wiring, in hexbot/cli.py's build_parser:
+
+    from hexbot import calibrate_cli
+    calibrate_cli.add_calibrate_parser(sub)
+    calibrate_cli.add_servo_parser(sub)
+
+Exit codes: 0 done, 1 `--check` found a mismatch, 2 bad input or a refused step (one line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import select
+import sys
+from pathlib import Path
+
+EXIT_MISMATCH = 1
+
+CALIBRATE_DESCRIPTION = (
+    "Calibrate the servos: with torque off and the robot in the reference pose (docs/calibration.md), read "
+    "every servo and derive the zero offsets; find the directions by hand (you turn each joint toward "
+    "positive, torque off) or by motion (each joint turns 10 deg at low torque and slow speed, you say which "
+    "way it went), or keep the file's; optionally record each joint's range by hand. Shows a per-joint table "
+    "of the changes and writes the robot file atomically, keeping its comments. --check compares the robot "
+    "with the file instead and writes nothing.")
+
+
+def add_calibrate_parser(sub) -> None:
+    """`hexbot calibrate` on the CLI's subparsers."""
+    p = sub.add_parser("calibrate", help="calibrate the servos (offsets, directions, ranges), or --check the robot",
+                       description=CALIBRATE_DESCRIPTION)
+    p.add_argument("--port", required=True, help="serial port of the servo bus, e.g. /dev/ttyUSB0")
+    p.add_argument("--robot", type=Path, help="robot description to start from (default: the shipped phantomx.toml)")
+    p.add_argument("--out", type=Path, help="where to write the calibration (default: --robot, in place; needed "
+                   "without --robot: the shipped description is never rewritten)")
+    p.add_argument("--check", action="store_true", help="compare the robot with the file: IDs, model, EEPROM, "
+                   "present pose; exit 1 on a mismatch; reads only")
+    p.add_argument("--reference", action="store_true", help="--check: the robot stands in the reference pose, so "
+                   "every joint must read its reference angle (tells offsets and swapped servos)")
+    p.add_argument("--directions", choices=("keep", "hand", "motion"), help="how to find each joint's direction "
+                   "(default: asked; keep with --yes)")
+    p.add_argument("--ranges", choices=("keep", "hand"), help="record each joint's range by hand, or keep the "
+                   "file's (default: asked; keep with --yes)")
+    p.add_argument("--answers", type=Path, help="run unattended with the answers in this TOML file "
+                   "(docs/calibration.md lists them)")
+    p.add_argument("--yes", action="store_true", help="unattended: the robot stands in the reference pose, "
+                   "torque may be released, write the file; still no motion without --move")
+    p.add_argument("--move", action="store_true", help="unattended: consent to the small low-torque motions "
+                   "of --directions motion")
+    p.set_defaults(handler=cmd_calibrate)
+
+
+def add_servo_parser(sub) -> None:
+    """`hexbot servo setup|set-id` on the CLI's subparsers."""
+    servo = sub.add_parser("servo", help="servo EEPROM: setup writes what the runtime expects, set-id renumbers")
+    actions = servo.add_subparsers(dest="action", required=True, parser_class=type(servo))
+    setup = actions.add_parser("setup", help="write return delay 0, angle limits from the file and status return "
+                               "level 2 into every servo's EEPROM, after confirmation",
+                               description="Read every servo's EEPROM, list the registers that differ from what "
+                               "the runtime expects, and write them only after you agree (or with --yes).")
+    setup.add_argument("--port", required=True, help="serial port of the servo bus")
+    setup.add_argument("--robot", type=Path, help="robot description (default: the shipped phantomx.toml)")
+    setup.add_argument("--yes", action="store_true", help="write without asking")
+    setup.set_defaults(handler=cmd_servo_setup)
+    set_id = actions.add_parser("set-id", help="give a servo a new ID (a replacement servo arrives with ID 1)",
+                                description="Write NEW into the ID register of the servo answering to OLD. "
+                                "Refuses if no servo answers to OLD or if one already answers to NEW. Connect "
+                                "only that servo: a new one has ID 1, like the front-left coxa.")
+    set_id.add_argument("--port", required=True, help="serial port of the servo bus")
+    set_id.add_argument("--baudrate", type=int, default=1_000_000, help="bus speed (default: 1000000)")
+    set_id.add_argument("old", type=int, help="the servo's ID now")
+    set_id.add_argument("new", type=int, help="the ID to give it")
+    set_id.set_defaults(handler=cmd_servo_set_id)
+
+
+def _open_bus(port: str, robot):
+    from hexbot.drivers.dynamixel import Ax12Bus
+
+    return Ax12Bus(port, robot.baudrate, names={j.servo_id: j.name for j in robot.joints})
+
+
+def cmd_calibrate(args) -> int:
+    from hexbot.calibrate.answers import Answers, ScriptedOperator, load_answers
+    from hexbot.calibrate.check import check_robot
+    from hexbot.calibrate.robot_file import changes, write_calibration
+    from hexbot.calibrate.session import CalibrationAborted, Plan, calibrate
+    from hexbot.errors import HexbotError
+    from hexbot.robot import default_robot_path, load_robot
+
+    robot = load_robot(args.robot)  # a broken file is refused before the bus is touched
+    if args.check:
+        with _open_bus(args.port, robot) as bus:
+            report = check_robot(bus, robot, reference=args.reference)
+        print("\n".join(report.lines()))
+        return 0 if report.ok else EXIT_MISMATCH
+    if args.reference:
+        raise HexbotError("--reference goes with --check")
+    out = args.out or args.robot
+    if out is None:
+        raise HexbotError("--out FILE is needed: the shipped description is never rewritten "
+                          "(or pass --robot YOURS.toml to calibrate it in place)")
+    if not out.parent.is_dir():
+        raise HexbotError(f"--out {out}: no such directory {out.parent}")
+    scripted = args.answers is not None or args.yes
+    if scripted:
+        answers = load_answers(args.answers, robot) if args.answers else Answers()
+        answers = _with_flags(answers, args)
+        operator, plan = ScriptedOperator(answers), answers.plan()
+    else:
+        operator = _Prompter()
+        plan = Plan(args.directions or operator.choose("directions: keep the file's, find them by hand "
+                                                       "(torque off) or by motion (low torque)?",
+                                                       ("keep", "hand", "motion")),
+                    args.ranges or operator.choose("ranges: keep the file's, or record each joint by hand?",
+                                                   ("keep", "hand")))
+    with _open_bus(args.port, robot) as bus:
+        joints = calibrate(bus, robot, plan, operator)
+    table = changes(robot, joints)
+    print("\n".join(change.row() for change in table))
+    changed = sum(change.changed for change in table)
+    if not changed:
+        print("nothing changed; the file is left as it is")
+        return 0
+    agreed = answers.write if scripted else operator.yes(f"write {changed} changed joints to {out}?")
+    if not agreed:
+        raise CalibrationAborted(f"not written; {out} is unchanged")
+    write_calibration(args.robot or default_robot_path(), joints, out)
+    print(f"wrote {out}; now run 'hexbot servo setup --port {args.port} --robot {out}' so the servos' "
+          "angle limits follow, then 'hexbot calibrate --check --port ... --robot ...'")
+    return 0
+
+
+def _with_flags(answers, args):
+    from dataclasses import replace
+
+    if args.yes:
+        answers = replace(answers, in_reference_pose=True, release_torque=True, write=True)
+    if args.move:
+        answers = replace(answers, move=True)
+    if args.directions:
+        answers = replace(answers, directions=args.directions)
+    if args.ranges:
+        answers = replace(answers, ranges=args.ranges)
+    return answers
+
+
+class _Prompter:
+    """The calibration's questions, put to the person at the keyboard."""
+
+    def yes(self, question: str) -> bool:
+        return input(f"{question} [y/N] ").strip().lower() in ("y", "yes")
+
+    def choose(self, question: str, options: tuple[str, ...]) -> str:
+        while True:
+            answer = input(f"{question} [{'/'.join(options)}] ").strip().lower() or options[0]
+            if answer in options:
+                return answer
+            print(f"  answer one of {', '.join(options)}")
+
+    def consent(self, step: str, question: str) -> bool:
+        return self.yes(question)
+
+    def pose_reference(self) -> None:
+        from hexbot.calibrate.reference import REFERENCE_DEG
+
+        pose = ", ".join(f"{segment} {angle:+g} deg" for segment, angle in REFERENCE_DEG.items())
+        input(f"put the robot on a stand in the reference pose ({pose}; see docs/calibration.md), "
+              "then press Enter ")
+
+    def move_by_hand(self, joint) -> None:
+        from hexbot.calibrate.reference import POSITIVE_WAY
+
+        print(f"turn {joint.name} (servo {joint.servo_id}) by hand {POSITIVE_WAY[joint.segment]}, "
+              "about 15 deg ...", flush=True)
+
+    def saw_positive(self, joint) -> bool:
+        from hexbot.calibrate.reference import POSITIVE_WAY
+
+        return self.yes(f"{joint.name} (servo {joint.servo_id}) just moved and holds: did it move "
+                        f"{POSITIVE_WAY[joint.segment]}?")
+
+    def sweep_by_hand(self, joint) -> None:
+        print(f"move {joint.name} (servo {joint.servo_id}) through its whole free range, then press Enter",
+              flush=True)
+
+    def sweep_done(self, joint) -> bool:
+        ready, _, _ = select.select([sys.stdin], [], [], 0)
+        if ready:
+            sys.stdin.readline()
+        return bool(ready)
+
+    def note(self, message: str) -> None:
+        print(message, flush=True)
+
+
+def cmd_servo_setup(args) -> int:
+    from hexbot.calibrate.eeprom import apply_setup, plan_setup
+    from hexbot.calibrate.session import CalibrationAborted
+    from hexbot.robot import load_robot
+
+    robot = load_robot(args.robot)
+    with _open_bus(args.port, robot) as bus:
+        writes = plan_setup(bus, robot)
+        if not writes:
+            print(f"all {len(robot.joints)} servos already have the EEPROM settings the runtime expects")
+            return 0
+        print("\n".join(write.row() for write in writes))
+        question = f"write these {len(writes)} EEPROM registers on {len({w.joint.servo_id for w in writes})} servos?"
+        if not (args.yes or _Prompter().yes(question)):
+            raise CalibrationAborted("nothing written")
+        apply_setup(bus, writes)
+    print(f"wrote {len(writes)} EEPROM registers")
+    return 0
+
+
+def cmd_servo_set_id(args) -> int:
+    from hexbot.calibrate.eeprom import set_id
+    from hexbot.drivers.dynamixel import Ax12Bus
+
+    with Ax12Bus(args.port, args.baudrate) as bus:
+        set_id(bus, args.old, args.new)
+    print(f"servo {args.old} now answers to ID {args.new}; run 'hexbot servo setup' to give it the robot's "
+          "EEPROM settings")
+    return 0
