@@ -68,8 +68,13 @@ class CalibrationSession:
         return [j for j in self.robot.joints if self.bus.read_register(j.servo_id, "torque_enable")]
 
     def release_torque(self) -> None:
-        """Switch every servo's torque off: the legs go limp (ask first, a standing robot drops)."""
+        """Switch every servo's torque off and confirm it: the legs go limp (ask first, a standing
+        robot drops)."""
         self.bus.disable_torque_all()
+        still = self.torque_holding()  # no servo answers a broadcast: read each one back
+        if still:
+            raise HexbotError(f"{', '.join(j.name for j in still)} still hold torque after torque off; "
+                              "switch the servo power off")
 
     # --- offsets ----------------------------------------------------------------------------------
 
@@ -236,6 +241,7 @@ class Plan:
     directions: str = "keep"
     ranges: str = "keep"
     hand_timeout: float = 30.0  # s to wait for a person to move a joint
+    nudge_speed: float = NUDGE_SPEED  # rad/s of the motions of directions "motion"
 
     def __post_init__(self):
         if self.directions not in ("keep", "hand", "motion"):
@@ -293,7 +299,8 @@ def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> tuple[Joint,
         if plan.directions == "hand":
             session.set_direction(joint.name, _direction_by_hand(session, joint, plan, operator))
         elif plan.directions == "motion":
-            session.set_direction(joint.name, session.nudge(joint.name, lambda: operator.saw_positive(joint)))
+            direction = session.nudge(joint.name, lambda: operator.saw_positive(joint), speed=plan.nudge_speed)
+            session.set_direction(joint.name, direction)
     if plan.ranges == "hand":
         for joint in robot.joints:
             recorder = session.range_recorder(joint.name)

@@ -1,0 +1,611 @@
+"""Servo calibration end to end: the real driver on the servo emulator, whose servos are mounted
+off the robot file by known amounts (horn offsets, mirrored servos).
+
+The test's `Hands` is the person at the robot: it poses the emulated robot, turns limp joints by
+hand and watches the physical joint angles, so the session has to find what the test knows.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hexbot import cli
+from hexbot.calibrate import eeprom
+from hexbot.calibrate.check import check_robot
+from hexbot.calibrate.reference import reference_angle
+from hexbot.calibrate.robot_file import changes, write_calibration
+from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Plan, calibrate
+from hexbot.drivers import ax12
+from hexbot.drivers.dynamixel import Ax12Bus
+from hexbot.errors import HexbotError, RobotFileError, ServoTimeout
+from hexbot.fakes.mounting import Mounting, parse_mounting
+from hexbot.fakes.plant import KinematicPlant
+from hexbot.fakes.servo_emulator import ServoEmulator
+from hexbot.robot import default_robot_path, load_robot
+
+ROBOT = load_robot()
+NAMES = {j.servo_id: j.name for j in ROBOT.joints}
+REFERENCE = {j.name: reference_angle(j.segment) for j in ROBOT.joints}
+PATIENT = 0.05  # s: a loaded machine can stall the emulator's thread for milliseconds
+TICK = ax12.RAD_PER_TICK
+FAST = Plan(directions="motion", nudge_speed=math.radians(300))  # nudges a test can wait for
+
+
+class Rig:
+    """An emulated robot with a mounting, a bus on it, and the test's hands."""
+
+    def __init__(self, mounting: Mounting, clock=None, posed: bool = True, bus: bool = True):
+        self.mounting = mounting
+        options = {"clock": clock} if clock else {}
+        self.emulator = ServoEmulator(ROBOT.servo_ids, KinematicPlant(ROBOT.servo_ids), mounting=mounting, **options)
+        self.emulator.start()
+        self.bus = Ax12Bus(self.emulator.device, timeout=PATIENT, names=NAMES, echo=False)
+        if bus:  # not for the CLI tests: the command opens the port itself, exclusively
+            self.bus.open()
+        self.hands = Hands(self.emulator)
+        if posed:
+            self.hands.pose_reference()
+
+    def close(self) -> None:
+        self.bus.close()
+        self.emulator.stop()
+
+    def physical(self) -> dict[str, float]:
+        return dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+
+    def total(self, counter) -> int:
+        return sum(counter.values())
+
+
+class Hands:
+    """The person at the robot, as an Operator of the session: says yes, poses, turns, watches."""
+
+    def __init__(self, emulator: ServoEmulator, consent: bool = True):
+        self.emulator = emulator
+        self.agree = consent
+        self.asked: list[str] = []
+        self.posed: dict[str, float] = {}
+        self.sweeps: list[float] = []
+
+    def consent(self, step: str, question: str) -> bool:
+        self.asked.append(step)
+        return self.agree
+
+    def pose_reference(self) -> None:
+        self.emulator.move_by_hand(REFERENCE)
+        self.posed = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+
+    def move_by_hand(self, joint) -> None:
+        now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+        self.emulator.move_by_hand({joint.name: now[joint.name] + math.radians(15)})
+
+    def saw_positive(self, joint) -> bool:
+        now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+        return now[joint.name] > self.posed[joint.name]
+
+    def sweep_by_hand(self, joint) -> None:
+        self.sweeps = [joint.lower - math.radians(5), joint.upper + math.radians(5), REFERENCE[joint.name]]
+
+    def sweep_done(self, joint) -> bool:
+        if not self.sweeps:
+            return True
+        self.emulator.move_by_hand({joint.name: self.sweeps.pop(0)})
+        return False
+
+    def note(self, message: str) -> None:
+        self.asked.append(message)
+
+
+@pytest.fixture
+def rig_of():
+    rigs = []
+
+    def make(mounting=None, **options) -> Rig:
+        rig = Rig(mounting or Mounting.build(ROBOT), **options)
+        rigs.append(rig)
+        return rig
+
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+def assert_recovered(joints, mounting: Mounting) -> list[float]:
+    """Every direction exact, every offset within a tick of the truth; the errors in ticks."""
+    errors = []
+    for joint in joints:
+        truth = mounting.servos[joint.servo_id]
+        assert joint.direction == truth.direction, joint.name
+        errors.append(abs(joint.offset - truth.offset) / TICK)
+        assert errors[-1] <= 1.0, (joint.name, errors[-1])
+    return errors
+
+
+# --- the mounting of the fake robot ---------------------------------------------------------
+
+
+def test_a_mounting_maps_servo_and_physical_joint_angles_both_ways():
+    mounting = Mounting.build(ROBOT, {5: 12}, mirrored={5})
+    tibia = mounting.servos[5]
+    assert (tibia.direction, tibia.offset) == (-1, pytest.approx(-math.pi / 2 + 12 * TICK))
+    assert mounting.joint_angle(5, mounting.servo_angle(5, -1.0)) == pytest.approx(-1.0)
+    # Mirrored, the joint's whole range still lies inside the servo's travel.
+    joint = ROBOT.joints[ROBOT.joint_names.index("front_left.tibia")]
+    assert all(abs(mounting.servo_angle(5, a)) < math.radians(150) for a in (joint.lower, joint.upper))
+    perfect = Mounting.build(ROBOT)
+    assert all(perfect.servos[j.servo_id].offset == j.offset for j in ROBOT.joints)
+
+
+def test_random_mountings_stay_within_40_ticks_and_mirror_3_servos():
+    for seed in range(20):
+        servos = Mounting.random(ROBOT, seed).servos.values()
+        assert max(abs(s.horn_ticks) for s in servos) <= 40
+        assert sum(s.mirrored for s in servos) == 3
+
+
+@pytest.mark.parametrize("spec, ticks, mirrored", [
+    ("3:+25,5:mirrored,9:-12:mirrored", {3: 25, 9: -12}, {5, 9}),
+    ("7:4", {7: 4}, set()),
+])
+def test_parse_mounting(spec, ticks, mirrored):
+    mounting = parse_mounting(spec, ROBOT)
+    assert {i: s.horn_ticks for i, s in mounting.servos.items() if s.horn_ticks} == ticks
+    assert {i for i, s in mounting.servos.items() if s.mirrored} == mirrored
+
+
+@pytest.mark.parametrize("spec", ["3", "3:x", "99:4", "random:x", "3:4:5:mirrored"])
+def test_a_bad_mounting_spec_names_the_valid_forms(spec):
+    with pytest.raises(HexbotError, match="valid forms|not in"):
+        parse_mounting(spec, ROBOT)
+
+
+def test_a_joint_holding_torque_cannot_be_moved_by_hand(rig_of):
+    rig = rig_of()
+    rig.bus.write_register(1, "torque_enable", 1)
+    with pytest.raises(ValueError, match="torque on"):
+        rig.emulator.move_by_hand({"front_left.coxa": 0.3})
+
+
+# --- the session recovers the mounting ---------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_scripted_calibration_by_hand_recovers_every_offset_and_direction(rig_of, tmp_path, seed):
+    mounting = Mounting.random(ROBOT, seed)
+    rig = rig_of(mounting)
+    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", hand_timeout=5), rig.hands)
+    errors = assert_recovered(joints, mounting)
+    assert max(errors) <= 0.5  # the reference pose is read to the tick
+    # Written and read back (offsets rounded to 0.01 deg), still within a tick.
+    out = tmp_path / "robot.toml"
+    assert_recovered(write_calibration(default_robot_path(), joints, out).joints, mounting)
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+    assert rig.total(rig.emulator.counts.driven) == 0  # by hand: the motors never pushed
+
+
+def test_scripted_calibration_by_motion_recovers_every_direction_and_restores_the_servos(rig_of):
+    mounting = Mounting.random(ROBOT, 4)
+    rig = rig_of(mounting)
+    before = {j.servo_id: (rig.bus.read_register(j.servo_id, "torque_limit"),
+                           rig.bus.read_register(j.servo_id, "moving_speed")) for j in ROBOT.joints}
+    joints = calibrate(rig.bus, ROBOT, FAST, rig.hands)
+    assert_recovered(joints, mounting)
+    assert rig.hands.asked == ["move"]
+    counts = rig.emulator.counts
+    assert set(counts.driven) == set(ROBOT.servo_ids) and rig.total(counts.eeprom_writes) == 0
+    for joint in ROBOT.joints:
+        assert rig.bus.read_register(joint.servo_id, "torque_enable") == 0
+        assert (rig.bus.read_register(joint.servo_id, "torque_limit"),
+                rig.bus.read_register(joint.servo_id, "moving_speed")) == before[joint.servo_id]
+    # Back where it was posed, to the tick.
+    np.testing.assert_allclose(list(rig.physical().values()), list(REFERENCE.values()), atol=2.5 * TICK)
+
+
+def test_ranges_recorded_by_hand_become_the_joint_limits_inside_a_margin(rig_of):
+    mounting = Mounting.random(ROBOT, 5)
+    rig = rig_of(mounting)
+    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", ranges="hand", hand_timeout=5), rig.hands)
+    for new, old in zip(joints, ROBOT.joints):
+        assert new.lower == pytest.approx(old.lower - math.radians(5) + math.radians(2), abs=1.5 * TICK)
+        assert new.upper == pytest.approx(old.upper + math.radians(5) - math.radians(2), abs=1.5 * TICK)
+
+
+def test_hand_motion_of_the_wrong_joint_is_told_not_waited_for(rig_of):
+    rig = rig_of()
+    session = CalibrationSession(rig.bus, ROBOT)
+    probe = session.hand_probe("front_left.coxa")
+    rig.emulator.move_by_hand({"front_left.femur": math.radians(20)})
+    with pytest.raises(HexbotError, match="front_left.femur moved, not front_left.coxa"):
+        probe.poll()
+
+
+class FakeClock:
+    """Shared by the runtime and the emulator: time jumps to each deadline, so a run is quick."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def now(self) -> float:
+        return self.t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep_until(self, deadline: float) -> None:
+        self.t = max(self.t, deadline)
+
+
+class GoalRecorder:
+    """The bus, passing everything through and keeping every goal written, in servo angles."""
+
+    def __init__(self, bus: Ax12Bus):
+        self.bus = bus
+        self.goals: list[dict[int, float]] = []
+
+    def write_goals(self, ids, angles):
+        self.goals.append({i: ax12.ticks_to_angle(ax12.angle_to_ticks(a)) for i, a in zip(ids, angles)})
+        self.bus.write_goals(ids, angles)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+def walk(rig: Rig, robot, clock: FakeClock) -> tuple[np.ndarray, np.ndarray]:
+    """Run the IK gait for 1 s from the reference pose: (physical goals a tick, final physical pose)."""
+    from hexbot.gaits import make_gait
+    from hexbot.runtime import Runtime
+
+    recorder = GoalRecorder(rig.bus)
+    report = Runtime(robot, make_gait("ik", robot), recorder, clock=clock).run(1.0, gait_name="ik")
+    assert report.ended == "completed" and report.torque_off
+    goals = np.array([rig.mounting.joint_angles(g) for g in recorder.goals])
+    return goals, np.array(rig.emulator.physical_joint_angles())
+
+
+def test_after_calibration_the_ik_gait_commands_the_joint_angles_of_a_perfect_robot(rig_of, tmp_path):
+    mounting = Mounting.random(ROBOT, 6)
+    clock = FakeClock()
+    crooked = rig_of(mounting, clock=clock)
+    calibrated = write_calibration(default_robot_path(),
+                                   calibrate(crooked.bus, ROBOT, Plan("hand", hand_timeout=5), crooked.hands),
+                                   tmp_path / "robot.toml")
+    crooked.hands.pose_reference()
+    goals, pose = walk(crooked, calibrated, clock)
+
+    perfect = rig_of(Mounting.build(ROBOT), clock=clock)
+    want_goals, want_pose = walk(perfect, ROBOT, clock)
+    assert goals.shape == want_goals.shape and len(goals) >= 150  # start ramp, 50 ticks of gait, stop ramp
+    error = np.abs(goals - want_goals).max() / TICK
+    assert error <= 1.5, error  # the goal's tick rounding on either robot, and the file's 0.01 deg
+    assert np.abs(pose - want_pose).max() <= 1.5 * TICK
+
+    # The same walk with the file as shipped misses by up to the horn offsets, backwards on mirrored servos.
+    uncalibrated = rig_of(mounting, clock=clock)
+    wrong, _ = walk(uncalibrated, ROBOT, clock)
+    assert np.abs(wrong - want_goals).max() > math.radians(20)
+
+
+# --- --check ----------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def set_up(rig_of, tmp_path):
+    """A calibrated robot in the reference pose whose EEPROM `servo setup` wrote: --check passes.
+    The servos of each pair swapped below have horns far enough apart for the pose to tell."""
+    ticks = {j.servo_id: 0 for j in ROBOT.joints} | {1: 30, 2: -25, 3: 20, 5: -15, 11: 7, 16: -33}
+    mounting = Mounting.build(ROBOT, ticks, mirrored={2, 9, 16})
+    rig = rig_of(mounting)
+    robot = write_calibration(default_robot_path(), calibrate(rig.bus, ROBOT, Plan("hand", hand_timeout=5), rig.hands),
+                              tmp_path / "robot.toml")
+    eeprom.apply_setup(rig.bus, eeprom.plan_setup(rig.bus, robot))
+    rig.hands.pose_reference()
+    return rig, robot
+
+
+def check(rig, robot, reference=True):
+    return check_robot(rig.bus, robot, reference=reference, scan=range(0, 24))
+
+
+def problems(report) -> dict[str, str]:
+    return {v.joint.name: "; ".join(v.problems) for v in report.verdicts if v.problems}
+
+
+def readdress(bus: Ax12Bus, old: int, new: int) -> None:
+    try:
+        bus.write_register(old, "id", new)
+    except ServoTimeout:
+        pass  # answered under the new ID
+
+
+def test_check_passes_a_calibrated_robot_and_writes_nothing(set_up):
+    rig, robot = set_up
+    writes = rig.total(rig.emulator.counts.ram_writes), rig.total(rig.emulator.counts.eeprom_writes)
+    report = check(rig, robot)
+    assert report.ok, report.lines()
+    assert report.lines()[-1] == "robot matches the file"
+    assert (rig.total(rig.emulator.counts.ram_writes), rig.total(rig.emulator.counts.eeprom_writes)) == writes
+
+
+def test_check_flags_a_wrong_id(set_up):
+    rig, robot = set_up
+    readdress(rig.bus, 5, 20)
+    report = check(rig, robot)
+    assert problems(report) == {"front_left.tibia": "no servo answers to this ID"}
+    assert len(report.strangers) == 1 and report.strangers[0].startswith("servo 20 (model 12) answers but is not in")
+    assert not report.ok
+
+
+def test_check_flags_a_return_delay_of_250(set_up):
+    rig, robot = set_up
+    rig.bus.write_register(9, "return_delay_time", 250)
+    assert problems(check(rig, robot)) == {
+        "rear_left.femur": "return delay time 250, want 0 ('hexbot servo setup' writes it)"}
+
+
+@pytest.mark.parametrize("a, b", [(3, 5), (1, 2)])  # femur and tibia of a leg; the two front coxas
+def test_check_flags_a_swapped_pair_by_angle_limits_and_by_the_reference_pose(set_up, a, b):
+    rig, robot = set_up
+    readdress(rig.bus, a, 99)
+    readdress(rig.bus, b, a)
+    readdress(rig.bus, 99, b)
+    name_a, name_b = NAMES[a], NAMES[b]
+    found = problems(check(rig, robot))
+    assert set(found) == {name_a, name_b}
+    assert f"its angle limits are {name_b}'s (servo {b}): swapped with it?" in found[name_a]
+    assert f"its angle limits are {name_a}'s (servo {a}): swapped with it?" in found[name_b]
+    assert f"it reads what {name_b} (servo {b}) should: swapped with it?" in found[name_a]
+    # Without the reference pose, the limits still tell.
+    assert set(problems(check(rig, robot, reference=False))) == {name_a, name_b}
+
+
+def test_check_flags_a_joint_outside_its_limits(set_up):
+    rig, robot = set_up
+    rig.emulator.move_by_hand({"rear_right.coxa": math.radians(85)})
+    found = problems(check(rig, robot, reference=False))
+    assert list(found) == ["rear_right.coxa"] and "outside its limits [-75, 75]" in found["rear_right.coxa"]
+
+
+# --- the robot file ------------------------------------------------------------------------------
+
+
+TEXT = default_robot_path().read_text()
+
+
+@pytest.mark.parametrize("old, new, says", [
+    ("offset_deg = 0.0", 'offset_deg = "zero"', "joints.front_left.coxa.offset_deg: must be a number, got 'zero'"),
+    ("[joints.front_left.tibia]\nid = 5\ndirection = 1\noffset_deg = 90.0\nmin_deg = -140\nmax_deg = 20\n", "",
+     "joints.front_left.tibia: missing table"),
+    ("min_deg = -95\nmax_deg = 95", "min_deg = -95\nmax_deg = 170",
+     "joints.front_left.femur.max_deg: puts the servo outside its 0..300 deg travel"),
+    ("min_deg = -75\nmax_deg = 75", "min_deg = -75\nmax_deg = 200",
+     "joints.front_left.coxa.max_deg: must be within [-180, 180], got 200"),
+])
+def test_a_broken_file_is_refused_in_one_line_with_file_key_and_reason(tmp_path, capsys, old, new, says):
+    assert old in TEXT
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT.replace(old, new, 1))
+    for command in (["calibrate", "--check"], ["calibrate", "--yes"], ["servo", "setup"]):
+        assert cli.main([*command, "--port", "/dev/hexbot-none", "--robot", str(path)]) == 2
+        assert capsys.readouterr().err == f"hexbot: {path}: {says}\n"
+
+
+def test_writing_keeps_comments_and_unrelated_keys_and_changes_only_calibration_values(tmp_path):
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT + "\n[notes]\nbuilt = 2024  # a key hexbot does not know\n")
+    joints = list(ROBOT.joints)
+    joints[0] = replace(joints[0], offset=math.radians(3.52), direction=-1)
+    write_calibration(path, tuple(joints))
+    new = path.read_text()
+    diff = [line for line in difflib.ndiff(TEXT.splitlines(), new.splitlines()) if line[:1] in "+-"]
+    assert diff == ["- direction = 1", "+ direction = -1", "- offset_deg = 0.0", "+ offset_deg = 3.52",
+                    "+ ", "+ [notes]", "+ built = 2024  # a key hexbot does not know"]
+    assert new.count("\n# ") == TEXT.count("\n# ")  # every comment line kept
+    row = changes(ROBOT, tuple(joints))[0].row()
+    assert row == "front_left.coxa      id   1  direction +1 -> -1  offset +0.00 -> +3.52 deg (+12 ticks)"
+
+
+def test_a_calibration_that_would_not_load_is_refused_and_nothing_written(tmp_path):
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    joints = list(ROBOT.joints)
+    i = ROBOT.joint_names.index("front_left.tibia")
+    joints[i] = replace(joints[i], offset=math.radians(140))  # its range would pass the servo's end
+    with pytest.raises(RobotFileError, match=r"robot.toml: joints.front_left.tibia.max_deg: puts the servo outside"):
+        write_calibration(path, tuple(joints))
+    assert path.read_text() == TEXT and os.listdir(tmp_path) == ["robot.toml"]
+
+
+@pytest.mark.parametrize("where", ["fsync", "replace"])
+def test_an_interrupted_write_leaves_the_old_file_intact(tmp_path, monkeypatch, where):
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    joints = tuple(replace(j, offset=j.offset + 5 * TICK) for j in ROBOT.joints)
+
+    def interrupt(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, where, interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        write_calibration(path, joints)
+    monkeypatch.undo()
+    assert path.read_text() == TEXT and os.listdir(tmp_path) == ["robot.toml"]
+
+
+def test_a_calibration_interrupted_mid_session_writes_nothing_and_leaves_torque_off(rig_of, tmp_path, monkeypatch):
+    rig = rig_of(Mounting.random(ROBOT, 9), bus=False)
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    replies = iter(["motion", "keep", "", "y"])  # directions, ranges, posed, consent to move
+
+    def person(prompt=""):
+        answer = next(replies, None)
+        if answer is None:
+            raise KeyboardInterrupt  # Ctrl-C at the first nudge's question, the joint held off its pose
+        return answer
+
+    monkeypatch.setattr("builtins.input", person)
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 130
+    assert path.read_text() == TEXT
+    assert rig.emulator.counts.driven[ROBOT.servo_ids[0]] > 0  # it did move, with consent
+    assert all(rig.emulator.read_register(i, "torque_enable") == 0 for i in ROBOT.servo_ids)
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+
+
+# --- consent -------------------------------------------------------------------------------------
+
+
+def test_no_motion_and_no_write_without_consent(rig_of):
+    rig = rig_of(Mounting.random(ROBOT, 10))
+    hands = Hands(rig.emulator, consent=False)
+    hands.pose_reference()
+    with pytest.raises(CalibrationAborted, match="no consent to move"):
+        calibrate(rig.bus, ROBOT, FAST, hands)
+    counts = rig.emulator.counts
+    assert (rig.total(counts.eeprom_writes), rig.total(counts.ram_writes), rig.total(counts.driven)) == (0, 0, 0)
+
+
+def test_torque_is_released_only_with_consent(rig_of):
+    rig = rig_of()
+    rig.bus.set_torque([7], True)
+    hands = Hands(rig.emulator, consent=False)
+    with pytest.raises(CalibrationAborted, match="torque left on"):
+        calibrate(rig.bus, ROBOT, Plan(), hands)
+    assert rig.emulator.read_register(7, "torque_enable") == 1
+    hands.agree = True
+    calibrate(rig.bus, ROBOT, Plan(), hands)
+    assert hands.asked == ["release_torque", "release_torque"]
+    assert rig.emulator.read_register(7, "torque_enable") == 0
+
+
+def test_a_nudge_switches_torque_off_and_restores_the_servo_when_the_answer_fails(rig_of):
+    rig = rig_of()
+    session = CalibrationSession(rig.bus, ROBOT)
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        session.nudge("rear_left.coxa", ctrl_c, speed=math.radians(300))
+    assert rig.emulator.read_register(7, "torque_enable") == 0
+    assert rig.emulator.read_register(7, "torque_limit") == 1023
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+
+
+def test_servo_setup_writes_eeprom_only_after_yes(rig_of, monkeypatch, capsys):
+    rig = rig_of(bus=False)
+    port = rig.emulator.device
+    monkeypatch.setattr("builtins.input", lambda prompt="": "n")
+    assert cli.main(["servo", "setup", "--port", port]) == 2
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+    assert "hexbot: nothing written" in capsys.readouterr().err
+    assert cli.main(["servo", "setup", "--port", port, "--yes"]) == 0
+    # Return delay, both angle limits (the factory 0..1023 fits no joint), status return level is right already.
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 3 * 18
+    assert all(rig.emulator.read_register(i, "return_delay_time") == 0 for i in ROBOT.servo_ids)
+    assert cli.main(["servo", "setup", "--port", port]) == 0  # nothing left to write: not even asked
+    assert "already have the EEPROM settings" in capsys.readouterr().out
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 3 * 18
+
+
+# --- set-id -------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def replacement():
+    """A new servo alone on the bus (factory ID 1), and a robot servo with ID 5."""
+    with ServoEmulator((1, 5)) as emulator:
+        yield emulator
+
+
+def test_set_id_gives_a_replacement_servo_its_id(capsys):
+    with ServoEmulator((1,)) as emulator:
+        assert cli.main(["servo", "set-id", "--port", emulator.device, "1", "11"]) == 0
+        assert emulator.read_register(1, "id") == 11
+        assert emulator.counts.eeprom_writes[1] == 1
+        with Ax12Bus(emulator.device, timeout=PATIENT, echo=False) as bus:
+            assert [s.servo_id for s in bus.scan(range(0, 20))] == [11]
+    assert "servo 1 now answers to ID 11" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("old, new, says", [
+    (1, 5, "a servo already answers to ID 5"),
+    (9, 11, "no servo answers to ID 9"),
+    (1, 1, "the servo already has ID 1"),
+    (1, 254, "servo ids go 0..253"),
+])
+def test_set_id_refuses_a_duplicate_or_a_missing_servo_and_writes_nothing(replacement, capsys, old, new, says):
+    assert cli.main(["servo", "set-id", "--port", replacement.device, str(old), str(new)]) == 2
+    err = capsys.readouterr().err
+    assert says in err and err.count("\n") == 1
+    assert sum(replacement.counts.eeprom_writes.values()) == 0
+
+
+# --- the command line ----------------------------------------------------------------------------
+
+
+def test_unattended_calibrate_from_answers_then_check(rig_of, tmp_path, capsys):
+    mounting = Mounting.build(ROBOT, {1: 12, 5: -7, 16: 30})  # horns off; directions as the file says
+    rig = rig_of(mounting, bus=False)
+    answers = tmp_path / "answers.toml"
+    answers.write_text("in_reference_pose = true\nwrite = true\n")
+    out = tmp_path / "mine.toml"
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--answers", str(answers), "--out", str(out)]) == 0
+    shown = capsys.readouterr().out
+    assert "front_left.coxa      id   1  direction +1  offset +0.00 -> +3.52 deg (+12 ticks)" in shown
+    assert "middle_right.femur   id  16  direction -1  offset +0.00 -> +8.80 deg (+30 ticks)" in shown
+    assert shown.count("unchanged") == 15
+    assert_recovered(load_robot(out).joints, mounting)
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+    assert cli.main(["calibrate", "--check", "--reference", "--port", rig.emulator.device, "--robot", str(out)]) == 1
+    assert "return delay time 250, want 0" in capsys.readouterr().out  # servo setup is still to run
+
+
+def test_unattended_calibrate_needs_to_be_told_the_robot_is_posed(rig_of, tmp_path, capsys):
+    rig = rig_of(bus=False)
+    answers = tmp_path / "answers.toml"
+    answers.write_text("write = true\n")
+    out = tmp_path / "mine.toml"
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--answers", str(answers), "--out", str(out)]) == 2
+    assert "in_reference_pose = true" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize("text, says", [
+    ("directions = 'sideways'\n", "directions must be keep, hand or motion"),
+    ("wirte = true\n", "wirte: unknown answer"),
+    ("write = 'yes'\n", "write: must be a bool"),
+    ("[moved_positive]\n'front_left.knee' = true\n", "moved_positive.front_left.knee: no such joint"),
+])
+def test_a_bad_answers_file_is_refused_in_one_line(tmp_path, capsys, text, says):
+    answers = tmp_path / "answers.toml"
+    answers.write_text(text)
+    assert cli.main(["calibrate", "--port", "/dev/hexbot-none", "--answers", str(answers),
+                     "--out", str(tmp_path / "o.toml")]) == 2
+    err = capsys.readouterr().err
+    assert says in err and str(answers) in err and err.count("\n") == 1
+
+
+def test_the_shipped_description_is_never_rewritten(capsys):
+    assert cli.main(["calibrate", "--port", "/dev/hexbot-none", "--yes"]) == 2
+    assert "--out FILE is needed" in capsys.readouterr().err
+
+
+def test_interactive_calibrate_asks_before_writing(rig_of, tmp_path, monkeypatch, capsys):
+    rig = rig_of(Mounting.build(ROBOT, {7: -9}), bus=False)
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    asked = []
+    replies = iter(["keep", "keep", "", "n"])
+    monkeypatch.setattr("builtins.input", lambda prompt="": asked.append(prompt) or next(replies))
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 2
+    assert path.read_text() == TEXT and "reference pose" in asked[2] and "write 1 changed joints" in asked[3]
+    replies = iter(["keep", "keep", "", "y"])
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 0
+    assert load_robot(path).joints[ROBOT.joint_names.index("rear_left.coxa")].offset == pytest.approx(-9 * TICK,
+                                                                                                         abs=0.01)
