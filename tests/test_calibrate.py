@@ -365,6 +365,21 @@ def test_check_flags_a_swapped_pair_by_angle_limits_and_by_the_reference_pose(se
     assert set(problems(check(rig, robot, reference=False))) == {name_a, name_b}
 
 
+def test_a_swap_of_servos_with_matching_horns_is_told_by_the_limits_alone(set_up):
+    # middle_left femur and tibia both have true horns: in the reference pose each reads its servo
+    # centre, as the other should, so only the EEPROM limits written at setup tell them apart.
+    rig, robot = set_up
+    readdress(rig.bus, 15, 99)
+    readdress(rig.bus, 17, 15)
+    readdress(rig.bus, 99, 17)
+    found = problems(check(rig, robot))
+    assert set(found) == {"middle_left.femur", "middle_left.tibia"}
+    assert "its angle limits are middle_left.tibia's (servo 17): swapped with it?" in found["middle_left.femur"]
+    # Every femur has these limits; the partner is the one holding the tibia's.
+    assert "its angle limits are middle_left.femur's (servo 15): swapped with it?" in found["middle_left.tibia"]
+    assert not any("reference pose" in text for text in found.values())
+
+
 def test_check_flags_a_joint_outside_its_limits(set_up):
     rig, robot = set_up
     rig.emulator.move_by_hand({"rear_right.coxa": math.radians(85)})

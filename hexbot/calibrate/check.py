@@ -114,11 +114,15 @@ def _check_joint(bus, robot: Robot, joint: Joint, reference: bool) -> Verdict:
 
 
 def _tell_swapped_limits(robot: Robot, verdicts: list[Verdict]) -> None:
-    """A servo whose EEPROM limits are those of one other joint was set up there: name it."""
+    """A servo whose EEPROM limits are those of one other joint was set up there: name it. Of
+    several joints with those limits, the one holding this joint's limits is its swap partner."""
+    holding = {v.joint.name: v.limits for v in verdicts}
     for verdict in verdicts:
         if verdict.limits is None or verdict.limits == eeprom.angle_limits(verdict.joint):
             continue
         owners = [j for j in robot.joints if eeprom.angle_limits(j) == verdict.limits]
+        if len(owners) > 1:
+            owners = [j for j in owners if holding[j.name] == eeprom.angle_limits(verdict.joint)]
         if len(owners) == 1:
             other = owners[0]
             verdict.problems.append(f"its angle limits are {other.name}'s (servo {other.servo_id}): swapped with it?")
