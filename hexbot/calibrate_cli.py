@@ -127,8 +127,7 @@ def cmd_calibrate(args) -> int:
     if not changed:
         print("nothing changed; the file is left as it is")
         return 0
-    agreed = answers.write if scripted else operator.yes(f"write {changed} changed joints to {out}?")
-    if not agreed:
+    if not operator.consent("write", f"write {changed} changed joints to {out}?"):
         raise CalibrationAborted(f"not written; {out} is unchanged")
     write_calibration(args.robot or default_robot_path(), joints, out)
     print(f"wrote {out}; now run 'hexbot servo setup --port {args.port} --robot {out}' so the servos' "

@@ -87,7 +87,8 @@ class ScriptedOperator:
         self._sweep_end = 0.0
 
     def consent(self, step: str, question: str) -> bool:
-        agreed = {"move": self.answers.move, "release_torque": self.answers.release_torque}[step]
+        agreed = {"move": self.answers.move, "release_torque": self.answers.release_torque,
+                  "write": self.answers.write}[step]
         self.say(f"{question} {'yes' if agreed else 'no'} (answers)")
         return agreed
 

@@ -41,7 +41,7 @@ class Verdict:
         return not self.problems
 
     def row(self) -> str:
-        where = "-" if self.angle is None else f"{math.degrees(self.angle):+7.1f} deg"
+        where = "-" if self.angle is None else f"{math.degrees(self.angle) + 0.0:+7.1f} deg"
         verdict = "ok" if self.ok else "MISMATCH: " + "; ".join(self.problems)
         return f"{self.joint.name:<20} id {self.joint.servo_id:3d}  {where:>11}  {verdict}"
 

@@ -254,7 +254,8 @@ class Operator(Protocol):
     """The person (or the script, or the test) at the robot; every question goes here."""
 
     def consent(self, step: str, question: str) -> bool:
-        """Yes or no to a step that moves the robot ("move") or makes it go limp ("release_torque")."""
+        """Yes or no to a step that moves the robot ("move"), makes it go limp ("release_torque")
+        or writes the robot file ("write")."""
 
     def pose_reference(self) -> None:
         """Return once the robot stands in the reference pose, torque off."""
@@ -315,13 +316,14 @@ def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> tuple[Joint,
 
 def _direction_by_hand(session: CalibrationSession, joint: Joint, plan: Plan, operator: Operator,
                        attempts: int = 3) -> int:
-    for attempt in range(attempts):
+    """The joint's direction from a hand motion; another joint moving instead gets a retry."""
+    for _ in range(attempts - 1):
         probe = session.hand_probe(joint.name)
         operator.move_by_hand(joint)
         try:
             return probe.wait(plan.hand_timeout)
         except WrongJointMoved as e:
-            if attempt == attempts - 1:
-                raise
             operator.note(f"{e}; put it back and try again")
-    raise AssertionError("unreachable")
+    probe = session.hand_probe(joint.name)
+    operator.move_by_hand(joint)
+    return probe.wait(plan.hand_timeout)
