@@ -15,7 +15,6 @@ Exit codes: 0 done, 1 `--check` found a mismatch, 2 bad input or a refused step 
 
 from __future__ import annotations
 
-import argparse
 import select
 import sys
 from pathlib import Path

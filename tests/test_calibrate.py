@@ -11,7 +11,6 @@ import difflib
 import math
 import os
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -253,6 +253,7 @@ class Counts:
     ram_writes: Counter = field(default_factory=Counter)
     driven: Counter = field(default_factory=Counter)
 
+
 _CHECKSUM_ERROR = ax12.encode_errors({"checksum"})
 _RANGE_ERROR = ax12.encode_errors({"range"})
 _ANGLE_LIMIT_ERROR = ax12.encode_errors({"angle_limit"})
