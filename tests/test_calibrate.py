@@ -512,6 +512,28 @@ def test_a_nudge_switches_torque_off_and_restores_the_servo_when_the_answer_fail
     assert rig.total(rig.emulator.counts.eeprom_writes) == 0
 
 
+def test_a_nudge_the_servo_refuses_still_ends_with_torque_off(rig_of):
+    rig = rig_of()
+    here = rig.bus.read_register(7, "present_position")
+    rig.bus.write_register(7, "ccw_angle_limit", here + 5)  # the nudge's goal lies beyond it
+    rig.bus.write_register(7, "cw_angle_limit", here - 5)
+    with pytest.raises(HexbotError, match="rejected writing .* to goal_position: angle_limit error"):
+        CalibrationSession(rig.bus, ROBOT).nudge("rear_left.coxa", lambda: True)
+    assert rig.emulator.read_register(7, "torque_enable") == 0
+    assert rig.emulator.read_register(7, "torque_limit") == 1023
+
+
+def test_interactive_motion_declined_moves_nothing(rig_of, tmp_path, monkeypatch):
+    rig = rig_of(bus=False)
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    replies = iter(["motion", "keep", "", "n"])
+    monkeypatch.setattr("builtins.input", lambda prompt="": next(replies))
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 2
+    assert rig.total(rig.emulator.counts.driven) == 0 and rig.total(rig.emulator.counts.eeprom_writes) == 0
+    assert path.read_text() == TEXT
+
+
 def test_servo_setup_writes_eeprom_only_after_yes(rig_of, monkeypatch, capsys):
     rig = rig_of(bus=False)
     port = rig.emulator.device
