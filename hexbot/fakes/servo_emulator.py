@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -511,6 +512,12 @@ class ServoEmulator(PtyServer):
             servo.refresh_feedback(self._clock())
             return servo.get(name)
 
+    def positions(self) -> tuple[float, dict[int, float]]:
+        """The clock's now and every servo's position (rad from centre) at that instant, read together."""
+        with self._lock:
+            now = self._clock()
+            return now, {servo_id: self.plant.state(servo_id, now).position for servo_id in self.ids}
+
     def _serve(self) -> None:
         # Normally block in select until the driver writes or stop() pokes the wake-up pipe. With
         # `poll` (wire-time mode in a process of its own), poll instead: a sleeping emulator would
@@ -640,24 +647,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fault", metavar="SPEC", action="append", default=[], help=f"inject a fault, repeatable: {FAULT_FORMS}"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
+    parser.add_argument("--trajectory", metavar="FILE.csv",
+                        help="record the body's trajectory on the floor, from the legs' odometry, to this CSV")
 
 
 def serve(args: argparse.Namespace) -> int:
     """Emulate the servos until SIGINT or SIGTERM; the device path is the first line on stdout."""
-    ids = parse_ids(args.ids) if args.ids else load_robot(args.robot).servo_ids
+    robot = load_robot(args.robot)
+    ids = parse_ids(args.ids) if args.ids else robot.servo_ids
+    if args.trajectory and not set(robot.servo_ids) <= set(ids):
+        raise HexbotError(f"--trajectory needs every servo of {robot.name} emulated (ids {robot.servo_ids})")
     schedule = [parse_fault(spec) for spec in args.fault]
     stop_signals = {signal.SIGINT, signal.SIGTERM}
     # Block the signals before the serving thread starts (it inherits the mask) and wait for them
     # here: no handler can race with the start-up, and either signal ends the loop cleanly.
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
-        with ServoEmulator(ids, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True) as emulator:
+        with ExitStack() as stack:
+            emulator = stack.enter_context(
+                ServoEmulator(ids, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True))
+            if args.trajectory:
+                stack.enter_context(_body_trajectory(emulator, robot, args.trajectory))
             print(emulator.device, flush=True)
             print(_describe(emulator, args.fault), file=sys.stderr, flush=True)
             signal.sigwait(stop_signals)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     return 0
+
+
+def _body_trajectory(emulator: ServoEmulator, robot, path: str):
+    """Samples the plant into the body's odometry (hexbot.fakes.body), written to `path` as it goes."""
+    from hexbot.fakes.body import BodyPlant, TrajectoryRecorder, calibrated_joint_angles  # numpy: only when asked
+
+    to_joints = calibrated_joint_angles(robot)
+
+    def sample():
+        now, servo_angles = emulator.positions()
+        return now, to_joints(servo_angles)
+
+    return TrajectoryRecorder(sample, BodyPlant(robot), path, clock=time.monotonic)
 
 
 def _describe(emulator: ServoEmulator, faults: Sequence[str]) -> str:
