@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
                      "stability indicators over the walk (the fake backend always emulates one)")
     run.add_argument("--imu-baudrate", type=int, default=115_200, help="IMU baud rate (default: 115200)")
     run.add_argument("--imu-rate", type=int, default=100, help="IMU sample rate in Hz (default: 100)")
+    run.add_argument("--video", type=Path, help="fake backend only: after the run, film the walk (an AprilTag "
+                     "on the robot's back, seen by a synthetic camera) into this .mp4, .avi or .mkv, with the "
+                     "ground truth beside it, for 'hexbot track' (see docs/tracking.md)")
+    run.add_argument("--camera", type=Path, help="--video: the camera's intrinsics, ROS camera_info YAML "
+                     "(default: 1280x720, f = 1000 px, written beside the video)")
     run.set_defaults(handler=cmd_run)
 
     scan = sub.add_parser("scan", help="list the servos that answer on a port")
@@ -160,15 +165,22 @@ def cmd_run(args) -> int:
         raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
     if args.backend == "hardware" and (args.fault or args.wire_time):
         raise HexbotError("--fault and --wire-time apply to --backend fake only")
+    video = None
+    if args.video or args.camera:
+        from hexbot.fakes.run_video import RunVideo
+
+        video = RunVideo.prepare(args.backend, args.video, args.camera)
 
     with ExitStack() as stack:
-        port = args.port if args.backend == "hardware" else _start_emulator(args, stack)
+        port = args.port if args.backend == "hardware" else _start_emulator(args, stack, video)
         names = {j.servo_id: j.name for j in robot.joints}
         bus = stack.enter_context(Ax12Bus(port, robot.baudrate, names=names))
         _warn_latency_timer(bus)
         imu = _open_imu(args, stack)
         stability = _StabilityOverWalk(imu) if imu else None
-        runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate), on_phase=stability)
+        listeners = [f for f in (stability, video) if f is not None]
+        runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate),
+                          on_phase=lambda phase: [listener(phase) for listener in listeners])
         with stop_on_signals(runtime):
             report = runtime.run(args.duration, gait_name=args.gait)
         if stability:
@@ -181,10 +193,12 @@ def cmd_run(args) -> int:
     if args.report:
         args.report.write_text(json.dumps(summary, indent=2) + "\n")
     print(_summary_line(report))
+    if video:
+        print("\n".join(video.render()))  # after the run: the emulator has written the whole trajectory
     return EXIT_FAULT if report.failed else 0
 
 
-def _start_emulator(args, stack: ExitStack) -> str:
+def _start_emulator(args, stack: ExitStack, video=None) -> str:
     from hexbot.fakes.process import EmulatorProcess
     from hexbot.fakes.servo_emulator import parse_fault
 
@@ -195,6 +209,8 @@ def _start_emulator(args, stack: ExitStack) -> str:
         emulator_args.append("--wire-time")
     if args.robot:
         emulator_args += ["--robot", str(args.robot)]
+    if video:
+        emulator_args += ["--trajectory", str(video.trajectory_path)]
     emulator = stack.enter_context(EmulatorProcess("servos", emulator_args))
     return emulator.device
 

@@ -15,8 +15,8 @@ Why it is built like this:
 - Blur the physical way. Averaging renders over the exposure spreads the tag as a moving
   robot does; the truth is the pose at mid-exposure, the time a camera's timestamp refers to.
 - A pose source, not a fixed script. The renderer asks `pose_at(t)` of any `PoseSource`:
-  today a scripted `StraightLine` or `Waypoints`; tomorrow the fake robot's plant, without
-  touching the renderer.
+  a scripted `StraightLine` or `Waypoints`, or the fake robot's body odometry
+  (hexbot.fakes.run_video renders a fake run from it).
 
 Floor frame: x, y on the floor, z up, metres. A `BodyPose` (x, y, yaw) is the point of the floor
 under the tag centre and the direction the robot faces; the tag is mounted flat with the top
@@ -49,15 +49,20 @@ FLOOR_LEVEL, PLATE_LEVEL, PAPER_LEVEL, INK_LEVEL = 120.0, 55.0, 225.0, 30.0  # g
 
 @dataclass(frozen=True)
 class BodyPose:
-    """The robot on the floor: the floor point under the tag centre (m) and its heading (rad)."""
+    """The robot on the floor: the floor point under the tag centre (m) and its heading (rad).
+
+    `height` is the tag's height above the floor (m) when the source knows it (a body that
+    rises and sinks); None keeps TagOnRobot.height.
+    """
 
     x: float
     y: float
     yaw: float
+    height: float | None = None
 
 
 class PoseSource(Protocol):
-    """Anything that says where the robot is at a time (s): a script, or a plant later."""
+    """Anything that says where the robot is at a time (s): a script, or the fake robot's body."""
 
     def pose_at(self, t: float) -> BodyPose:
         ...
@@ -401,14 +406,15 @@ class SyntheticCamera:
             placement = self._placement(texture, BodyPose(f.x, f.y, f.yaw), 0.0)
             _render_patch(ideal, [placement], self.calibration.camera_matrix, margin)
         if not self._is_hidden(t):
-            _render_patch(ideal, [self._placement(self._robot_texture, self.pose_source.pose_at(s), self.tag.height)
-                                  for s in self._exposure_times(t)], self.calibration.camera_matrix, margin)
+            poses = [self.pose_source.pose_at(s) for s in self._exposure_times(t)]
+            _render_patch(ideal, [self._placement(self._robot_texture, p, self._tag_height(p)) for p in poses],
+                          self.calibration.camera_matrix, margin)
         return _finish(ideal, self._lens, self.imaging, self._rng), self.ground_truth(t)
 
     def ground_truth(self, t: float) -> GroundTruth:
         """Where the robot and its tag are at `t`, and whether the whole tag can be seen."""
         pose = self.pose_source.pose_at(t)
-        r, p = tag_pose_in_floor(pose, self.tag.height)
+        r, p = tag_pose_in_floor(pose, self._tag_height(pose))
         corners_cam = self.mount.floor_to_camera(tag_corners_local(self.tag.size) @ r.T + p)
         centre_cam = self.mount.floor_to_camera(p[None, :])[0]
         corners_px = self._lens.project(corners_cam)
@@ -416,6 +422,9 @@ class SyntheticCamera:
         inside = bool(np.all(corners_cam[:, 2] > 0) and np.all(corners_px >= 2) and
                       np.all(corners_px[:, 0] <= w - 3) and np.all(corners_px[:, 1] <= h - 3))
         return GroundTruth(t, pose.x, pose.y, pose.yaw, inside and not self._is_hidden(t), corners_px, centre_cam)
+
+    def _tag_height(self, pose: BodyPose) -> float:
+        return self.tag.height if pose.height is None else pose.height
 
     def _exposure_times(self, t: float) -> np.ndarray:
         n = max(1, self.imaging.blur_samples) if self.imaging.exposure > 0 else 1

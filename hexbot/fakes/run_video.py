@@ -1,0 +1,141 @@
+"""A fake run filmed: the synthetic camera's video of the walk, from the body's odometry.
+
+`hexbot run --backend fake --video FILE` asks the servo emulator to record the body's trajectory
+(hexbot.fakes.body: kinematic odometry of the legs, sampled in the emulator's process) and
+notes when the walk began and ended. After the run, never during it, `RunVideo.render` films
+that walk with hexbot.fakes.synthetic_camera: an 80 mm AprilTag 36h11 (id 0) on the robot's top
+plate, `TAG_ABOVE_BODY` above the body origin, so its height follows the body's; a fixed camera
+to the right of the start looking along the walk, the synthetic camera's blur and noise. Beside
+the video it writes the truth of every frame (FILE.truth.csv, SyntheticCamera's layout), the
+whole run's trajectory (FILE.trajectory.csv) and, without --camera, the intrinsics it used
+(FILE.camera.yaml), so `hexbot track` can measure the walk and be checked against the truth.
+
+The video covers the walk phase only: the start and stop ramps raise and lower the body, and
+the tracker's floor mode wants the tag at one known height while it finds the floor.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from hexbot.errors import HexbotError
+
+if TYPE_CHECKING:
+    from hexbot.camera_calibration import CameraCalibration
+
+TAG_ID, TAG_SIZE = 0, 0.08  # the tag's id and black-square side, m
+TAG_ABOVE_BODY = 0.03  # m from the body origin (the coxa axes' plane) up to the tag on the top plate
+FPS = 30.0
+DEFAULT_CAMERA = (1280, 720, 1000.0)  # width, height, focal length in px (about 65 deg across)
+CODECS = {".mp4": "mp4v", ".avi": "FFV1", ".mkv": "FFV1"}  # FFV1: lossless; mp4v: what most players read
+
+
+def camera_mount():
+    """The default camera: 0.9 m to the right of the walk and 1.6 m up, looking down (~60 deg) at a point
+    0.85 m ahead of the start, so the first ~1.8 m of a walk along +x stay in view, the tag ~1.75 m away.
+
+    Steep on purpose: from a shallower view (1.3 m up, 1.2 m aside) the tag near the image's edge
+    is so foreshortened that its corners come out ~2 px off, the floor the tracker finds from the
+    first second of the walk tilts by ~1.5 deg, and every distance is ~2 % long.
+    """
+    from hexbot.fakes.synthetic_camera import CameraMount
+
+    return CameraMount(position=(0.85, -0.9, 1.6), look_at=(0.85, 0.0, 0.1))
+
+
+class WalkPoses:
+    """A PoseSource for the synthetic camera: the recorded body, video time 0 at the walk's start."""
+
+    def __init__(self, trajectory, start: float, tag_above_body: float = TAG_ABOVE_BODY):
+        self.trajectory, self.start, self.tag_above_body = trajectory, start, tag_above_body
+
+    def pose_at(self, t: float):
+        from hexbot.fakes.synthetic_camera import BodyPose
+
+        x, y, z, yaw = self.trajectory.at(self.start + t)
+        return BodyPose(x, y, yaw, z + self.tag_above_body)
+
+
+@dataclass
+class RunVideo:
+    """What --video asked for (checked before the run), the walk's times, and the rendering after it.
+
+    Pass it as the runtime's on_phase listener (it notes the walk's start and end on
+    time.monotonic, the emulator's clock) and give the emulator `--trajectory trajectory_path`.
+    """
+
+    path: Path
+    calibration: CameraCalibration
+    camera_file: Path
+    write_camera: bool  # the default intrinsics: written beside the video for `hexbot track`
+    walk_start: float | None = None
+    walk_end: float | None = None
+
+    @classmethod
+    def prepare(cls, backend: str, path: Path | None, camera: Path | None) -> RunVideo:
+        """Check the options before anything moves; one-line HexbotErrors for what a user can fix."""
+        if path is None:
+            raise HexbotError("--camera applies to --video only")
+        if backend != "fake":
+            raise HexbotError("--video films the fake robot: it needs --backend fake "
+                              "(film a real robot with a camera and 'hexbot track')")
+        if path.suffix.lower() not in CODECS:
+            raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
+        if not path.parent.is_dir():
+            raise HexbotError(f"--video {path}: no such directory {path.parent}")
+        from hexbot.camera_calibration import CameraCalibration, load_calibration  # OpenCV: before the run
+
+        if camera is not None:
+            return cls(path, load_calibration(camera), camera, False)
+        width, height, focal = DEFAULT_CAMERA
+        return cls(path, CameraCalibration.ideal(width, height, focal, "fake_run"), _beside(path, "camera.yaml"), True)
+
+    @property
+    def trajectory_path(self) -> Path:
+        return _beside(self.path, "trajectory.csv")
+
+    def __call__(self, phase: str) -> None:
+        if phase == "gait":
+            self.walk_start = time.monotonic()
+        elif phase == "stop" and self.walk_start is not None:
+            self.walk_end = time.monotonic()
+
+    def render(self) -> list[str]:
+        """Film the walk; returns lines for the user (what was written, the truth, how to track it)."""
+        if self.walk_start is None or self.walk_end is None or self.walk_end - self.walk_start < 1 / FPS:
+            return [f"no video: the run stopped before it walked (body trajectory in {self.trajectory_path})"]
+        from hexbot.fakes.body import read_trajectory
+        from hexbot.fakes.synthetic_camera import Imaging, SyntheticCamera, TagOnRobot, read_truth
+
+        poses = WalkPoses(read_trajectory(self.trajectory_path), self.walk_start)
+        duration = self.walk_end - self.walk_start
+        camera = SyntheticCamera(self.calibration, poses, fps=FPS, duration=duration, mount=camera_mount(),
+                                 tag=TagOnRobot(TAG_ID, TAG_SIZE), imaging=Imaging())
+        try:
+            truth_path = camera.write_video(self.path, CODECS[self.path.suffix.lower()])
+        except OSError as e:
+            raise HexbotError(f"--video {self.path}: {e}") from None
+        if self.write_camera:
+            self.calibration.save(self.camera_file)
+        truth = read_truth(truth_path)
+        heights = sorted(poses.pose_at(g["t"]).height for g in truth)
+        first, last = truth[0], truth[-1]
+        walked = math.hypot(last["x"] - first["x"], last["y"] - first["y"])
+        span = last["t"] - first["t"]
+        seen = int(sum(g["visible"] for g in truth))
+        c = self.calibration
+        return [
+            f"video {self.path}: {len(truth)} frames, {c.width}x{c.height} at {FPS:g} fps, {duration:.2f} s of "
+            f"walking, tag in view in {seen}; truth {truth_path}, body trajectory {self.trajectory_path}",
+            f"truth: the body walked {walked:.4f} m in {span:.2f} s ({walked / span if span > 0 else 0.0:.4f} m/s)",
+            f"track it: hexbot track --source {self.path} --camera {self.camera_file} --tag-id {TAG_ID} "
+            f"--tag-size {TAG_SIZE:g} --tag-height {heights[len(heights) // 2]:.4f}",
+        ]
+
+
+def _beside(path: Path, suffix: str) -> Path:
+    return path.with_name(f"{path.name}.{suffix}")

@@ -1,0 +1,73 @@
+"""A fake run filmed and tracked: `hexbot run --video`, then `hexbot track` on that video, against the truth."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hexbot.camera_calibration import CameraCalibration
+from hexbot.fakes.body import read_trajectory
+from hexbot.fakes.synthetic_camera import read_truth
+from hexbot.gaits.tripod import TripodParams
+from hexbot.tracking import window_velocities
+
+HEXBOT = [sys.executable, "-m", "hexbot"]
+
+
+def hexbot(*args, timeout=180):
+    return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path):
+    # A smaller camera than the default 1280x720 keeps the test to seconds: the same view (f scales), the tag
+    # ~34 px wide. Much smaller (800x450, ~29 px) and the floor found from the tag tilts by ~3 deg.
+    camera = tmp_path / "small.yaml"
+    CameraCalibration.ideal(960, 540, 750.0, "small").save(camera)
+    video = tmp_path / "walk.avi"
+    run = hexbot("run", "--backend", "fake", "--duration", "3", "--video", str(video), "--camera", str(camera))
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("completed:")
+    assert video.stat().st_size > 0
+    truth = read_truth(f"{video}.truth.csv")
+    assert 85 <= len(truth) <= 92 and all(g["visible"] for g in truth)  # ~3 s at 30 fps, tag always in view
+    trajectory = read_trajectory(f"{video}.trajectory.csv")
+    assert trajectory.t[-1] - trajectory.t[0] > 4  # the whole run: ramps and walk
+    track_line = run.stdout.strip().splitlines()[-1]
+    assert track_line.startswith("track it: hexbot track ")
+    height = float(track_line.split("--tag-height ")[1])
+    assert height == pytest.approx(TripodParams().stance_height + 0.03, abs=1e-3)  # the tag on the top plate
+
+    tracked = hexbot("track", "--source", str(video), "--camera", str(camera), "--tag-id", "0", "--tag-size", "0.08",
+                     "--tag-height", str(height), "--json")
+    assert tracked.returncode == 0, tracked.stderr
+    summary = json.loads(tracked.stdout)
+    assert summary["detection_rate"] == 1.0
+
+    # The truth, measured the way the tracker measures: the same velocity window over the frames.
+    t = np.array([g["t"] for g in truth])
+    x, y = np.array([g["x"] for g in truth]), np.array([g["y"] for g in truth])
+    vx, vy = window_velocities(t, x, y, np.ones(len(t), dtype=bool))
+    true_speed = float(np.nanmean(np.hypot(vx, vy)))
+    true_distance = math.hypot(x[-1] - x[0], y[-1] - y[0])
+    assert summary["mean_speed"] == pytest.approx(true_speed, rel=0.02)
+    assert summary["distance"] == pytest.approx(true_distance, rel=0.02)
+    # And the body walked as the IK gait should: near its nominal speed (the 50 Hz ticks cost a few %).
+    assert true_speed == pytest.approx(TripodParams().speed, rel=0.06)
+
+
+def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
+    result = hexbot("run", "--backend", "hardware", "--port", "/dev/null", "--video", str(tmp_path / "v.mp4"))
+    assert result.returncode == 2 and "--video films the fake robot" in result.stderr
+    result = hexbot("run", "--video", str(tmp_path / "v.gif"))
+    assert result.returncode == 2 and "use a .mp4, .avi or .mkv" in result.stderr
+    result = hexbot("run", "--camera", str(tmp_path / "c.yaml"))
+    assert result.returncode == 2 and "--camera applies to --video only" in result.stderr
+    result = hexbot("run", "--video", str(tmp_path / "v.mp4"), "--camera", str(tmp_path / "missing.yaml"))
+    assert result.returncode == 2 and "no camera calibration at" in result.stderr
+    for r in (result,):
+        assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
