@@ -79,29 +79,43 @@ def planar_motion(before: np.ndarray, after: np.ndarray) -> tuple[float, float, 
 
     `before` and `after` are the same feet (n, 2 or 3; only x, y are used) in the body frame
     before and after; the move maps `after` onto `before` by least squares (Procrustes in 2-D:
-    the rotation from the centred cross-covariance, the translation from the centroids).
+    the rotation from the centred cross-covariance, the translation from the centroids). Plain
+    floats: on six points numpy's per-call overhead would be most of the time, and this runs
+    in the servo emulator's process, beside the thread that answers the bus.
     """
-    b, a = before[:, :2], after[:, :2]
-    cb, ca = b.mean(axis=0), a.mean(axis=0)
-    pb, pa = b - cb, a - ca
-    yaw = math.atan2(float(np.sum(pa[:, 0] * pb[:, 1] - pa[:, 1] * pb[:, 0])), float(np.sum(pa * pb)))
+    b, a = before[:, :2].tolist(), after[:, :2].tolist()
+    n = len(b)
+    cbx, cby = sum(p[0] for p in b) / n, sum(p[1] for p in b) / n
+    cax, cay = sum(p[0] for p in a) / n, sum(p[1] for p in a) / n
+    cross = dot = 0.0
+    for (bx, by), (ax, ay) in zip(b, a):
+        bx, by, ax, ay = bx - cbx, by - cby, ax - cax, ay - cay
+        cross += ax * by - ay * bx
+        dot += ax * bx + ay * by
+    yaw = math.atan2(cross, dot)
     c, s = math.cos(yaw), math.sin(yaw)
-    dx = float(cb[0] - (c * ca[0] - s * ca[1]))
-    dy = float(cb[1] - (s * ca[0] + c * ca[1]))
-    return dx, dy, yaw
+    return cbx - (c * cax - s * cay), cby - (s * cax + c * cay), yaw
 
 
 def level_tilt(feet: np.ndarray) -> tuple[float, float]:
     """(roll, pitch) of a body whose feet (n >= 3, body frame) lie on a level floor.
 
-    Fits the plane z = a x + b y + c through them; the world's up seen from the body is then
-    (-a, -b, 1), which z-y-x angles give as pitch = atan2(a, sqrt(1 + b^2)), roll = atan2(-b, 1).
-    Feet in a line leave the tilt about that line unknown: reported as level.
+    Fits the plane z = a x + b y + c through them (least squares, centred normal equations); the
+    world's up seen from the body is then (-a, -b, 1), which z-y-x angles give as
+    pitch = atan2(a, sqrt(1 + b^2)), roll = atan2(-b, 1). Feet in a line leave the tilt about
+    that line unknown: reported as level.
     """
-    design = np.column_stack([feet[:, 0], feet[:, 1], np.ones(len(feet))])
-    (a, b, _), _, rank, _ = np.linalg.lstsq(design, feet[:, 2], rcond=None)
-    if rank < 3:
+    points = feet.tolist()
+    n = len(points)
+    mx, my, mz = (sum(p[k] for p in points) / n for k in range(3))
+    sxx = sxy = syy = sxz = syz = 0.0
+    for x, y, z in points:
+        x, y, z = x - mx, y - my, z - mz
+        sxx, sxy, syy, sxz, syz = sxx + x * x, sxy + x * y, syy + y * y, sxz + x * z, syz + y * z
+    det = sxx * syy - sxy * sxy
+    if det <= 1e-9 * (sxx + syy) ** 2:
         return 0.0, 0.0
+    a, b = (sxz * syy - syz * sxy) / det, (syz * sxx - sxz * sxy) / det
     return math.atan2(-b, 1.0), math.atan2(a, math.hypot(1.0, b))
 
 

@@ -36,7 +36,8 @@ CODECS = {".mp4": "mp4v", ".avi": "FFV1", ".mkv": "FFV1"}  # FFV1: lossless; mp4
 
 def camera_mount():
     """The default camera: 0.9 m to the right of the walk and 1.6 m up, looking down (~60 deg) at a point
-    0.85 m ahead of the start, so the first ~1.8 m of a walk along +x stay in view, the tag ~1.75 m away.
+    0.85 m ahead of the start: a walk along +x is in view from 0.2 m behind the start to 1.9 m ahead
+    (~11 s of the IK gait), the tag 1.7-1.9 m away, ~40 px wide at 1280x720.
 
     Steep on purpose: from a shallower view (1.3 m up, 1.2 m aside) the tag near the image's edge
     is so foreshortened that its corners come out ~2 px off, the floor the tracker finds from the
