@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from hexbot.fakes.body import (TRAJECTORY_FIELDS, BodyPlant, TrajectoryRecorder, level_tilt, planar_motion,
+from hexbot.fakes.body import (TRAJECTORY_FIELDS, LegOdometry, TrajectoryRecorder, level_tilt, planar_motion,
                                read_trajectory, support_feet)
 from hexbot.gaits.tripod import TripodGait, TripodParams
 from hexbot.kinematics import body_ik, standing_feet
@@ -20,8 +20,8 @@ from hexbot.robot import load_robot
 ROBOT = load_robot(None)
 
 
-def walk(gait: TripodGait, cycles: float, rate: float) -> BodyPlant:
-    body = BodyPlant(ROBOT)
+def walk(gait: TripodGait, cycles: float, rate: float) -> LegOdometry:
+    body = LegOdometry(ROBOT)
     for k in range(int(round(cycles * gait.period * rate)) + 1):
         body.update(k / rate, gait.angles(k / rate))
     return body
@@ -49,7 +49,7 @@ def test_speed_follows_the_gait_parameters():
 
 def test_a_tripod_carries_the_body_and_the_swinging_feet_do_not():
     gait = TripodGait(ROBOT)
-    body = BodyPlant(ROBOT)
+    body = LegOdometry(ROBOT)
     # Over the first quarter cycle the first tripod stands and the second swings.
     for k in range(24):
         state = body.update(k / 100, gait.angles(k / 100))
@@ -61,7 +61,7 @@ def test_a_tripod_carries_the_body_and_the_swinging_feet_do_not():
 
 def test_a_standing_robot_does_not_move():
     pose = body_ik(ROBOT, standing_feet(ROBOT, 0.13, 0.09))
-    body = BodyPlant(ROBOT)
+    body = LegOdometry(ROBOT)
     for k in range(200):
         state = body.update(k / 100, pose)
     assert (state.x, state.y, state.yaw) == (0.0, 0.0, 0.0)
@@ -70,7 +70,7 @@ def test_a_standing_robot_does_not_move():
 
 
 def test_a_body_lowering_on_its_feet_stays_in_place():
-    body = BodyPlant(ROBOT)
+    body = LegOdometry(ROBOT)
     for k, height in enumerate(np.linspace(0.12, 0.05, 50)):
         state = body.update(k / 50, body_ik(ROBOT, standing_feet(ROBOT, 0.13, height)))
     assert math.hypot(state.x, state.y) < 1e-9 and abs(state.yaw) < 1e-9
@@ -114,7 +114,7 @@ def test_recorder_writes_a_row_per_sample_and_reads_back(tmp_path):
         return t, gait.angles(t)
 
     path = tmp_path / "trajectory.csv"
-    with TrajectoryRecorder(sample, BodyPlant(ROBOT), path, rate=1000.0) as recorder:
+    with TrajectoryRecorder(sample, LegOdometry(ROBOT), path, rate=1000.0) as recorder:
         while recorder.samples < 20:
             time.sleep(0.001)
     trajectory = read_trajectory(path)

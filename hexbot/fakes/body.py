@@ -23,7 +23,7 @@ the legs kinematically put it. A gait whose support feet disagree (slip in a rea
 least-squares compromise of what they say.
 
 World frame: the floor, x and y on it, z up; the body starts at the origin facing +x, its height
-from its first sample. Times are whatever clock feeds `BodyPlant.update`; the servo emulator's
+from its first sample. Times are whatever clock feeds `LegOdometry.update`; the servo emulator's
 `--trajectory` uses its own clock, time.monotonic (CLOCK_MONOTONIC, shared by every process on
 the machine, so a run can tell which part of the trajectory was its walk).
 """
@@ -119,8 +119,12 @@ def level_tilt(feet: np.ndarray) -> tuple[float, float]:
     return math.atan2(-b, 1.0), math.atan2(a, math.hypot(1.0, b))
 
 
-class BodyPlant:
-    """Integrates the body's pose from joint angles sampled over time (see the module doc)."""
+class LegOdometry:
+    """Integrates the body's pose from joint angles sampled over time (see the module doc).
+
+    (Not the IMU emulator's BodyPlant protocol: that one answers IMU readings; this one knows
+    poses only, with no dynamics to give accelerations from.)
+    """
 
     def __init__(self, robot: Robot, contact_tolerance: float = 0.1e-3):
         self.robot = robot
@@ -152,7 +156,7 @@ def calibrated_joint_angles(robot: Robot) -> Callable[[Mapping[int, float]], np.
     """Servo angles by servo id (rad from centre) -> physical joint angles (rad, canonical order).
 
     The fake robot is built exactly as its description says, so its physical joints are the
-    calibration's joint angles. This is the one place that says how servos turn joints.
+    calibration's joint angles; a fake robot mounted otherwise needs another mapping here.
     """
     calibration = Calibration.from_robot(robot)
     ids = robot.servo_ids
@@ -160,14 +164,14 @@ def calibrated_joint_angles(robot: Robot) -> Callable[[Mapping[int, float]], np.
 
 
 class TrajectoryRecorder:
-    """Samples joint angles at a fixed rate in a thread, feeds a BodyPlant, writes the trajectory CSV.
+    """Samples joint angles at a fixed rate in a thread, feeds a LegOdometry, writes the trajectory CSV.
 
     `sample()` returns (t, joint angles) at its clock's now; the thread wakes every 1/rate s of
     `clock`, and each row of the CSV (TRAJECTORY_FIELDS) is one sample's BodyState. Use as a
     context manager: the file is complete when the block exits.
     """
 
-    def __init__(self, sample: Callable[[], tuple[float, np.ndarray]], body: BodyPlant, path: Path | str,
+    def __init__(self, sample: Callable[[], tuple[float, np.ndarray]], body: LegOdometry, path: Path | str,
                  rate: float = SAMPLE_RATE, clock: Callable[[], float] = time.monotonic):
         if not rate > 0:
             raise ValueError(f"sample rate must be positive, got {rate}")

@@ -678,7 +678,7 @@ def serve(args: argparse.Namespace) -> int:
 
 def _body_trajectory(emulator: ServoEmulator, robot, path: str):
     """Samples the plant into the body's odometry (hexbot.fakes.body), written to `path` as it goes."""
-    from hexbot.fakes.body import BodyPlant, TrajectoryRecorder, calibrated_joint_angles  # numpy: only when asked
+    from hexbot.fakes.body import LegOdometry, TrajectoryRecorder, calibrated_joint_angles  # numpy: only when asked
 
     to_joints = calibrated_joint_angles(robot)
 
@@ -686,7 +686,7 @@ def _body_trajectory(emulator: ServoEmulator, robot, path: str):
         now, servo_angles = emulator.positions()
         return now, to_joints(servo_angles)
 
-    return TrajectoryRecorder(sample, BodyPlant(robot), path, clock=time.monotonic)
+    return TrajectoryRecorder(sample, LegOdometry(robot), path, clock=time.monotonic)
 
 
 def _describe(emulator: ServoEmulator, faults: Sequence[str]) -> str:
