@@ -12,6 +12,7 @@ import pytest
 
 from hexbot.camera_calibration import CameraCalibration
 from hexbot.fakes.body import read_trajectory
+from hexbot.fakes.run_video import RunVideo
 from hexbot.fakes.synthetic_camera import read_truth
 from hexbot.gaits.tripod import TripodParams
 from hexbot.tracking import window_velocities
@@ -71,3 +72,10 @@ def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
     assert result.returncode == 2 and "no camera calibration at" in result.stderr
     for r in (result,):
         assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_run_that_never_walks_films_nothing_and_says_so(tmp_path):
+    video = RunVideo.prepare("fake", tmp_path / "walk.mp4", None)
+    video("stop")  # a run stopped during its start ramp: the stop phase came, the walk never did
+    assert video.render() == [f"no video: the run stopped before it walked (body trajectory in {video.trajectory_path})"]
+    assert not (tmp_path / "walk.mp4").exists()
