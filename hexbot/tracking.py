@@ -126,7 +126,11 @@ def detector_parameters() -> cv2.aruco.DetectorParameters:
 TAG_CELLS = 8  # 36h11: 6 x 6 data cells inside a one-cell black border
 
 
-def refine_corners(gray: np.ndarray, corners: np.ndarray, passes: int = 1) -> np.ndarray | None:
+MAX_CORNER_MOVE = 0.7  # tag cells: how far the edge fit may move a corner from cv2.aruco's
+SETTLED_MOVE = 0.1  # tag cells: a pass that moves no corner further than this is the last
+
+
+def refine_corners(gray: np.ndarray, corners: np.ndarray, max_passes: int = 2) -> np.ndarray | None:
     """Corners moved to the intersections of straight lines fitted to the tag's four outer edges.
 
     cornerSubPix looks for a point where the gradients around it are orthogonal to the lines
@@ -136,10 +140,17 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, passes: int = 1) -> np
     is found from the area under its normalised intensity profile (exact for any symmetric blur,
     and averaging the noise instead of picking a threshold crossing), a line is fitted through
     those offsets, and adjacent lines are intersected. None when the edges are too faint, the
-    tag too small (cells under 3 px) or the result moves a corner implausibly far.
+    tag too small (cells under 3 px) or the result moves a corner implausibly far (more than
+    MAX_CORNER_MOVE cells).
 
-    One pass is enough after cornerSubPix: on the benchmark frames a second one moved the
-    corners by under 0.001 px.
+    A corner may move up to 0.7 cell, and a pass that moved one by more than 0.1 cell is
+    followed by another, fitted from the corners it found. On a tag seen at a grazing angle near
+    the image's edge (fake-run videos, camera 1.3 m up and 1.2 m aside, tag ~1.9 m away)
+    cornerSubPix left corners up to ~1.8 px (0.4 cell) off; a 0.35-cell limit refused the fit
+    and kept them, and the floor found from those frames tilted by 1.5 deg (distances 2 % long).
+    Measured there, the worst corner error fell from 1.8 to 0.34 px, the floor's tilt to
+    0.07 deg and the speed error from 1.8 % to 0.16 %. On the benchmark frames the first pass
+    moves corners by ~0.05 cell and is the only one.
     """
     side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
     cell = side / TAG_CELLS
@@ -147,15 +158,18 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, passes: int = 1) -> np
         return None
     reach = 0.45 * cell  # stays on the black border inside and the white border outside
     current = corners.astype(np.float64)
-    for _ in range(passes):
+    for _ in range(max_passes):
         lines = _fit_edges(gray, current, reach)
         if lines is None:
             return None
         points, directions = lines
         refined = np.array([_intersect(points[i - 1], directions[i - 1], points[i], directions[i]) for i in range(4)])
-        if not np.all(np.isfinite(refined)) or np.max(np.linalg.norm(refined - corners, axis=1)) > 0.35 * cell:
+        if not np.all(np.isfinite(refined)) or np.max(np.linalg.norm(refined - corners, axis=1)) > MAX_CORNER_MOVE * cell:
             return None
+        moved = float(np.max(np.linalg.norm(refined - current, axis=1)))
         current = refined
+        if moved <= SETTLED_MOVE * cell:
+            break
     return current
 
 

@@ -26,7 +26,7 @@ def hexbot(*args, timeout=180):
 
 def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path):
     # A smaller camera than the default 1280x720 keeps the test to seconds: the same view (f scales), the tag
-    # ~30 px wide. Smaller still (800x450, ~26 px) and the floor found from the tag tilted by ~3 deg.
+    # ~30 px wide (the tracked speed 0.4 % off; at 800x450, ~26 px, 0.7 %).
     camera = tmp_path / "small.yaml"
     CameraCalibration.ideal(960, 540, 750.0, "small").save(camera)
     video = tmp_path / "walk.avi"

@@ -62,6 +62,21 @@ def test_corners_are_found_to_a_tenth_of_a_pixel():
     assert rms < 0.1  # measured 0.03-0.05 px; cornerSubPix alone gives ~0.25 px
 
 
+def test_corners_of_a_tag_seen_at_a_grazing_angle_near_the_edge():
+    # Camera 1.3 m up and 1.2 m aside, the tag ~1.9 m away at the image's left edge: cornerSubPix
+    # leaves corners up to ~2 px off there, which the edge fit must be allowed to correct.
+    calibration = CameraCalibration.ideal(1280, 720, 1000.0)
+    mount = CameraMount(position=(0.85, -1.2, 1.3), look_at=(0.85, 0.0, 0.1))
+    detector, errors = TagDetector(), []
+    for x, yaw_deg in ((0.0, 1.4), (0.1, 5.0), (0.2, -8.0)):
+        pose = StraightLine(start=(x, 0.0), yaw=math.radians(yaw_deg), speed=0.0)
+        camera = SyntheticCamera(calibration, pose, tag=TagOnRobot(0, 0.08, 0.13), mount=mount, imaging=IMAGING)
+        image, truth = camera.render(0.0)
+        (found,) = [d for d in detector.detect(image) if d.tag_id == 0]
+        errors.append(float(np.sqrt(np.mean(np.sum((found.corners - truth.corners) ** 2, axis=1)))))
+    assert max(errors) < 0.4, errors  # measured 0.02-0.07 px; 1.2 and 1.8 px when the fit could move them 0.35 cell
+
+
 def test_edge_refinement_gives_up_on_a_tag_too_small_to_fit():
     corners = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 20.0], [10.0, 20.0]])  # 10 px: cells of 1.25 px
     assert refine_corners(np.zeros((40, 40), np.uint8), corners) is None

@@ -39,9 +39,9 @@ def camera_mount():
     0.85 m ahead of the start: a walk along +x is in view from 0.2 m behind the start to 1.9 m ahead
     (~11 s of the IK gait), the tag 1.7-1.9 m away, ~40 px wide at 1280x720.
 
-    Steep on purpose: from a shallower view (1.3 m up, 1.2 m aside) the tag near the image's edge
-    is so foreshortened that its corners come out ~2 px off, the floor the tracker finds from the
-    first second of the walk tilts by ~1.5 deg, and every distance is ~2 % long.
+    Steep on purpose: the tracker finds the floor from the tag's pose, which is the surer the less
+    the tag is foreshortened (on a 4 s fake walk, 0.02 % speed error from here, 0.16 % from 1.3 m
+    up and 1.2 m aside).
     """
     from hexbot.fakes.synthetic_camera import CameraMount
 
