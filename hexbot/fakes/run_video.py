@@ -17,6 +17,7 @@ the tracker's floor mode wants the tag at one known height while it finds the fl
 from __future__ import annotations
 
 import math
+import shlex
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -109,8 +110,10 @@ class RunVideo:
         """Film the walk; returns lines for the user (what was written, the truth, how to track it)."""
         if self.walk_start is None or self.walk_end is None or self.walk_end - self.walk_start < 1 / FPS:
             return [f"no video: the run stopped before it walked (body trajectory in {self.trajectory_path})"]
+        import numpy as np
+
         from hexbot.fakes.body import read_trajectory
-        from hexbot.fakes.synthetic_camera import Imaging, SyntheticCamera, TagOnRobot, read_truth
+        from hexbot.fakes.synthetic_camera import Imaging, SyntheticCamera, TagOnRobot
 
         poses = WalkPoses(read_trajectory(self.trajectory_path), self.walk_start)
         duration = self.walk_end - self.walk_start
@@ -122,19 +125,19 @@ class RunVideo:
             raise HexbotError(f"--video {self.path}: {e}") from None
         if self.write_camera:
             self.calibration.save(self.camera_file)
-        truth = read_truth(truth_path)
-        heights = sorted(poses.pose_at(g["t"]).height for g in truth)
-        first, last = truth[0], truth[-1]
-        walked = math.hypot(last["x"] - first["x"], last["y"] - first["y"])
-        span = last["t"] - first["t"]
-        seen = int(sum(g["visible"] for g in truth))
+        truth = camera.truth
+        height = float(np.median([poses.pose_at(g.t).height for g in truth]))
+        walked = math.hypot(truth[-1].x - truth[0].x, truth[-1].y - truth[0].y)
+        span = truth[-1].t - truth[0].t
         c = self.calibration
         return [
             f"video {self.path}: {len(truth)} frames, {c.width}x{c.height} at {FPS:g} fps, {duration:.2f} s of "
-            f"walking, tag in view in {seen}; truth {truth_path}, body trajectory {self.trajectory_path}",
+            f"walking, tag in view in {sum(g.visible for g in truth)}; truth {truth_path}, "
+            f"body trajectory {self.trajectory_path}",
             f"truth: the body walked {walked:.4f} m in {span:.2f} s ({walked / span if span > 0 else 0.0:.4f} m/s)",
-            f"track it: hexbot track --source {self.path} --camera {self.camera_file} --tag-id {TAG_ID} "
-            f"--tag-size {TAG_SIZE:g} --tag-height {heights[len(heights) // 2]:.4f}",
+            f"track it: hexbot track --source {shlex.quote(str(self.path))} "
+            f"--camera {shlex.quote(str(self.camera_file))} --tag-id {TAG_ID} --tag-size {TAG_SIZE:g} "
+            f"--tag-height {height:.4f}",
         ]
 
 
