@@ -38,6 +38,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -548,6 +549,12 @@ class ServoEmulator(PtyServer):
             servo.refresh_feedback(self._clock())
             return servo.get(name)
 
+    def positions(self) -> tuple[float, dict[int, float]]:
+        """The clock's now and every servo's position (rad from centre) at that instant, read together."""
+        with self._lock:
+            now = self._clock()
+            return now, {servo_id: self.plant.state(servo_id, now).position for servo_id in self.ids}
+
     def physical_joint_angles(self) -> tuple[float, ...]:
         """Where every joint physically is now (rad, canonical order), through the mounting."""
         mounting = self._require_mounting()
@@ -712,6 +719,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--fault", metavar="SPEC", action="append", default=[], help=f"inject a fault, repeatable: {FAULT_FORMS}"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
+    parser.add_argument("--trajectory", metavar="FILE.csv",
+                        help="record the body's trajectory on the floor, from the legs' odometry, to this CSV")
     parser.add_argument("--mounting", metavar="SPEC",
                         help="servos mounted off the shipped robot description (the fake robot's design): "
                         "horn offsets in ticks and mirrored servos, "
@@ -732,16 +741,20 @@ def serve(args: argparse.Namespace) -> int:
     mounting = None
     if set(ids) == set(design.servo_ids):
         mounting = parse_mounting(args.mounting, design) if args.mounting else Mounting.build(design)
-    elif args.mounting or args.pose != "centre":
-        raise HexbotError(f"--mounting and --pose need the servos of {design.source} (ids {sorted(design.servo_ids)})")
+    elif args.mounting or args.pose != "centre" or args.trajectory:
+        raise HexbotError(f"--mounting, --pose and --trajectory need the servos of {design.source} "
+                          f"(ids {sorted(design.servo_ids)})")
     plant = KinematicPlant(ids, _initial_pose(args.pose, mounting) if mounting else None)
     stop_signals = {signal.SIGINT, signal.SIGTERM}
     # Block the signals before the serving thread starts (it inherits the mask) and wait for them
     # here: no handler can race with the start-up, and either signal ends the loop cleanly.
     previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
     try:
-        with ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True,
-                           mounting=mounting) as emulator:
+        with ExitStack() as stack:
+            emulator = stack.enter_context(ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule,
+                                                         seed=args.seed, poll=True, mounting=mounting))
+            if args.trajectory:
+                stack.enter_context(_body_trajectory(emulator, design, args.trajectory))
             print(emulator.device, flush=True)
             print(_describe(emulator, args.fault), file=sys.stderr, flush=True)
             if args.mounting:
@@ -750,6 +763,19 @@ def serve(args: argparse.Namespace) -> int:
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     return 0
+
+
+def _body_trajectory(emulator: ServoEmulator, design, path: str):
+    """Samples the plant into the body's odometry (hexbot.fakes.body), written to `path` as it goes."""
+    import numpy as np  # numpy: only when asked
+
+    from hexbot.fakes.body import LegOdometry, TrajectoryRecorder
+
+    def sample():
+        now, servo_angles = emulator.positions()
+        return now, np.asarray(emulator.mounting.joint_angles(servo_angles))
+
+    return TrajectoryRecorder(sample, LegOdometry(design), path, clock=time.monotonic)
 
 
 def _initial_pose(pose: str, mounting: Mounting) -> dict[int, float]:
