@@ -151,4 +151,4 @@ def test_servo_emulator_records_a_still_robot_until_it_stops(tmp_path):
 def test_trajectory_needs_every_servo_of_the_robot(tmp_path):
     result = subprocess.run([sys.executable, "-m", "hexbot", "emulate", "servos", "--ids", "1-6",
                              "--trajectory", str(tmp_path / "b.csv")], capture_output=True, text=True, timeout=30)
-    assert result.returncode == 2 and "--trajectory needs every servo" in result.stderr
+    assert result.returncode == 2 and "--trajectory need the servos of" in result.stderr
