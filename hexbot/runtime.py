@@ -19,7 +19,7 @@ import sys
 import time
 from collections import Counter
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Iterator, Protocol, Sequence
 
 import numpy as np
@@ -77,6 +77,40 @@ class RateLoop:
         self.clock.sleep_until(deadline)
         self.jitter.append(self.clock.now() - deadline)
         return self.k * self.period
+
+
+@dataclass(frozen=True)
+class ServoRead:
+    """One feedback read of a tick: the servo's Feedback, or the kind of failure ("silent", "corrupt")."""
+
+    servo_id: int
+    feedback: object | None  # hexbot.drivers.dynamixel.Feedback when the servo answered
+    failure: str | None = None
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """One wake-up of the loop, as told to a tick observer (e.g. the telemetry log).
+
+    `command` is None when the phase had ended at this wake-up: nothing was sent, but the
+    wake-up still counts in the loop's jitter. Times are the runtime clock's, in seconds.
+    """
+
+    phase: str  # "start", "gait" or "stop"
+    index: int  # deadline number since the loop started
+    time: float  # the tick's time since the loop started (index / rate)
+    deadline: float  # clock time the tick was due
+    jitter: float  # wake-up minus deadline
+    missed: int  # deadlines skipped just before this one (the previous tick overran)
+    command: np.ndarray | None = None  # joint goals sent, rad, canonical order (after safety)
+    clamped: bool = False  # the safety filter changed the target
+    bus: float = 0.0  # time spent writing goals and reading feedback
+    reads: tuple[ServoRead, ...] = ()
+
+
+def failure_kind(error: ServoError) -> str:
+    """What a failed read is called in reports: "silent" (no reply) or "corrupt"."""
+    return "silent" if isinstance(error, ServoTimeout) else "corrupt"
 
 
 class Bus(Protocol):
@@ -188,7 +222,7 @@ class ServoHealth:
 
     def observe(self, servo_id: int, feedback, error: ServoError | None, t: float, now: float) -> None:
         if error is not None:
-            self.record(servo_id, "silent" if isinstance(error, ServoTimeout) else "corrupt", t)
+            self.record(servo_id, failure_kind(error), t)
             return
         first = self.max_temperature is None
         self.max_temperature = feedback.temperature if first else max(self.max_temperature, feedback.temperature)
@@ -215,7 +249,8 @@ class Runtime:
 
     def __init__(self, robot: Robot, gait, bus: Bus, config: RuntimeConfig = RuntimeConfig(),
                  clock: Clock | None = None, rest_pose: np.ndarray | None = None,
-                 on_phase: Callable[[str], None] | None = None):
+                 on_phase: Callable[[str], None] | None = None,
+                 on_tick: Callable[[TickRecord], None] | None = None):
         self.robot = robot
         self.gait = gait
         self.bus = bus
@@ -226,6 +261,9 @@ class Runtime:
         self.period = 1.0 / config.rate
         self.rest_pose = rest_pose
         self.on_phase = on_phase  # told "gait" and "stop" as those phases begin (e.g. to record the IMU)
+        # Called with every wake-up's TickRecord, inside the tick: it must return at once (the
+        # telemetry log only queues the record).
+        self.on_tick = on_tick
         self.stop_reason: str | None = None
         self.stopped_on_fault = False
         self.safety = SafetyFilter(self.calibration.lower, self.calibration.upper,
@@ -274,16 +312,16 @@ class Runtime:
         self.safety.reset(present)
         try:
             first = self.gait.angles(0.0)
-            report.start_ticks = self._drive(loop, self._ramp(self.safety.last, first), health)
+            report.start_ticks = self._drive(loop, "start", self._ramp(self.safety.last, first), health)
             if self.stop_reason is None:
                 self._phase("gait")
                 walk = lambda tau: self.gait.angles(tau - self.period) if tau - self.period < duration - 1e-9 else None
-                report.ticks = self._drive(loop, walk, health)
+                report.ticks = self._drive(loop, "gait", walk, health)
             report.ended = self.stop_reason or "completed"
             report.failed = self.stopped_on_fault
             # The stop ramp ignores further stop requests: sitting down is the safe way out.
             self._phase("stop")
-            report.stop_ticks = self._drive(loop, self._ramp(self.safety.last, self._rest()), None)
+            report.stop_ticks = self._drive(loop, "stop", self._ramp(self.safety.last, self._rest()), None)
         finally:
             report.missed_deadlines = loop.missed
             report.tick_jitter_ms = percentiles_ms(loop.jitter)
@@ -297,7 +335,7 @@ class Runtime:
         if self.on_phase is not None:
             self.on_phase(name)
 
-    def _drive(self, loop: RateLoop, motion: Callable[[float], np.ndarray | None],
+    def _drive(self, loop: RateLoop, phase: str, motion: Callable[[float], np.ndarray | None],
                health: ServoHealth | None) -> int:
         """Tick `motion` until it returns None; returns the number of ticks.
 
@@ -307,16 +345,23 @@ class Runtime:
         t_begin = loop.k * self.period
         ticks = 0
         while health is None or self.stop_reason is None:
+            missed = loop.missed
             t = loop.wait()
+            woke = TickRecord(phase, loop.k, t, loop.t0 + t, loop.jitter[-1], loop.missed - missed)
             target = motion(t - t_begin)
             if target is None:
+                self._observe(woke)
                 break
-            self._tick(target, t, health)
+            self._observe(self._tick(target, woke, health))
             ticks += 1
             fault = health.persistent_fault(self.clock.now()) if health else None
             if fault:
                 self.request_stop(f"fault: {fault}", fault=True)
         return ticks
+
+    def _observe(self, record: TickRecord) -> None:
+        if self.on_tick is not None:
+            self.on_tick(record)
 
     def _ramp(self, start: np.ndarray, end: np.ndarray) -> Callable[[float], np.ndarray | None]:
         """A smooth (cosine) move from start to end, at least min_ramp long, gentle on big moves."""
@@ -329,10 +374,14 @@ class Runtime:
 
         return motion
 
-    def _tick(self, target: np.ndarray, t: float, health: ServoHealth | None) -> None:
-        servo = self.calibration.to_servo(self.safety(target))
+    def _tick(self, target: np.ndarray, woke: TickRecord, health: ServoHealth | None) -> TickRecord:
+        """Send the goals and read this tick's round-robin share of feedback; returns what was done."""
+        clamped = self.safety.clamped_ticks
+        command = self.safety(target)
+        servo = self.calibration.to_servo(command)
         begin = self.clock.now()
         self.bus.write_goals(self.ids, servo.tolist())
+        reads = []
         for _ in range(min(self.config.reads_per_tick, len(self.ids))):
             servo_id = self.ids[self._next_read]
             self._next_read = (self._next_read + 1) % len(self.ids)
@@ -341,8 +390,12 @@ class Runtime:
             except ServoError as e:
                 feedback, error = None, e
             if health is not None:
-                health.observe(servo_id, feedback, error, t, self.clock.now())
-        self.bus_times.append(self.clock.now() - begin)
+                health.observe(servo_id, feedback, error, woke.time, self.clock.now())
+            reads.append(ServoRead(servo_id, feedback, failure_kind(error) if error else None))
+        bus = self.clock.now() - begin
+        self.bus_times.append(bus)
+        return replace(woke, command=command, clamped=self.safety.clamped_ticks > clamped, bus=bus,
+                       reads=tuple(reads))
 
     def _read_present_pose(self) -> np.ndarray:
         """Every servo's present position as joint angles; refuses to start if one is missing."""

@@ -287,3 +287,21 @@ def test_phase_listener_hears_the_walk_begin_and_the_stop():
                       on_phase=lambda name: heard.append((name, len(bus.goals()))))
     report = runtime.run(duration=1.0)
     assert heard == [("gait", report.start_ticks), ("stop", report.start_ticks + report.ticks)]
+
+
+def test_tick_observer_hears_every_wake_up_and_what_each_tick_sent_and_read():
+    records = []
+    clock = FakeClock(wake_latency=0.0002)
+    bus = RecordingBus(clock)
+    runtime = Runtime(ROBOT, SwayGait(), bus, clock=clock, rest_pose=REST, on_tick=records.append)
+    report = runtime.run(duration=1.0)
+    ticked = [r for r in records if r.command is not None]
+    for phase, count in (("start", report.start_ticks), ("gait", report.ticks), ("stop", report.stop_ticks)):
+        assert sum(r.phase == phase for r in ticked) == count
+    assert len(records) == len(ticked) + 3  # each phase ends on a wake-up that sends nothing
+    np.testing.assert_allclose(np.array([r.command for r in ticked]), bus.goals())
+    assert [r.jitter for r in records] == pytest.approx([0.0002] * len(records))
+    assert sum(r.missed for r in records) == report.missed_deadlines
+    reads = [read.servo_id for r in ticked for read in r.reads]
+    assert reads == [c[1] for c in bus.calls if c[0] == "read"][18:]  # after the 18 reads of the start pose
+    assert all(read.feedback is not None and read.failure is None for r in ticked for read in r.reads)
