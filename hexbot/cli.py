@@ -48,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="seconds of walking, not counting the start and stop ramps (default: 10)")
     run.add_argument("--rate", type=_positive_float, default=50.0, help="loop rate in Hz (default: 50)")
     run.add_argument("--report", type=Path, help="write a JSON report of the run to this file")
+    run.add_argument("--log", type=Path, metavar="FILE.mcap", help="log the run to this MCAP file "
+                     "(joints, IMU, loop timing, servo health; see docs/telemetry.md)")
     run.add_argument("--robot", type=Path, help="robot description file (default: the shipped "
                      "calibration/phantomx.toml)")
     run.add_argument("--fault", action="append", default=[], metavar="SPEC",
@@ -115,6 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate = sub.add_parser("calibrate-camera", help=camera_cli.CALIBRATE_HELP,
                                description=camera_cli.CALIBRATE_DESCRIPTION)
     camera_cli.add_calibrate_camera_arguments(calibrate)
+
+    from hexbot.telemetry import cli as telemetry_cli  # light: mcap and matplotlib load when they run
+
+    telemetry_cli.add_report_arguments(sub.add_parser("report", help=telemetry_cli.REPORT_HELP,
+                                                      description=telemetry_cli.REPORT_DESCRIPTION))
+    telemetry_cli.add_plot_arguments(sub.add_parser("plot", help=telemetry_cli.PLOT_HELP,
+                                                    description=telemetry_cli.PLOT_DESCRIPTION))
     return parser
 
 
@@ -154,8 +163,9 @@ def cmd_run(args) -> int:
     if args.model and args.gait != "cpg":
         raise HexbotError("--model applies to --gait cpg only")
     gait = make_gait(args.gait, robot, **({"model": args.model} if args.model else {}))
-    if args.report and not args.report.parent.is_dir():
-        raise HexbotError(f"--report {args.report}: no such directory {args.report.parent}")
+    for option, path in (("--report", args.report), ("--log", args.log)):
+        if path and not path.parent.is_dir():
+            raise HexbotError(f"{option} {path}: no such directory {path.parent}")
     if args.backend == "hardware" and not args.port:
         raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
     if args.backend == "hardware" and (args.fault or args.wire_time):
@@ -168,7 +178,9 @@ def cmd_run(args) -> int:
         _warn_latency_timer(bus)
         imu = _open_imu(args, stack)
         stability = _StabilityOverWalk(imu) if imu else None
-        runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate), on_phase=stability)
+        log = _open_log(args, robot, gait, port, imu, stack) if args.log else None
+        runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate), on_phase=stability,
+                          on_tick=log.put if log else None)
         with stop_on_signals(runtime):
             report = runtime.run(args.duration, gait_name=args.gait)
         if stability:
@@ -178,10 +190,28 @@ def cmd_run(args) -> int:
     summary.update(backend=args.backend, port=port, robot=robot.source, bus=asdict(bus.stats))
     if stability:
         summary["imu"] = stability.summary(imu)
+    if log:
+        log.close(summary)
+        if log.stats.error or log.stats.dropped:
+            print(f"hexbot: warning: the log {args.log} is incomplete: "
+                  f"{log.stats.error or f'{log.stats.dropped} records dropped'}", file=sys.stderr)
     if args.report:
         args.report.write_text(json.dumps(summary, indent=2) + "\n")
     print(_summary_line(report))
     return EXIT_FAULT if report.failed else 0
+
+
+def _open_log(args, robot, gait, port, imu, stack: ExitStack):
+    """The run's MCAP log (hexbot.telemetry); cmd_run closes it with the run's report."""
+    from hexbot.telemetry.writer import open_run_log
+
+    log = open_run_log(args.log, robot, args.gait, gait, args.model, rate_hz=args.rate,
+                       duration_s=args.duration, backend=args.backend, port=port)
+    # A run ended by an exception still leaves a closed, indexed log (without a run report).
+    stack.push(lambda exc_type, *_: log.close() if exc_type else None)
+    if imu:
+        log.follow_imu(imu)
+    return log
 
 
 def _start_emulator(args, stack: ExitStack) -> str:

@@ -1,0 +1,93 @@
+"""The log commands: `hexbot report FILE.mcap` and `hexbot plot FILE.mcap`.
+
+Light at import time (argparse only), like hexbot.camera_cli: mcap and matplotlib are imported
+when a command runs, so `hexbot --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+REPORT_HELP = "summarize a run log (.mcap): the run report's figures, recomputed from the log"
+REPORT_DESCRIPTION = (
+    "Read a run log written by 'hexbot run --log' and print the run's summary: ticks, missed deadlines, "
+    "tick jitter and bus time percentiles, faults, how the run ended. The timing and fault figures are "
+    "recomputed from the logged ticks, so a log cut short by a crash or kill -9 still gives them, up to "
+    "its last flush (at most a second before the end); such a log is reported as truncated.")
+PLOT_HELP = "draw the figures of a run log (.mcap) as PNG files (needs matplotlib)"
+PLOT_DESCRIPTION = (
+    "Draw a run log's figures: joint commands against measured positions for each leg, phase portraits "
+    "of the joint pairs (coxa-femur, femur-tibia, tibia-coxa), IMU pitch, roll and vertical acceleration, "
+    "the tracked path and speed (logs of 'hexbot track --log'), and the loop's tick jitter.")
+
+
+def add_report_arguments(parser) -> None:
+    parser.add_argument("log", type=Path, metavar="FILE.mcap", help="run log from 'hexbot run --log'")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON (the run report's layout)")
+    parser.set_defaults(handler=cmd_report)
+
+
+def cmd_report(args) -> int:
+    """`hexbot report`: the run's summary from its log."""
+    from hexbot.cli import _summary_line
+    from hexbot.runtime import FaultRecord, RunReport
+    from hexbot.telemetry.reader import read_log
+    from hexbot.telemetry.summary import SUMMARY_TOPICS, disagreements, summarize
+
+    log = read_log(args.log, topics=SUMMARY_TOPICS)
+    summary = summarize(log)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    fields = {k: v for k, v in summary.items() if k in RunReport.__dataclass_fields__}
+    fields["faults"] = [FaultRecord(**f) for f in summary["faults"]]
+    report = RunReport(**fields)
+    line = _summary_line(report)
+    print(line if report.torque_off is not None else line.rsplit(";", 1)[0] + "; torque off: not logged")
+    state = (f"truncated: read up to its last complete record ({log.readable} of {log.size} bytes)"
+             if log.truncated else "closed")
+    print(f"{args.log}: {state}; {sum(log.counts.values())} messages")
+    for topic, count in sorted(log.counts.items()):
+        print(f"  {topic:26s} {count:7d}  {log.schemas.get(topic, '')}")
+    run = log.run
+    gait = run.get("gait_params") or (f"model {run.get('model')} sha256 {run.get('model_sha256')}"
+                                      if run.get("model") else "")
+    print(f"gait {summary['gait']} {gait}; robot {summary['robot']}; hexbot {run.get('hexbot_version')}")
+    imu = summary.get("imu")
+    if imu:
+        print(f"IMU over the walk: {imu['samples']} samples at {imu['sample_rate_hz']} Hz, "
+              f"{imu['dropped_samples']} dropped; var acc_z {imu['acc_z_var']} m^2/s^4, "
+              f"pitch {imu['pitch_var']} rad^2, roll {imu['roll_var']} rad^2")
+    for f in summary["faults"]:
+        print(f"fault: servo {f['servo']} ({f['joint']}) {f['kind']} x{f['count']}, first at {f['first_s']} s")
+    written = (log.report or {}).get("log")
+    if written and written.get("dropped"):
+        print(f"warning: the run dropped {written['dropped']} records it could not queue for the log")
+    for line in disagreements(log):
+        print(f"warning: {line}")
+    return 0
+
+
+def add_plot_arguments(parser) -> None:
+    parser.add_argument("log", type=Path, metavar="FILE.mcap", help="run log from 'hexbot run --log' or 'hexbot track --log'")
+    parser.add_argument("--out", type=Path, default=Path("."), help="directory for the PNG files (default: .)")
+    parser.add_argument("--window", type=float, default=4.0,
+                        help="seconds of walking drawn in the joint figures (default: 4)")
+    parser.set_defaults(handler=cmd_plot)
+
+
+def cmd_plot(args) -> int:
+    """`hexbot plot`: the log's figures as PNG files in --out."""
+    from hexbot.errors import HexbotError
+    from hexbot.telemetry.plots import plot_log
+    from hexbot.telemetry.reader import read_log
+
+    if not args.out.is_dir():
+        raise HexbotError(f"--out {args.out}: no such directory")
+    if not args.window > 0:
+        raise HexbotError(f"--window {args.window}: must be positive")
+    log = read_log(args.log)
+    for path in plot_log(log, args.out, window=args.window):
+        print(path)
+    return 0

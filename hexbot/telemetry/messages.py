@@ -1,0 +1,169 @@
+"""hexbot's records as ROS 2 messages (plain dicts in the layouts of `schemas`), and back.
+
+Each `*_messages` function turns one record into the (channel, message, log time) triples the
+writer encodes; times are integer nanoseconds on the log's time base (`TimeBase`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hexbot.drivers.ax12 import encode_errors
+from hexbot.telemetry import schemas
+from hexbot.telemetry.schemas import Channel
+
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class TimeBase:
+    """Maps the runtime's monotonic clock (s) to the log's time: nanoseconds since the Unix epoch.
+
+    Taken once when the log opens, so log times keep the monotonic clock's steadiness (no jumps
+    when NTP adjusts the wall clock) and still read as dates in Foxglove.
+    """
+
+    epoch_ns: int
+    monotonic: float
+
+    @classmethod
+    def now(cls) -> TimeBase:
+        return cls(time.time_ns(), time.perf_counter())
+
+    def ns(self, t: float) -> int:
+        return self.epoch_ns + round((t - self.monotonic) * 1e9)
+
+
+def stamp(ns: int) -> dict:
+    """builtin_interfaces/Time of a log time."""
+    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+
+
+def stamp_ns(header) -> int:
+    """The log time of a decoded std_msgs/Header."""
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+Message = tuple[Channel, dict, int, int]  # channel, message, log time (ns), sequence
+
+
+class TickMessages:
+    """A loop tick (runtime.TickRecord) as /loop/tick, /joint_commands, /joint_states, /servo_health."""
+
+    def __init__(self, robot, time_base: TimeBase):
+        self.time_base = time_base
+        self.joint_names = list(robot.joint_names)
+        self.joint_of = {j.servo_id: j for j in robot.joints}
+
+    def __call__(self, tick) -> list[Message]:
+        ns = self.time_base.ns(tick.deadline + tick.jitter)
+        header = {"stamp": stamp(ns), "frame_id": ""}
+        ticked = tick.command is not None
+        out: list[Message] = [(schemas.LOOP_TICKS, {
+            "header": header, "index": tick.index, "time": tick.time, "phase": tick.phase, "ticked": ticked,
+            "jitter": tick.jitter, "bus": tick.bus, "missed": tick.missed, "clamped": tick.clamped}, ns, tick.index)]
+        if not ticked:
+            return out
+        out.append((schemas.JOINT_COMMANDS, {
+            "header": header, "name": self.joint_names, "position": tick.command.tolist(),
+            "velocity": [], "effort": []}, ns, tick.index))
+        answered = [r for r in tick.reads if r.feedback is not None]
+        joints = [self.joint_of[r.servo_id] for r in answered]
+        # Effort stays empty: an AX-12A reports its drive level (Present Load), not a torque; the
+        # load is in /servo_health as the fraction it is.
+        out.append((schemas.JOINT_STATES, {
+            "header": header, "name": [j.name for j in joints],
+            "position": [(r.feedback.position - j.offset) * j.direction for r, j in zip(answered, joints)],
+            "velocity": [r.feedback.speed * j.direction for r, j in zip(answered, joints)],
+            "effort": []}, ns, tick.index))
+        fb = [r.feedback for r in tick.reads]
+        out.append((schemas.SERVO_HEALTH_CHANNEL, {
+            "header": header, "tick": tick.index,
+            "id": bytes(r.servo_id for r in tick.reads),
+            "name": [self.joint_of[r.servo_id].name for r in tick.reads],
+            "result": bytes(schemas.RESULT_CODES[r.failure] for r in tick.reads),
+            "error": bytes(encode_errors(f.errors) if f is not None else 0 for f in fb),
+            "voltage": [f.voltage if f is not None else NAN for f in fb],
+            "temperature": [f.temperature if f is not None else NAN for f in fb],
+            "load": [f.load if f is not None else NAN for f in fb]}, ns, tick.index))
+        return out
+
+
+class ImuMessages:
+    """IMU samples (drivers.xbus.ImuSample) as /imu and /imu/free_acceleration.
+
+    Stamps come from the device clock (SampleTimeFine), put on the log's time base by the offset
+    seen at the first sample; the MCAP sequence number is the device's PacketCounter, so lost
+    samples show as gaps. Samples go to the log in batches, so the offset may be late by up to
+    one batch (a tick): the spacing of the stamps is the device's, exactly.
+    """
+
+    def __init__(self, time_base: TimeBase):
+        self.time_base = time_base
+        self.offset_ns: int | None = None
+
+    def __call__(self, sample) -> list[Message]:
+        if sample.time is None:
+            return []  # not stamped by the device: nothing honest to put on the timeline
+        if self.offset_ns is None:
+            self.offset_ns = self.time_base.ns(time.perf_counter()) - round(sample.time * 1e9)
+        ns = self.offset_ns + round(sample.time * 1e9)
+        header = {"stamp": stamp(ns), "frame_id": "imu"}
+        seq = sample.packet_counter or 0
+        out: list[Message] = []
+        msg = {"header": header, "orientation_covariance": [0.0] * 9,
+               "angular_velocity_covariance": [0.0] * 9, "linear_acceleration_covariance": [0.0] * 9}
+        if sample.quaternion is not None:
+            w, x, y, z = sample.quaternion
+            msg["orientation"] = {"x": x, "y": y, "z": z, "w": w}
+        else:
+            msg["orientation_covariance"] = [-1.0] + [0.0] * 8  # ROS: orientation not provided
+        if sample.rate_of_turn is not None:
+            msg["angular_velocity"] = dict(zip("xyz", sample.rate_of_turn))
+        if sample.acceleration is not None:
+            msg["linear_acceleration"] = dict(zip("xyz", sample.acceleration))
+        out.append((schemas.IMU_DATA, msg, ns, seq))
+        if sample.free_acceleration is not None:
+            out.append((schemas.IMU_FREE_ACCELERATION, {
+                "header": {"stamp": stamp(ns), "frame_id": "enu"},
+                "vector": dict(zip("xyz", sample.free_acceleration))}, ns, seq))
+        return out
+
+
+class TrackMessages:
+    """`hexbot track` rows (tracking.TrackRow) as /tracking/pose and /tracking/velocity.
+
+    Row times are the frames' capture times, from the source's start: they go on the log's time
+    base as offsets from the moment the log opened.
+    """
+
+    def __init__(self, time_base: TimeBase, tag_height: float | None):
+        self.time_base = time_base
+        self.z = tag_height if tag_height is not None else 0.0
+
+    def __call__(self, row) -> list[Message]:
+        ns = self.time_base.epoch_ns + round(row.t * 1e9)
+        header = {"stamp": stamp(ns), "frame_id": "floor"}
+        out: list[Message] = []
+        if row.detected:
+            out.append((schemas.TRACKED_POSE, {"header": header, "pose": {
+                "position": {"x": row.x, "y": row.y, "z": self.z},
+                "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(row.yaw / 2), "w": math.cos(row.yaw / 2)}}},
+                ns, 0))
+        if not math.isnan(row.speed):
+            out.append((schemas.TRACKED_VELOCITY, {"header": header, "twist": {
+                "linear": {"x": row.vx, "y": row.vy, "z": 0.0}, "angular": {}}}, ns, 0))
+        return out
+
+
+def yaw_of(q) -> float:
+    """Yaw (rad) of a geometry_msgs/Quaternion."""
+    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
+
+
+def as_array(values) -> np.ndarray:
+    return np.asarray(values, dtype=float)

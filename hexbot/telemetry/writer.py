@@ -1,0 +1,243 @@
+"""The run log writer: an MCAP file written by a background thread, flushed every second.
+
+The control loop only hands records to `TelemetryLog.put`, which queues them without ever
+waiting: if the queue is full (the disk stalled for seconds), the record is dropped and counted,
+and the tick goes on. The writer thread turns records into ROS 2 messages (`messages`), encodes
+them (CDR, with mcap-ros2-support's encoder) and adds them to the MCAP writer.
+
+Durability: every `flush_interval` (1 s) the writer closes the chunk in progress, writes it and
+fsyncs the file, so a crash, `kill -9` or power cut loses at most the last second. A log that
+was never closed has no summary section at its end; `reader.read_log` reads it up to the last
+complete record and reports it as truncated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import queue
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, is_dataclass
+from pathlib import Path
+from typing import Callable
+
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+from mcap_ros2._dynamic import serialize_dynamic
+
+import hexbot
+from hexbot.errors import HexbotError
+from hexbot.telemetry import messages, schemas
+from hexbot.telemetry.messages import Message, TimeBase
+
+FLUSH_INTERVAL = 1.0  # s: the most a crash can lose
+QUEUE_SIZE = 2000  # records: 40 s of ticks at 50 Hz before anything is dropped
+POLL = 0.05  # s: the longest the writer sleeps when no records come (IMU samples wait no longer)
+
+
+@dataclass
+class LogStats:
+    """What the writer did, for the run report and `hexbot report`."""
+
+    records: int = 0  # records taken from the queue
+    dropped: int = 0  # records the loop could not queue (queue full)
+    messages: int = 0
+    flushes: int = 0
+    imu_overflows: int = 0  # IMU samples the log's subscription lost (its queue overflowed)
+    error: str | None = None  # why writing stopped early, if it did
+
+
+class TelemetryLog:
+    """An MCAP run log. `put(record)` from any thread; `close(report)` at the end.
+
+    `converters` map a record type to the function that turns one record into messages
+    (messages.TickMessages for runtime.TickRecord, ...). `follow_imu(imu)` also logs every sample
+    of an IMU (drivers.xsens.XsensMTi) until close.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, str], *, attachments: dict[str, bytes] | None = None,
+                 flush_interval: float = FLUSH_INTERVAL, queue_size: int = QUEUE_SIZE, fsync: bool = True):
+        self.path = Path(path)
+        self.flush_interval = flush_interval
+        self.fsync = fsync
+        self.time_base = TimeBase.now()
+        self.stats = LogStats()
+        self.converters: dict[type, Callable[[object], list[Message]]] = {}
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._imu = None
+        self._imu_queue = None
+        self._imu_messages = messages.ImuMessages(self.time_base)
+        self._encoders: dict[str, Callable[[dict], bytes]] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        try:
+            self._file = open(self.path, "wb")
+        except OSError as e:
+            raise HexbotError(f"--log {path}: cannot write it ({e.strerror or e})") from None
+        self._mcap = Writer(self._file, compression=CompressionType.ZSTD)
+        self._mcap.start(profile="ros2", library=f"hexbot/{hexbot.__version__}")
+        self._mcap.add_metadata(schemas.RUN_METADATA, metadata)
+        for name, data in (attachments or {}).items():
+            self._mcap.add_attachment(0, self.time_base.epoch_ns, name, "text/plain", data)
+        self._sync()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"telemetry log {self.path.name}", daemon=True)
+        self._thread.start()
+
+    # --- from the loop ----------------------------------------------------------------------------
+
+    def put(self, record) -> None:
+        """Queue a record for the log; never waits (a full queue drops it and counts the drop)."""
+        try:
+            self._queue.put_nowait(record)
+        except queue.Full:
+            self.stats.dropped += 1
+
+    def follow_imu(self, imu, queue_size: int = 4096) -> None:
+        """Log every sample of `imu` (an XsensMTi, measuring or not yet) from now until close."""
+        self._imu = imu
+        self._imu_queue = imu.subscribe(queue_size)
+
+    # --- the end ----------------------------------------------------------------------------------
+
+    def close(self, report: dict | None = None) -> None:
+        """Write what is queued, the run report (when given) and the summary; close the file.
+
+        A log closed without a report (the run was aborted) is still complete and indexed.
+        """
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(_STOP)
+        self._thread.join()
+        if self._imu is not None:
+            self._imu.unsubscribe(self._imu_queue)
+            self.stats.imu_overflows = self._imu_queue.overflows
+        try:
+            if self.stats.error is None:
+                if report is not None:
+                    report = {**report, "log": asdict(self.stats)}
+                    self._mcap.add_metadata(schemas.REPORT_METADATA, {k: json.dumps(v) for k, v in report.items()})
+                self._mcap.finish()
+                self._sync()
+        except OSError as e:
+            self.stats.error = f"{self.path}: {e.strerror or e}"
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> TelemetryLog:
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    # --- the writer thread ------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_interval
+        while True:
+            try:
+                record = self._queue.get(timeout=max(0.0, min(POLL, next_flush - time.monotonic())))
+            except queue.Empty:
+                record = None
+            stop = record is _STOP
+            try:
+                if record is not None and not stop:
+                    self.stats.records += 1
+                    self._write(self.converters[type(record)](record))
+                if self._imu_queue is not None:
+                    for sample in self._imu_queue.drain():
+                        self._write(self._imu_messages(sample))
+                if time.monotonic() >= next_flush and self.stats.error is None:
+                    self._sync()
+                    self.stats.flushes += 1
+                    next_flush += self.flush_interval
+            except OSError as e:  # disk full, file gone: stop writing, never stop the run
+                self.stats.error = f"{self.path}: {e.strerror or e}"
+            except Exception as e:  # a record the log cannot encode: the run still goes on
+                self.stats.error = f"{self.path}: cannot log {type(record).__name__}: {e!r}"
+            if stop:
+                return
+
+    def _write(self, batch: list[Message]) -> None:
+        if self.stats.error is not None:
+            return
+        for channel, message, log_time, sequence in batch:
+            channel_id = self._channel_ids.get(channel.topic) or self._register(channel)
+            self._mcap.add_message(channel_id, log_time, self._encoders[channel.schema](message), log_time, sequence)
+            self.stats.messages += 1
+
+    def _register(self, channel: schemas.Channel) -> int:
+        if channel.schema not in self._schema_ids:
+            self._schema_ids[channel.schema] = self._mcap.register_schema(
+                channel.schema, SchemaEncoding.ROS2, channel.definition.encode())
+            self._encoders[channel.schema] = serialize_dynamic(channel.schema, channel.definition)[channel.schema]
+        channel_id = self._mcap.register_channel(channel.topic, MessageEncoding.CDR, self._schema_ids[channel.schema])
+        self._channel_ids[channel.topic] = channel_id
+        return channel_id
+
+    def _sync(self) -> None:
+        self._mcap.flush()  # ends the chunk in progress and writes it
+        if self.fsync:
+            os.fsync(self._file.fileno())
+
+
+_STOP = object()
+
+
+# ---------------------------------------------------------------------------------------------
+# What a run log says about its run
+
+
+def run_metadata(robot, gait_name: str, gait, model: str | Path | None = None, **run) -> dict[str, str]:
+    """The `hexbot.run` metadata record: what ran, on what, with which software; values are JSON.
+
+    `run` holds the run's settings as the run report names them (rate_hz, duration_s, backend,
+    port, ...). The gait is told by its parameters (a dataclass `params`) or its model's SHA-256.
+    """
+    fields = {
+        "gait": gait_name,
+        "robot": robot.source,
+        "robot_name": robot.name,
+        "robot_sha256": _sha256(Path(robot.source)),
+        "joint_names": list(robot.joint_names),
+        "servo_ids": list(robot.servo_ids),
+        **run,
+        "hexbot_version": hexbot.__version__,
+        "python": platform.python_version(),
+        "command": sys.argv,
+        "host": platform.node(),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    params = getattr(gait, "params", None)
+    if is_dataclass(params):
+        fields["gait_params"] = asdict(params)
+    if model is not None:
+        fields["model"] = str(model)
+        fields["model_sha256"] = _sha256(Path(model))
+    return {key: json.dumps(value) for key, value in fields.items()}
+
+
+def _sha256(path: Path) -> str | None:
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return None
+
+
+def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **run) -> TelemetryLog:
+    """A TelemetryLog for `hexbot run`: the run's metadata, the robot file attached, ticks understood."""
+    attachments = {}
+    try:
+        attachments[Path(robot.source).name] = Path(robot.source).read_bytes()
+    except OSError:
+        pass
+    log = TelemetryLog(path, run_metadata(robot, gait_name, gait, model, **run), attachments=attachments)
+    from hexbot.runtime import TickRecord
+
+    log.converters[TickRecord] = messages.TickMessages(robot, log.time_base)
+    return log
