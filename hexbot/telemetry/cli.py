@@ -40,11 +40,12 @@ def cmd_report(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2))
         return 0
-    fields = {k: v for k, v in summary.items() if k in RunReport.__dataclass_fields__}
+    fields = {k: v for k, v in summary.items() if k in RunReport.__dataclass_fields__ and v is not None}
     fields["faults"] = [FaultRecord(**f) for f in summary["faults"]]
-    report = RunReport(**fields)
-    line = _summary_line(report)
-    print(line if report.torque_off is not None else line.rsplit(";", 1)[0] + "; torque off: not logged")
+    line = _summary_line(RunReport(**fields))
+    if log.report is None:  # how the run ended, its CPU time and torque off are told at its end only
+        line = line.split(", CPU")[0] + "; CPU time and torque off: not in the log"
+    print(line)
     state = (f"truncated: read up to its last complete record ({log.readable} of {log.size} bytes)"
              if log.truncated else "closed")
     print(f"{args.log}: {state}; {sum(log.counts.values())} messages")

@@ -93,9 +93,11 @@ def _complete_prefix(f, path: Path) -> tuple[int, bool]:
         opcode, length = _RECORD_HEAD.unpack(head)
         if opcode == 0 or end + _RECORD_HEAD.size + length > size:
             return end, False  # zeros of a torn write, or a record the writer never finished
-        end += _RECORD_HEAD.size + length
         if opcode == Opcode.FOOTER:
-            return end + len(MAGIC), True
+            closed = end + _RECORD_HEAD.size + length + len(MAGIC) <= size
+            # A footer without the closing magic after it: read up to the footer, as truncated.
+            return (end + _RECORD_HEAD.size + length + len(MAGIC), True) if closed else (end, False)
+        end += _RECORD_HEAD.size + length
 
 
 class _Prefix:

@@ -1,0 +1,201 @@
+"""Run logs: what the writer puts in an MCAP file, that standard readers decode it, that a log cut
+short reads back as truncated, and that the summary from a log is the run's report.
+
+In-process runs use an injected clock and a bus that answers at once (as in test_runtime.py);
+the end-to-end runs, in test_telemetry_cli.py, use the real driver and the emulators.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hexbot.calibration import Calibration
+from hexbot.drivers.dynamixel import Feedback
+from hexbot.errors import HexbotError, ServoTimeout
+from hexbot.robot import load_robot
+from hexbot.runtime import Runtime, RuntimeConfig, TickRecord
+from hexbot.telemetry import schemas
+from hexbot.telemetry.reader import read_log
+from hexbot.telemetry.summary import FROM_TICKS, summarize, tick_figures
+from hexbot.telemetry.writer import TelemetryLog, open_run_log
+
+ROBOT = load_robot()
+CAL = Calibration.from_robot(ROBOT)
+REST = np.tile([0.0, 0.6, -2.2], 6)
+
+
+class Clock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def now(self):
+        return self.t
+
+    def sleep_until(self, deadline):
+        self.t = max(self.t, deadline) + 0.0003
+
+    def spend(self, seconds):
+        self.t += seconds
+
+
+class Bus:
+    """Servos that reach their goals at once and report Feedback as the driver does; servo 7
+    goes silent from `silent_from` (clock time), servo 9 reports overload from `overload_from`."""
+
+    def __init__(self, clock, silent_from=None, overload_from=None):
+        self.clock = clock
+        self.position = dict(zip(ROBOT.servo_ids, CAL.to_servo(np.tile([0.0, 0.3, -1.6], 6))))
+        self.silent_from, self.overload_from = silent_from, overload_from
+        self.stats = None
+
+    def write_goals(self, ids, angles):
+        self.clock.spend(0.0008)
+        self.position.update(zip(ids, angles))
+
+    def read_feedback(self, servo_id, retries=None):
+        self.clock.spend(0.0001)
+        if servo_id == 7 and self.silent_from is not None and self.clock.t >= self.silent_from:
+            raise ServoTimeout(7, "servo 7 did not answer")
+        overload = servo_id == 9 and self.overload_from is not None and self.clock.t >= self.overload_from
+        return Feedback(servo_id, self.position[servo_id], 0.1 * servo_id, -0.05, 12.0 - 0.01 * servo_id,
+                        35.0 + servo_id % 4, ("overload",) if overload else ())
+
+    def set_torque(self, ids, enabled):
+        pass
+
+    def write_register(self, servo_id, name, value):
+        pass
+
+    def read_register(self, servo_id, name):
+        return 0
+
+    def disable_torque_all(self):
+        pass
+
+
+class Sway:
+    joint_names = ROBOT.joint_names
+    params = None
+
+    def angles(self, t):
+        return np.clip(np.tile([0.0, 0.3, -1.6], 6) + 0.1 * np.sin(2 * np.pi * t), CAL.lower, CAL.upper)
+
+
+def logged_run(path, duration=2.0, **faults):
+    """A run on the in-process bus with its log; returns (report dict, log)."""
+    clock = Clock()
+    log = open_run_log(path, ROBOT, "sway", Sway(), rate_hz=50.0, duration_s=duration, backend="test", port="none")
+    runtime = Runtime(ROBOT, Sway(), Bus(clock, **faults), RuntimeConfig(), clock=clock, rest_pose=REST,
+                      on_tick=log.put)
+    report = runtime.run(duration, gait_name="sway").to_dict()
+    report.update(backend="test", port="none", robot=ROBOT.source)
+    log.close(report)
+    return report, log
+
+
+def test_the_summary_from_the_ticks_is_the_runs_report(tmp_path):
+    # Servo 9 overloaded from 1.4 s of clock, servo 7 silent from 1.2 s: two faults, and a stop on 7.
+    report, log = logged_run(tmp_path / "run.mcap", duration=3.0, silent_from=1001.2, overload_from=1001.4)
+    assert {f["kind"] for f in report["faults"]} == {"silent", "overload"}
+    assert report["ended"].startswith("fault: servo 7")
+    figures = tick_figures(read_log(log.path))
+    assert figures == {key: report[key] for key in FROM_TICKS}
+    assert summarize(read_log(log.path)) == report
+    assert log.stats.dropped == 0 and log.stats.error is None
+
+
+def test_channels_decode_with_the_ros2_decoder_of_mcap_ros2_support(tmp_path):
+    report, log = logged_run(tmp_path / "run.mcap")
+    ticked = report["start_ticks"] + report["ticks"] + report["stop_ticks"]
+    with open(log.path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        topics = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+        assert {s.encoding for s in topics.values()} == {"ros2msg"}
+        assert topics["/joint_commands"].name == "sensor_msgs/JointState"
+        counts = {summary.channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()}
+        assert counts["/joint_commands"] == counts["/joint_states"] == counts["/servo_health"] == ticked
+        assert counts["/loop/tick"] == ticked + 3
+        commands, states = [], []
+        for _, channel, message, ros in reader.iter_decoded_messages(topics=["/joint_commands", "/joint_states"]):
+            (commands if channel.topic == "/joint_commands" else states).append((message, ros))
+        metadata = {m.name for m in reader.iter_metadata()}
+    assert metadata == {schemas.RUN_METADATA, schemas.REPORT_METADATA}
+    message, first = commands[0]
+    assert list(first.name) == list(ROBOT.joint_names) and len(first.position) == 18
+    assert first.header.stamp.sec * 10**9 + first.header.stamp.nanosec == message.log_time
+    # The joints read on a tick, in joint angles: the servo sits at its goal, so they equal the commands.
+    for (_, command), (_, state) in zip(commands[5:10], states[5:10]):
+        assert len(state.name) == RuntimeConfig().reads_per_tick and not state.effort
+        for name, position in zip(state.name, state.position):
+            assert position == pytest.approx(command.position[ROBOT.joint_names.index(name)])
+
+
+def test_a_log_cut_anywhere_reads_back_as_truncated_up_to_its_last_flush(tmp_path):
+    clock = Clock()
+    path = tmp_path / "cut.mcap"
+    log = open_run_log(path, ROBOT, "sway", Sway(), rate_hz=50.0)
+    runtime = Runtime(ROBOT, Sway(), Bus(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
+    runtime.run(1.0)
+    log.close()
+    whole = path.read_bytes()
+    full = read_log(path)
+    assert not full.truncated
+    ticks = [m.msg.index for m in full.topic(schemas.LOOP_TICKS)]
+    rng = np.random.default_rng(7)
+    for cut in [*rng.integers(200, len(whole), 12), len(whole) - 3]:
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(whole[:cut])
+        log = read_log(part)
+        assert log.truncated and log.readable <= cut
+        got = [m.msg.index for m in log.topic(schemas.LOOP_TICKS)]
+        assert got == ticks[:len(got)]  # a prefix of the ticks, nothing garbled or skipped
+        assert summarize(log)["ended"].startswith("unknown: the log was truncated")
+
+
+def test_a_file_that_is_not_mcap_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    with pytest.raises(HexbotError, match="not an MCAP file"):
+        read_log(bad)
+
+
+def test_put_never_waits_on_a_stalled_writer_and_counts_what_it_drops(tmp_path):
+    release = threading.Event()
+    log = TelemetryLog(tmp_path / "stall.mcap", {}, queue_size=10)
+    log.converters[int] = lambda record: (release.wait(), [])[1]
+    for i in range(50):
+        log.put(i)  # the writer is stuck on the first record: the queue fills, then puts drop
+    assert 39 <= log.stats.dropped <= 40
+    release.set()
+    log.close()
+    assert log.stats.records == 50 - log.stats.dropped
+
+
+def test_tick_records_become_messages_with_honest_units(tmp_path):
+    from hexbot.telemetry.messages import TickMessages, TimeBase
+
+    convert = TickMessages(ROBOT, TimeBase(epoch_ns=10**18, monotonic=0.0))
+    joint = ROBOT.joints[4]
+    feedback = Feedback(joint.servo_id, joint.direction * 0.5 + joint.offset, 2.0, -0.25, 11.9, 41.0, ("overload",))
+    from hexbot.runtime import ServoRead
+
+    tick = TickRecord("gait", 7, 0.14, 0.14, 0.0002, 1, np.zeros(18), True, 0.003,
+                      (ServoRead(joint.servo_id, feedback), ServoRead(ROBOT.joints[5].servo_id, None, "silent")))
+    out = {channel.topic: (message, ns) for channel, message, ns, _ in convert(tick)}
+    state, ns = out["/joint_states"]
+    assert ns == 10**18 + 140_200_000  # the wake-up: deadline + jitter
+    assert state["name"] == [joint.name] and state["position"] == [pytest.approx(0.5)]
+    assert state["velocity"] == [pytest.approx(2.0 * joint.direction)] and state["effort"] == []
+    health, _ = out["/servo_health"]
+    assert list(health["result"]) == [0, 1] and list(health["error"]) == [1 << 5, 0]
+    assert health["load"][0] == -0.25 and np.isnan(health["voltage"][1])
+    timing, _ = out["/loop/tick"]
+    assert timing["missed"] == 1 and timing["clamped"] and timing["ticked"]

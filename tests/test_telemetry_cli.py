@@ -1,0 +1,85 @@
+"""`hexbot run --log`, `hexbot report` and `hexbot plot` end to end, on the fake robot (emulators
+on pseudo-terminals), in subprocesses: the log agrees with the report, and a run killed with
+SIGKILL leaves a log that `hexbot report` reads up to its last flush."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+from hexbot.telemetry import schemas
+from hexbot.telemetry.reader import read_log
+
+HEXBOT = [sys.executable, "-m", "hexbot"]
+
+
+def hexbot(*args, timeout=120):
+    return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_path):
+    log_path, report_path = tmp_path / "run.mcap", tmp_path / "run.json"
+    result = hexbot("run", "--duration", "2", "--log", str(log_path), "--report", str(report_path))
+    assert result.returncode == 0, result.stderr
+    report = json.loads(report_path.read_text())
+    log = read_log(log_path)
+    assert not log.truncated
+    ticked = report["start_ticks"] + report["ticks"] + report["stop_ticks"]
+    for channel in (schemas.JOINT_COMMANDS, schemas.JOINT_STATES, schemas.SERVO_HEALTH_CHANNEL):
+        assert log.counts[channel.topic] == ticked
+    assert log.counts[schemas.LOOP_TICKS.topic] == ticked + 3  # and the wake-up ending each phase
+    # The fake IMU streams at 100 Hz from before the start ramp to after the stop ramp.
+    assert log.counts[schemas.IMU_DATA.topic] >= 2 * ticked * 0.9
+    run = log.run
+    assert run["gait"] == "ik" and run["gait_params"]["period"] == 0.94 and len(run["robot_sha256"]) == 64
+    assert "phantomx.toml" in log.attachments
+    summary = hexbot("report", "--json", str(log_path))
+    assert summary.returncode == 0, summary.stderr
+    assert json.loads(summary.stdout) == report
+    text = hexbot("report", str(log_path)).stdout
+    assert text.splitlines()[0].startswith("completed: 100 ticks at 50 Hz") and "closed" in text
+
+    result = hexbot("plot", str(log_path), "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    for name in ("joints.png", "phase_portraits.png", "imu.png", "timing.png"):
+        png = tmp_path / name
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
+
+
+def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path):
+    log_path = tmp_path / "killed.mcap"
+    # Its own session, so the kill takes the emulators in the same blow, as a power cut would.
+    run = subprocess.Popen([*HEXBOT, "run", "--duration", "30", "--log", str(log_path)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (log_path.exists() and log_path.stat().st_size > 20_000) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the first flushes: the loop is ticking
+        time.sleep(random.uniform(0.5, 3.0))
+        killed_ns = time.time_ns()
+        os.killpg(run.pid, signal.SIGKILL)
+    finally:
+        run.wait(timeout=10)
+        if run.returncode is None:
+            os.killpg(run.pid, signal.SIGKILL)
+    result = hexbot("report", "--json", str(log_path))
+    assert result.returncode == 0, result.stderr  # truncated is not an error
+    summary = json.loads(result.stdout)
+    assert summary["truncated"] is True and summary["ended"].startswith("unknown: the log was truncated")
+    log = read_log(log_path)
+    ticks = [m.msg for m in log.topic(schemas.LOOP_TICKS)]
+    # Everything before the last flush: every deadline from the first on, none missing between.
+    assert [t.index for t in ticks] == list(range(ticks[0].index, ticks[0].index + len(ticks)))
+    ticked = sum(t.ticked for t in ticks)
+    assert log.counts[schemas.JOINT_COMMANDS.topic] == log.counts[schemas.JOINT_STATES.topic] == ticked
+    assert summary["start_ticks"] + summary["ticks"] + summary["stop_ticks"] == ticked
+    # ... and the last flush is at most a second before the kill (a loaded machine gets slack).
+    lost = (killed_ns - log.topic(schemas.LOOP_TICKS)[-1].log_time) * 1e-9
+    assert 0 <= lost < 2.5, lost
+    text = hexbot("report", str(log_path))
+    assert text.returncode == 0 and "truncated" in text.stdout
