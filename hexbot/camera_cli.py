@@ -54,6 +54,8 @@ def add_track_arguments(parser) -> None:
                         help="folder of images without timestamps.csv: frame rate (default: 30)")
     parser.add_argument("--out", type=Path, help="write the per-frame track here (CSV: t,x,y,yaw,vx,vy,speed,detected)")
     parser.add_argument("--plot", type=Path, help="draw the path and the speed into this image (needs matplotlib)")
+    parser.add_argument("--log", type=Path, metavar="FILE.mcap",
+                        help="write the track to this MCAP log: poses and velocities (see docs/telemetry.md)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(handler=cmd_track)
 
@@ -65,7 +67,7 @@ def cmd_track(args) -> int:
     from hexbot.errors import HexbotError
     from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
 
-    for option, path in (("--out", args.out), ("--plot", args.plot)):
+    for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
         if path is not None and not path.parent.is_dir():
             raise HexbotError(f"{option} {path}: no such directory {path.parent}")
     if not args.window > 0:
@@ -81,6 +83,10 @@ def cmd_track(args) -> int:
         result.write_csv(args.out)
     if args.plot:
         plot_track(result, args.plot)
+    if args.log:
+        from hexbot.telemetry.writer import write_track_log
+
+        write_track_log(args.log, result, config, source=str(args.source), camera=str(args.camera))
     if args.json:
         print(json.dumps(result.summary.to_dict(), indent=2))
     else:

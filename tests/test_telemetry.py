@@ -199,3 +199,34 @@ def test_tick_records_become_messages_with_honest_units(tmp_path):
     assert health["load"][0] == -0.25 and np.isnan(health["voltage"][1])
     timing, _ = out["/loop/tick"]
     assert timing["missed"] == 1 and timing["clamped"] and timing["ticked"]
+
+
+def test_a_tracked_trial_logs_poses_and_velocities_that_report_and_plot_read(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    import json
+    import math
+
+    from hexbot.camera_calibration import CameraCalibration
+    from hexbot.cli import main
+    from hexbot.fakes.synthetic_camera import StraightLine, SyntheticCamera, TagOnRobot
+    from hexbot.tracking import TrackerConfig, track
+    from hexbot.telemetry.writer import write_track_log
+
+    calibration = CameraCalibration.ideal(640, 480, 1000.0, "test")
+    line = StraightLine(start=(-0.15, 0.02), yaw=math.radians(4), speed=0.15)
+    camera = SyntheticCamera(calibration, line, duration=2.0, tag=TagOnRobot(tag_id=5, size=0.08, height=0.12))
+    config = TrackerConfig(5, 0.08, 0.12)
+    result = track(camera, calibration, config)
+    path = tmp_path / "track.mcap"
+    write_track_log(path, result, config, source="synthetic")
+    log = read_log(path)
+    poses, velocities = log.topic(schemas.TRACKED_POSE), log.topic(schemas.TRACKED_VELOCITY)
+    assert len(poses) == sum(r.detected for r in result.rows)
+    assert len(velocities) == sum(not math.isnan(r.speed) for r in result.rows) > 0
+    seen = [r for r in result.rows if r.detected]
+    assert poses[-1].msg.pose.position.x == pytest.approx(seen[-1].x)
+    assert poses[-1].msg.pose.position.z == 0.12  # floor mode: the tag's height
+    assert main(["report", "--json", str(path)]) == 0
+    assert json.loads(capsys.readouterr().out)["mean_speed"] == pytest.approx(result.summary.mean_speed)
+    assert main(["plot", str(path), "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "track.png").stat().st_size > 20_000

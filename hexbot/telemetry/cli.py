@@ -36,6 +36,8 @@ def cmd_report(args) -> int:
     from hexbot.telemetry.summary import SUMMARY_TOPICS, disagreements, summarize
 
     log = read_log(args.log, topics=SUMMARY_TOPICS)
+    if log.run.get("kind") == "track":
+        return _report_track(log, args.json)
     summary = summarize(log)
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -46,11 +48,7 @@ def cmd_report(args) -> int:
     if log.report is None:  # how the run ended, its CPU time and torque off are told at its end only
         line = line.split(", CPU")[0] + "; CPU time and torque off: not in the log"
     print(line)
-    state = (f"truncated: read up to its last complete record ({log.readable} of {log.size} bytes)"
-             if log.truncated else "closed")
-    print(f"{args.log}: {state}; {sum(log.counts.values())} messages")
-    for topic, count in sorted(log.counts.items()):
-        print(f"  {topic:26s} {count:7d}  {log.schemas.get(topic, '')}")
+    _print_contents(log)
     run = log.run
     gait = run.get("gait_params") or (f"model {run.get('model')} sha256 {run.get('model_sha256')}"
                                       if run.get("model") else "")
@@ -67,6 +65,31 @@ def cmd_report(args) -> int:
         print(f"warning: the run dropped {written['dropped']} records it could not queue for the log")
     for line in disagreements(log):
         print(f"warning: {line}")
+    return 0
+
+
+def _print_contents(log) -> None:
+    state = (f"truncated: read up to its last complete record ({log.readable} of {log.size} bytes)"
+             if log.truncated else "closed")
+    print(f"{log.path}: {state}; {sum(log.counts.values())} messages")
+    for topic, count in sorted(log.counts.items()):
+        print(f"  {topic:26s} {count:7d}  {log.schemas.get(topic, '')}")
+
+
+def _report_track(log, as_json: bool) -> int:
+    """A `hexbot track --log` file: the trial's summary, as `hexbot track` printed it."""
+    from hexbot.errors import HexbotError
+    from hexbot.tracking import Gap, TrialSummary
+
+    if log.report is None:
+        raise HexbotError(f"{log.path}: a track log without its summary (the trial did not finish writing it)")
+    summary = {k: v for k, v in log.report.items() if k != "log"}
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    fields = {**summary, "gaps": [Gap(g["start"], g["end"], g["frames"]) for g in summary["gaps"]]}
+    print("\n".join(TrialSummary(**fields).lines()))
+    _print_contents(log)
     return 0
 
 

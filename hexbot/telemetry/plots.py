@@ -255,9 +255,11 @@ def _track_figure(plt, log: RunLog):
     if velocities:
         tv = np.array([(m.log_time - t0) * 1e-9 for m in velocities])
         speed = np.hypot([m.msg.twist.linear.x for m in velocities], [m.msg.twist.linear.y for m in velocities])
-        ax_speed.plot(tv, speed, ".", ms=2, color="C0")
-        ax_speed.axhline(float(np.mean(speed)), color="C3", lw=1, ls="--", label=f"mean {np.mean(speed):.3f} m/s")
-        ax_speed.legend(frameon=False)
+        ax_speed.plot(tv, speed, ".-", ms=2, lw=0.6, color="C0")
+        ax_speed.axhline(float(np.mean(speed)), color="C3", lw=1, ls="--",
+                         label=f"mean {np.mean(speed):.4f} m/s, std {np.std(speed):.4f}")
+        ax_speed.set_ylim(0, 1.3 * float(speed.max()))  # from zero: a steady walk must look steady
+        ax_speed.legend(frameon=False, loc="lower right")
     ax_speed.set(xlabel="time (s)", ylabel="speed (m/s)", title="speed (windowed fit)")
     ax_speed.grid(True, alpha=0.3)
     fig.tight_layout()

@@ -90,10 +90,11 @@ class TelemetryLog:
 
     # --- from the loop ----------------------------------------------------------------------------
 
-    def put(self, record) -> None:
-        """Queue a record for the log; never waits (a full queue drops it and counts the drop)."""
+    def put(self, record, wait: bool = False) -> None:
+        """Queue a record for the log. Never waits unless told to (off a loop, writing a whole
+        trial): a full queue drops the record and counts the drop."""
         try:
-            self._queue.put_nowait(record)
+            self._queue.put(record, block=wait)
         except queue.Full:
             self.stats.dropped += 1
 
@@ -200,6 +201,7 @@ def run_metadata(robot, gait_name: str, gait, model: str | Path | None = None, *
     port, ...). The gait is told by its parameters (a dataclass `params`) or its model's SHA-256.
     """
     fields = {
+        "kind": "run",
         "gait": gait_name,
         "robot": robot.source,
         "robot_name": robot.name,
@@ -241,3 +243,22 @@ def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **ru
 
     log.converters[TickRecord] = messages.TickMessages(robot, log.time_base)
     return log
+
+
+def write_track_log(path: str | Path, result, config, **run) -> LogStats:
+    """A `hexbot track` trial (tracking.TrackResult) as a log: /tracking/pose and /tracking/velocity.
+
+    Written when the trial is over, because the velocities come from windows centred on each
+    frame and floor mode places the tag only once the floor is known.
+    """
+    from hexbot.tracking import TrackRow
+
+    metadata = {key: json.dumps(value) for key, value in {
+        "kind": "track", "command": sys.argv, "hexbot_version": hexbot.__version__, "tag_id": config.tag_id,
+        "tag_size": config.tag_size, "tag_height": config.tag_height, **run}.items()}
+    log = TelemetryLog(path, metadata)
+    log.converters[TrackRow] = messages.TrackMessages(log.time_base, config.tag_height)
+    for row in result.rows:
+        log.put(row, wait=True)
+    log.close(result.summary.to_dict())
+    return log.stats
