@@ -168,15 +168,46 @@ def test_a_file_that_is_not_mcap_is_a_one_line_error(tmp_path):
 
 
 def test_put_never_waits_on_a_stalled_writer_and_counts_what_it_drops(tmp_path):
-    release = threading.Event()
+    import os
+    import signal
+    import time
+
+    from hexbot.drivers.xbus import ImuSample
+
     log = TelemetryLog(tmp_path / "stall.mcap", {}, queue_size=10)
-    log.converters[int] = lambda record: (release.wait(), [])[1]
-    for i in range(50):
-        log.put(i)  # the writer is stuck on the first record: the queue fills, then puts drop
-    assert 39 <= log.stats.dropped <= 40
-    release.set()
+    os.kill(log._process.pid, signal.SIGSTOP)  # the writer stalls: the pipe fills, then the queue
+    try:
+        sample = ImuSample(packet_counter=1, time=1.0, quaternion=(1.0, 0.0, 0.0, 0.0), acceleration=(0.0, 0.0, 9.8))
+        waited = 0.0
+        for _ in range(20_000):
+            begin = time.perf_counter()
+            log.put(sample)
+            waited = max(waited, time.perf_counter() - begin)
+        assert log.stats.dropped > 10_000
+        assert waited < 0.5  # never blocked on the stalled writer (a bound a loaded machine keeps)
+    finally:
+        os.kill(log._process.pid, signal.SIGCONT)
     log.close()
-    assert log.stats.records == 50 - log.stats.dropped
+    assert log.stats.records == 20_000 - log.stats.dropped and log.stats.error is None
+
+
+def test_a_run_that_dies_alone_leaves_a_closed_log_without_a_report(tmp_path):
+    clock = Clock()
+    log = open_run_log(tmp_path / "orphan.mcap", ROBOT, "sway", Sway(), rate_hz=50.0)
+    runtime = Runtime(ROBOT, Sway(), Bus(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
+    runtime.run(0.5)
+    import time
+
+    while not log._queue.empty():
+        time.sleep(0.01)  # the feeder has taken the ticks
+    log._pipe.close()  # as the run's death closes it: the writer finishes the file itself
+    log._process.wait(timeout=30)
+    logged = read_log(log.path)
+    assert not logged.truncated and logged.report is None
+    assert logged.counts["/loop/tick"] > 0
+    assert summarize(logged)["ended"].startswith("unknown: the log was closed without a run report")
+    log.close()  # the run's side finds its writer gone, and says so
+    assert "writer process" in log.stats.error
 
 
 def test_tick_records_become_messages_with_honest_units(tmp_path):

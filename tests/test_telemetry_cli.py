@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
@@ -51,22 +52,35 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
+def descendants(pid: int) -> list[int]:
+    children = [int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
+    return children + [d for c in children for d in descendants(c)]
+
+
 def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path):
     log_path = tmp_path / "killed.mcap"
-    # Its own session, so the kill takes the emulators in the same blow, as a power cut would.
     run = subprocess.Popen([*HEXBOT, "run", "--duration", "30", "--log", str(log_path)],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    family = []
     try:
         deadline = time.monotonic() + 60
         while not (log_path.exists() and log_path.stat().st_size > 20_000) and time.monotonic() < deadline:
             time.sleep(0.05)  # the first flushes: the loop is ticking
         time.sleep(random.uniform(0.5, 3.0))
+        # The run, its log writer and the emulators at once, as a power cut would (the log writer
+        # first: left alone, it would close the log when the run's pipe closes).
+        family = descendants(run.pid)
         killed_ns = time.time_ns()
-        os.killpg(run.pid, signal.SIGKILL)
+        for pid in [*family, run.pid]:
+            os.kill(pid, signal.SIGKILL)
     finally:
+        run.kill()
         run.wait(timeout=10)
-        if run.returncode is None:
-            os.killpg(run.pid, signal.SIGKILL)
+        for pid in family:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
     result = hexbot("report", "--json", str(log_path))
     assert result.returncode == 0, result.stderr  # truncated is not an error
     summary = json.loads(result.stdout)

@@ -10,8 +10,6 @@ import math
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from hexbot.drivers.ax12 import encode_errors
 from hexbot.telemetry import schemas
 from hexbot.telemetry.schemas import Channel
@@ -141,7 +139,7 @@ class TrackMessages:
     base as offsets from the moment the log opened.
     """
 
-    def __init__(self, time_base: TimeBase, tag_height: float | None):
+    def __init__(self, tag_height: float | None, time_base: TimeBase):
         self.time_base = time_base
         self.z = tag_height if tag_height is not None else 0.0
 
@@ -163,7 +161,3 @@ class TrackMessages:
 def yaw_of(q) -> float:
     """Yaw (rad) of a geometry_msgs/Quaternion."""
     return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z))
-
-
-def as_array(values) -> np.ndarray:
-    return np.asarray(values, dtype=float)

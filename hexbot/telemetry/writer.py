@@ -1,14 +1,18 @@
-"""The run log writer: an MCAP file written by a background thread, flushed every second.
+"""The run log writer: an MCAP file written by a child process, flushed every second.
 
 The control loop only hands records to `TelemetryLog.put`, which queues them without ever
 waiting: if the queue is full (the disk stalled for seconds), the record is dropped and counted,
-and the tick goes on. The writer thread turns records into ROS 2 messages (`messages`), encodes
-them (CDR, with mcap-ros2-support's encoder) and adds them to the MCAP writer.
+and the tick goes on. A feeder thread pickles what is queued (and the IMU's samples) down a pipe
+to a writer process, which turns the records into ROS 2 messages (`messages`), encodes them (CDR,
+with mcap-ros2-support's encoder) and adds them to the MCAP file. Encoding is most of the work
+(~0.3 ms a tick) and in a thread of the loop's process it would hold the interpreter lock the
+loop needs when it wakes; in its own process it costs the loop only the pickling.
 
 Durability: every `flush_interval` (1 s) the writer closes the chunk in progress, writes it and
-fsyncs the file, so a crash, `kill -9` or power cut loses at most the last second. A log that
-was never closed has no summary section at its end; `reader.read_log` reads it up to the last
-complete record and reports it as truncated.
+fsyncs the file, so a crash, `kill -9` or power cut loses at most the last second. If the run
+dies alone, the writer sees its pipe close and closes the log (without a run report). A log
+that was never closed has no summary section at its end; `reader.read_log` reads it up to the
+last complete record and reports it as truncated.
 """
 
 from __future__ import annotations
@@ -16,18 +20,19 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import pickle
 import platform
 import queue
+import select
+import signal
+import subprocess
 import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, is_dataclass
+from functools import partial
 from pathlib import Path
 from typing import Callable
-
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
-from mcap_ros2._dynamic import serialize_dynamic
 
 import hexbot
 from hexbot.errors import HexbotError
@@ -36,14 +41,19 @@ from hexbot.telemetry.messages import Message, TimeBase
 
 FLUSH_INTERVAL = 1.0  # s: the most a crash can lose
 QUEUE_SIZE = 2000  # records: 40 s of ticks at 50 Hz before anything is dropped
-POLL = 0.05  # s: the longest the writer sleeps when no records come (IMU samples wait no longer)
+POLL = 0.05  # s: the longest the feeder waits when no records come (IMU samples wait no longer)
+
+Converter = Callable[[object], list[Message]]
+ConverterFactory = Callable[[TimeBase], Converter]
+"""Builds, in the writer process, the function that turns one record into messages; picklable
+(a class, or a functools.partial of one), e.g. partial(messages.TickMessages, robot)."""
 
 
 @dataclass
 class LogStats:
     """What the writer did, for the run report and `hexbot report`."""
 
-    records: int = 0  # records taken from the queue
+    records: int = 0  # records the writer process received
     dropped: int = 0  # records the loop could not queue (queue full)
     messages: int = 0
     flushes: int = 0
@@ -54,39 +64,35 @@ class LogStats:
 class TelemetryLog:
     """An MCAP run log. `put(record)` from any thread; `close(report)` at the end.
 
-    `converters` map a record type to the function that turns one record into messages
-    (messages.TickMessages for runtime.TickRecord, ...). `follow_imu(imu)` also logs every sample
-    of an IMU (drivers.xsens.XsensMTi) until close.
+    `converters` map a record type to the factory of its converter (see ConverterFactory);
+    `follow_imu(imu)` also logs every sample of an IMU (drivers.xsens.XsensMTi) until close.
     """
 
-    def __init__(self, path: str | Path, metadata: dict[str, str], *, attachments: dict[str, bytes] | None = None,
+    def __init__(self, path: str | Path, metadata: dict[str, str], *,
+                 converters: dict[type, ConverterFactory] | None = None, attachments: dict[str, bytes] | None = None,
                  flush_interval: float = FLUSH_INTERVAL, queue_size: int = QUEUE_SIZE, fsync: bool = True):
         self.path = Path(path)
-        self.flush_interval = flush_interval
-        self.fsync = fsync
         self.time_base = TimeBase.now()
         self.stats = LogStats()
-        self.converters: dict[type, Callable[[object], list[Message]]] = {}
+        try:
+            self.path.open("wb").close()  # a path that cannot be written is told now, in one line
+        except OSError as e:
+            raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
+        from hexbot.drivers.xbus import ImuSample
+
+        factories = {ImuSample: messages.ImuMessages, **(converters or {})}
+        # Its own session: a Ctrl-C at the terminal goes to the run, which closes the log itself.
+        self._process = subprocess.Popen([sys.executable, "-c", "from hexbot.telemetry.writer import serve; serve()"],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
+        self._pipe = self._process.stdin
+        self._send(("open", str(self.path), metadata, attachments or {}, factories, self.time_base,
+                    flush_interval, fsync))
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._imu = None
         self._imu_queue = None
-        self._imu_messages = messages.ImuMessages(self.time_base)
-        self._encoders: dict[str, Callable[[dict], bytes]] = {}
-        self._channel_ids: dict[str, int] = {}
-        self._schema_ids: dict[str, int] = {}
-        try:
-            self._file = open(self.path, "wb")
-        except OSError as e:
-            raise HexbotError(f"--log {path}: cannot write it ({e.strerror or e})") from None
-        self._mcap = Writer(self._file, compression=CompressionType.ZSTD)
-        self._mcap.start(profile="ros2", library=f"hexbot/{hexbot.__version__}")
-        self._mcap.add_metadata(schemas.RUN_METADATA, metadata)
-        for name, data in (attachments or {}).items():
-            self._mcap.add_attachment(0, self.time_base.epoch_ns, name, "text/plain", data)
-        self._sync()
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name=f"telemetry log {self.path.name}", daemon=True)
-        self._thread.start()
+        self._feeder = threading.Thread(target=self._feed, name=f"telemetry log {self.path.name}", daemon=True)
+        self._feeder.start()
 
     # --- from the loop ----------------------------------------------------------------------------
 
@@ -114,21 +120,22 @@ class TelemetryLog:
             return
         self._closed = True
         self._queue.put(_STOP)
-        self._thread.join()
+        self._feeder.join()
         if self._imu is not None:
             self._imu.unsubscribe(self._imu_queue)
             self.stats.imu_overflows = self._imu_queue.overflows
+        if report is not None:
+            report = {**report, "log": asdict(self.stats)}
+        self._send(("close", report))
         try:
-            if self.stats.error is None:
-                if report is not None:
-                    report = {**report, "log": asdict(self.stats)}
-                    self._mcap.add_metadata(schemas.REPORT_METADATA, {k: json.dumps(v) for k, v in report.items()})
-                self._mcap.finish()
-                self._sync()
-        except OSError as e:
-            self.stats.error = f"{self.path}: {e.strerror or e}"
-        finally:
-            self._file.close()
+            self._pipe.close()
+            written = pickle.load(self._process.stdout)
+        except (OSError, EOFError, pickle.UnpicklingError):
+            written = LogStats(error=self.stats.error or f"{self.path}: the log's writer process died")
+        self._process.wait()
+        self._process.stdout.close()
+        self.stats.records, self.stats.messages, self.stats.flushes = written.records, written.messages, written.flushes
+        self.stats.error = self.stats.error or written.error
 
     def __enter__(self) -> TelemetryLog:
         return self
@@ -136,43 +143,138 @@ class TelemetryLog:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    # --- the writer thread ------------------------------------------------------------------------
+    # --- the feeder thread ------------------------------------------------------------------------
 
-    def _run(self) -> None:
-        next_flush = time.monotonic() + self.flush_interval
+    def _feed(self) -> None:
         while True:
             try:
-                record = self._queue.get(timeout=max(0.0, min(POLL, next_flush - time.monotonic())))
+                batch = [self._queue.get(timeout=POLL)]
             except queue.Empty:
-                record = None
-            stop = record is _STOP
-            try:
-                if record is not None and not stop:
-                    self.stats.records += 1
-                    self._write(self.converters[type(record)](record))
-                if self._imu_queue is not None:
-                    for sample in self._imu_queue.drain():
-                        self._write(self._imu_messages(sample))
-                if time.monotonic() >= next_flush and self.stats.error is None:
-                    self._sync()
-                    self.stats.flushes += 1
-                    next_flush += self.flush_interval
-            except OSError as e:  # disk full, file gone: stop writing, never stop the run
-                self.stats.error = f"{self.path}: {e.strerror or e}"
-            except Exception as e:  # a record the log cannot encode: the run still goes on
-                self.stats.error = f"{self.path}: cannot log {type(record).__name__}: {e!r}"
+                batch = []
+            while True:  # whatever else is queued goes down the pipe in the same write
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            stop = any(record is _STOP for record in batch)
+            batch = [record for record in batch if record is not _STOP]
+            if self._imu_queue is not None:
+                batch.extend(self._imu_queue.drain())
+            if batch:
+                self._send(("records", batch))
             if stop:
                 return
 
-    def _write(self, batch: list[Message]) -> None:
+    def _send(self, item) -> None:
         if self.stats.error is not None:
             return
-        for channel, message, log_time, sequence in batch:
-            channel_id = self._channel_ids.get(channel.topic) or self._register(channel)
-            self._mcap.add_message(channel_id, log_time, self._encoders[channel.schema](message), log_time, sequence)
-            self.stats.messages += 1
+        try:
+            pickle.dump(item, self._pipe, protocol=pickle.HIGHEST_PROTOCOL)
+            self._pipe.flush()
+        except (OSError, ValueError) as e:  # the writer process died: stop logging, never stop the run
+            self.stats.error = f"{self.path}: the log's writer process is gone ({e})"
+
+
+_STOP = object()
+
+
+# ---------------------------------------------------------------------------------------------
+# The writer process
+
+
+def serve() -> None:
+    """The writer process: records from stdin (pickles), the MCAP file, its counters to stdout at the end."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when the log ends
+    source, sink = sys.stdin.buffer, sys.stdout.buffer
+    _, path, metadata, attachments, factories, time_base, flush_interval, fsync = pickle.load(source)
+    log = _McapLog(Path(path), metadata, attachments, time_base, fsync)
+    converters = {kind: factory(time_base) for kind, factory in factories.items()}
+    report = None
+    next_flush = time.monotonic() + flush_interval
+    while True:
+        ready, _, _ = select.select([source], [], [], max(0.0, next_flush - time.monotonic()))
+        if ready:
+            try:
+                kind, payload = pickle.load(source)
+            except (EOFError, pickle.UnpicklingError, ValueError):
+                break  # the run died: close what we have
+            if kind == "close":
+                report = payload
+                break
+            log.write(payload, converters)
+        if time.monotonic() >= next_flush:
+            log.sync()
+            next_flush += flush_interval
+    log.close(report)
+    pickle.dump(log.stats, sink)
+    sink.flush()
+
+
+class _McapLog:
+    """The MCAP file of the writer process: schemas and channels registered as first used."""
+
+    def __init__(self, path: Path, metadata: dict[str, str], attachments: dict[str, bytes], time_base: TimeBase,
+                 fsync: bool):
+        from mcap.writer import CompressionType, Writer
+
+        self.fsync = fsync
+        self.stats = LogStats()
+        self._encoders: dict[str, Callable[[dict], bytes]] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._file = path.open("wb")
+        self._mcap = Writer(self._file, compression=CompressionType.ZSTD)
+        self._mcap.start(profile="ros2", library=f"hexbot/{hexbot.__version__}")
+        self._mcap.add_metadata(schemas.RUN_METADATA, metadata)
+        for name, data in attachments.items():
+            self._mcap.add_attachment(0, time_base.epoch_ns, name, "text/plain", data)
+        self.sync()
+
+    def write(self, records: list, converters: dict[type, Converter]) -> None:
+        if self.stats.error is not None:
+            return
+        try:
+            for record in records:
+                self.stats.records += 1
+                for channel, message, log_time, sequence in converters[type(record)](record):
+                    channel_id = self._channel_ids.get(channel.topic) or self._register(channel)
+                    self._mcap.add_message(channel_id, log_time, self._encoders[channel.schema](message),
+                                           log_time, sequence)
+                    self.stats.messages += 1
+        except OSError as e:  # disk full, file gone: stop writing, never stop the run
+            self.stats.error = f"{self._file.name}: {e.strerror or e}"
+        except Exception as e:  # a record the log cannot encode: the run still goes on
+            self.stats.error = f"{self._file.name}: cannot log {type(record).__name__}: {e!r}"
+
+    def sync(self) -> None:
+        if self.stats.error is not None:
+            return
+        try:
+            self._mcap.flush()  # ends the chunk in progress and writes it
+            if self.fsync:
+                os.fsync(self._file.fileno())
+            self.stats.flushes += 1
+        except OSError as e:
+            self.stats.error = f"{self._file.name}: {e.strerror or e}"
+
+    def close(self, report: dict | None) -> None:
+        try:
+            if self.stats.error is None:
+                if report is not None:
+                    self._mcap.add_metadata(schemas.REPORT_METADATA, {k: json.dumps(v) for k, v in report.items()})
+                self._mcap.finish()
+                self._file.flush()
+                if self.fsync:
+                    os.fsync(self._file.fileno())
+        except OSError as e:
+            self.stats.error = f"{self._file.name}: {e.strerror or e}"
+        finally:
+            self._file.close()
 
     def _register(self, channel: schemas.Channel) -> int:
+        from mcap.well_known import MessageEncoding, SchemaEncoding
+        from mcap_ros2._dynamic import serialize_dynamic
+
         if channel.schema not in self._schema_ids:
             self._schema_ids[channel.schema] = self._mcap.register_schema(
                 channel.schema, SchemaEncoding.ROS2, channel.definition.encode())
@@ -180,14 +282,6 @@ class TelemetryLog:
         channel_id = self._mcap.register_channel(channel.topic, MessageEncoding.CDR, self._schema_ids[channel.schema])
         self._channel_ids[channel.topic] = channel_id
         return channel_id
-
-    def _sync(self) -> None:
-        self._mcap.flush()  # ends the chunk in progress and writes it
-        if self.fsync:
-            os.fsync(self._file.fileno())
-
-
-_STOP = object()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,11 +332,10 @@ def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **ru
         attachments[Path(robot.source).name] = Path(robot.source).read_bytes()
     except OSError:
         pass
-    log = TelemetryLog(path, run_metadata(robot, gait_name, gait, model, **run), attachments=attachments)
     from hexbot.runtime import TickRecord
 
-    log.converters[TickRecord] = messages.TickMessages(robot, log.time_base)
-    return log
+    return TelemetryLog(path, run_metadata(robot, gait_name, gait, model, **run), attachments=attachments,
+                        converters={TickRecord: partial(messages.TickMessages, robot)})
 
 
 def write_track_log(path: str | Path, result, config, **run) -> LogStats:
@@ -256,8 +349,7 @@ def write_track_log(path: str | Path, result, config, **run) -> LogStats:
     metadata = {key: json.dumps(value) for key, value in {
         "kind": "track", "command": sys.argv, "hexbot_version": hexbot.__version__, "tag_id": config.tag_id,
         "tag_size": config.tag_size, "tag_height": config.tag_height, **run}.items()}
-    log = TelemetryLog(path, metadata)
-    log.converters[TrackRow] = messages.TrackMessages(log.time_base, config.tag_height)
+    log = TelemetryLog(path, metadata, converters={TrackRow: partial(messages.TrackMessages, config.tag_height)})
     for row in result.rows:
         log.put(row, wait=True)
     log.close(result.summary.to_dict())
