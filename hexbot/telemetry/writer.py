@@ -186,6 +186,15 @@ def serve() -> None:
     """The writer process: records from stdin (pickles), the MCAP file, its counters to stdout at the end."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when the log ends
     source, sink = sys.stdin.buffer, sys.stdout.buffer
+    try:
+        stats = _write_log(source)
+    except Exception as e:  # told to the run as the log's error, never as a traceback on its terminal
+        stats = LogStats(error=f"the log's writer process failed: {e!r}")
+    pickle.dump(stats, sink)
+    sink.flush()
+
+
+def _write_log(source) -> LogStats:
     _, path, metadata, attachments, factories, time_base, flush_interval, fsync = pickle.load(source)
     log = _McapLog(Path(path), metadata, attachments, time_base, fsync)
     converters = {kind: factory(time_base) for kind, factory in factories.items()}
@@ -206,8 +215,7 @@ def serve() -> None:
             log.sync()
             next_flush += flush_interval
     log.close(report)
-    pickle.dump(log.stats, sink)
-    sink.flush()
+    return log.stats
 
 
 class _McapLog:
@@ -261,6 +269,8 @@ class _McapLog:
         try:
             if self.stats.error is None:
                 if report is not None:
+                    counts = {"records": self.stats.records, "messages": self.stats.messages, "flushes": self.stats.flushes}
+                    report = {**report, "log": {**report.get("log", {}), **counts}}
                     self._mcap.add_metadata(schemas.REPORT_METADATA, {k: json.dumps(v) for k, v in report.items()})
                 self._mcap.finish()
                 self._file.flush()
