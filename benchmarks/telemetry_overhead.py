@@ -1,11 +1,13 @@
 """What logging costs the 50 Hz loop: tick jitter with and without `--log`, in one invocation.
 
 Runs `hexbot run --gait ik --backend fake` alternately without and with `--log` (so a change
-of machine load hits both alike), `--runs` times each, and prints every run's tick jitter
-p50/p99/max, missed deadlines and bus p99, then the median p99 of each side and their
-difference. The target: the p99 with the log within 0.2 ms of the p99 without.
+of machine load hits both alike), `--runs` pairs, and prints every run's tick jitter
+p50/p99/max, missed deadlines and bus p99, then the median p99 of each side, the median of the
+pairs' differences and their spread. The target: the p99 with the log within 0.2 ms of the p99
+without. On a machine shared with other work, the runs' own spread is often larger than that:
+compare the difference with it before drawing a conclusion.
 
-    python benchmarks/telemetry_overhead.py [--duration 30] [--runs 3]
+    python benchmarks/telemetry_overhead.py [--duration 15] [--runs 6]
 
 Timing figures depend on the machine's load: the script prints the load average before and after.
 """
@@ -33,8 +35,8 @@ def run(duration: float, log: Path | None, report: Path) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=30.0, help="seconds of walking a run (default: 30)")
-    parser.add_argument("--runs", type=int, default=3, help="runs on each side (default: 3)")
+    parser.add_argument("--duration", type=float, default=15.0, help="seconds of walking a run (default: 15)")
+    parser.add_argument("--runs", type=int, default=6, help="pairs of runs (default: 6)")
     args = parser.parse_args()
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     p99 = {"without": [], "with": []}
@@ -49,8 +51,11 @@ def main() -> None:
                 print(f"run {i + 1} {side:7s} --log: jitter p50 {j['p50']:.3f} p99 {j['p99']:.3f} max {j['max']:.3f} ms, "
                       f"{r['missed_deadlines']} missed, bus p99 {r['bus_cycle_ms']['p99']:.3f} ms{size}", flush=True)
     without, with_log = statistics.median(p99["without"]), statistics.median(p99["with"])
-    print(f"median jitter p99: without --log {without:.3f} ms, with --log {with_log:.3f} ms, "
-          f"difference {with_log - without:+.3f} ms (target: within 0.2 ms)")
+    differences = [w - wo for w, wo in zip(p99["with"], p99["without"])]
+    print(f"median jitter p99: without --log {without:.3f} ms, with --log {with_log:.3f} ms")
+    print(f"pairs' differences (with - without): median {statistics.median(differences):+.3f} ms, "
+          f"from {min(differences):+.3f} to {max(differences):+.3f} ms; spread of the runs without --log: "
+          f"{min(p99['without']):.3f} to {max(p99['without']):.3f} ms (target: within 0.2 ms)")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -185,6 +185,9 @@ _STOP = object()
 def serve() -> None:
     """The writer process: records from stdin (pickles), the MCAP file, its counters to stdout at the end."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when the log ends
+    # On a busy machine the loop comes first: the writer needs ~2 % of a core and its pipe and
+    # queue hold tens of seconds, so running it behind everything else loses nothing.
+    os.nice(10)
     source, sink = sys.stdin.buffer, sys.stdout.buffer
     try:
         stats = _write_log(source)
