@@ -87,6 +87,11 @@ class TelemetryLog:
         self._pipe = self._process.stdin
         self._send(("open", str(self.path), metadata, attachments or {}, factories, self.time_base,
                     flush_interval, fsync))
+        # Wait until it has imported what it needs and opened the file: that burst of work must
+        # be over before the loop starts, not compete with its first ticks.
+        if self._process.stdout.read(len(_READY)) != _READY:
+            self._process.wait()
+            raise HexbotError(f"{path}: the log's writer process could not start it")
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._imu = None
         self._imu_queue = None
@@ -176,6 +181,7 @@ class TelemetryLog:
 
 
 _STOP = object()
+_READY = b"ready\n"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,17 +196,19 @@ def serve() -> None:
     os.nice(10)
     source, sink = sys.stdin.buffer, sys.stdout.buffer
     try:
-        stats = _write_log(source)
+        stats = _write_log(source, sink)
     except Exception as e:  # told to the run as the log's error, never as a traceback on its terminal
         stats = LogStats(error=f"the log's writer process failed: {e!r}")
     pickle.dump(stats, sink)
     sink.flush()
 
 
-def _write_log(source) -> LogStats:
+def _write_log(source, sink) -> LogStats:
     _, path, metadata, attachments, factories, time_base, flush_interval, fsync = pickle.load(source)
     log = _McapLog(Path(path), metadata, attachments, time_base, fsync)
     converters = {kind: factory(time_base) for kind, factory in factories.items()}
+    sink.write(_READY)
+    sink.flush()
     report = None
     next_flush = time.monotonic() + flush_interval
     while True:
@@ -230,9 +238,12 @@ class _McapLog:
 
         self.fsync = fsync
         self.stats = LogStats()
-        self._encoders: dict[str, Callable[[dict], bytes]] = {}
         self._channel_ids: dict[str, int] = {}
         self._schema_ids: dict[str, int] = {}
+        from mcap_ros2._dynamic import serialize_dynamic
+
+        # Every encoder built now (parsing a definition takes milliseconds), channels on first use.
+        self._encoders = {c.schema: serialize_dynamic(c.schema, c.definition)[c.schema] for c in schemas.CHANNELS}
         self._file = path.open("wb")
         self._mcap = Writer(self._file, compression=CompressionType.ZSTD)
         self._mcap.start(profile="ros2", library=f"hexbot/{hexbot.__version__}")
@@ -286,12 +297,10 @@ class _McapLog:
 
     def _register(self, channel: schemas.Channel) -> int:
         from mcap.well_known import MessageEncoding, SchemaEncoding
-        from mcap_ros2._dynamic import serialize_dynamic
 
         if channel.schema not in self._schema_ids:
             self._schema_ids[channel.schema] = self._mcap.register_schema(
                 channel.schema, SchemaEncoding.ROS2, channel.definition.encode())
-            self._encoders[channel.schema] = serialize_dynamic(channel.schema, channel.definition)[channel.schema]
         channel_id = self._mcap.register_channel(channel.topic, MessageEncoding.CDR, self._schema_ids[channel.schema])
         self._channel_ids[channel.topic] = channel_id
         return channel_id
