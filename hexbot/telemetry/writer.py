@@ -25,6 +25,7 @@ import platform
 import queue
 import select
 import signal
+import struct
 import subprocess
 import sys
 import threading
@@ -174,7 +175,8 @@ class TelemetryLog:
         if self.stats.error is not None:
             return
         try:
-            pickle.dump(item, self._pipe, protocol=pickle.HIGHEST_PROTOCOL)
+            data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+            self._pipe.write(_FRAME.pack(len(data)) + data)
             self._pipe.flush()
         except (OSError, ValueError) as e:  # the writer process died: stop logging, never stop the run
             self.stats.error = f"{self.path}: the log's writer process is gone ({e})"
@@ -182,6 +184,7 @@ class TelemetryLog:
 
 _STOP = object()
 _READY = b"ready\n"
+_FRAME = struct.Struct("<I")  # each pickle goes down the pipe after its length
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,7 +197,7 @@ def serve() -> None:
     # On a busy machine the loop comes first: the writer needs ~2 % of a core and its pipe and
     # queue hold tens of seconds, so running it behind everything else loses nothing.
     os.nice(10)
-    source, sink = sys.stdin.buffer, sys.stdout.buffer
+    source, sink = sys.stdin.fileno(), sys.stdout.buffer
     try:
         stats = _write_log(source, sink)
     except Exception as e:  # told to the run as the log's error, never as a traceback on its terminal
@@ -203,8 +206,25 @@ def serve() -> None:
     sink.flush()
 
 
-def _write_log(source, sink) -> LogStats:
-    _, path, metadata, attachments, factories, time_base, flush_interval, fsync = pickle.load(source)
+def _receive(fd: int):
+    """The next pickle from the run, read straight from the pipe (no buffer that select() cannot see)."""
+    (size,) = _FRAME.unpack(_read_exactly(fd, _FRAME.size))
+    return pickle.loads(_read_exactly(fd, size))
+
+
+def _read_exactly(fd: int, size: int) -> bytes:
+    chunks = []
+    while size:
+        chunk = os.read(fd, size)
+        if not chunk:
+            raise EOFError("the run closed the pipe")
+        chunks.append(chunk)
+        size -= len(chunk)
+    return b"".join(chunks)
+
+
+def _write_log(source: int, sink) -> LogStats:
+    _, path, metadata, attachments, factories, time_base, flush_interval, fsync = _receive(source)
     log = _McapLog(Path(path), metadata, attachments, time_base, fsync)
     converters = {kind: factory(time_base) for kind, factory in factories.items()}
     sink.write(_READY)
@@ -215,8 +235,8 @@ def _write_log(source, sink) -> LogStats:
         ready, _, _ = select.select([source], [], [], max(0.0, next_flush - time.monotonic()))
         if ready:
             try:
-                kind, payload = pickle.load(source)
-            except (EOFError, pickle.UnpicklingError, ValueError):
+                kind, payload = _receive(source)
+            except (EOFError, pickle.UnpicklingError):
                 break  # the run died: close what we have
             if kind == "close":
                 report = payload
