@@ -31,12 +31,16 @@ class Joints:
     command: np.ndarray  # (n, joints)
     measured: dict[str, tuple[np.ndarray, np.ndarray]]  # joint -> (t, position)
 
-    def interpolated(self, name: str, t: np.ndarray) -> np.ndarray:
-        """The measured angle of `name` at times t (linear between reads; NaN outside them)."""
+    def interpolated(self, name: str, t: np.ndarray, max_gap: float = 0.1) -> np.ndarray:
+        """The measured angle of `name` at times t: linear between reads, NaN outside them and
+        across gaps longer than `max_gap` s (reads that failed), which a line would only invent."""
         tm, pm = self.measured.get(name, (np.empty(0), np.empty(0)))
         if tm.size < 2:
             return np.full_like(t, np.nan)
-        return np.interp(t, tm, pm, left=np.nan, right=np.nan)
+        values = np.interp(t, tm, pm, left=np.nan, right=np.nan)
+        after = np.clip(np.searchsorted(tm, t), 1, tm.size - 1)
+        values[tm[after] - tm[after - 1] > max_gap] = np.nan
+        return values
 
 
 def plot_log(log: RunLog, out: Path, window: float = 4.0) -> list[Path]:
@@ -58,7 +62,7 @@ def plot_log(log: RunLog, out: Path, window: float = 4.0) -> list[Path]:
         figures += [("joints.png", lambda: _joint_figure(plt, joints, window)),
                     ("phase_portraits.png", lambda: _phase_figure(plt, joints, phases))]
     if log.topic(schemas.IMU_DATA):
-        figures.append(("imu.png", lambda: _imu_figure(plt, log, origin, phases)))
+        figures.append(("imu.png", lambda: _imu_figure(plt, log, origin, phases, window)))
     if log.topic(schemas.TRACKED_POSE):
         figures.append(("track.png", lambda: _track_figure(plt, log)))
     if log.topic(schemas.LOOP_TICKS):
@@ -185,9 +189,9 @@ def _phase_figure(plt, joints: Joints, phases: dict):
                 ax.set_visible(False)
                 continue
             ia, ib = joints.names.index(na), joints.names.index(nb)
-            ax.plot(joints.command[walk, ia], joints.command[walk, ib], "-", color="0.55", lw=2.4, label="command")
-            ax.plot(joints.interpolated(na, t), joints.interpolated(nb, t), "-", color="C3", lw=0.7,
+            ax.plot(joints.interpolated(na, t), joints.interpolated(nb, t), "-", color="C3", lw=0.6, alpha=0.6,
                     label="measured")
+            ax.plot(joints.command[walk, ia], joints.command[walk, ib], "-", color="k", lw=0.8, label="command")
             ax.set_xlabel(f"{a} (rad)", labelpad=1)
             ax.set_ylabel(f"{b} (rad)", labelpad=1)
             ax.tick_params(labelsize=7)
@@ -203,36 +207,40 @@ def _phase_figure(plt, joints: Joints, phases: dict):
     return fig
 
 
-def _imu_figure(plt, log: RunLog, origin: int, phases: dict):
+def _imu_figure(plt, log: RunLog, origin: int, phases: dict, window: float):
+    """Pitch, roll and vertical acceleration: the whole run, and `window` s of the walk beside it."""
     samples = log.topic(schemas.IMU_DATA)
     t = np.array([(m.log_time - origin) * 1e-9 for m in samples])
     q = np.array([[m.msg.orientation.w, m.msg.orientation.x, m.msg.orientation.y, m.msg.orientation.z]
                   for m in samples])
     w, x, y, z = q.T
-    roll = np.degrees(np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)))
-    pitch = np.degrees(np.arcsin(np.clip(2 * (w * y - z * x), -1, 1)))
+    rows = [(t, np.degrees(np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))), "pitch (°)", "C0"),
+            (t, np.degrees(np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))), "roll (°)", "C0")]
     free = log.topic(schemas.IMU_FREE_ACCELERATION)
-    fig, axes = plt.subplots(3, 1, figsize=(9, 6.4), sharex=True)
-    rows = [(pitch, "pitch (°)"), (roll, "roll (°)")]
-    for ax, (values, label) in zip(axes, rows):
-        ax.plot(t, values, "-", lw=0.8, color="C0")
-        ax.set_ylabel(label)
     if free:
-        tf = np.array([(m.log_time - origin) * 1e-9 for m in free])
-        axes[2].plot(tf, [m.msg.vector.z for m in free], "-", lw=0.8, color="C2")
-        axes[2].set_ylabel("vertical acc. (m/s²)\ngravity removed")
-    else:
-        axes[2].set_visible(False)
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
+        rows.append((np.array([(m.log_time - origin) * 1e-9 for m in free]), np.array([m.msg.vector.z for m in free]),
+                     "vertical acc. (m/s²)\ngravity removed", "C2"))
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 2.1 * len(rows) + 0.4), sharex="col", squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 1]})
+    zoom = (0.0, window) if "gait" in phases else (t[0], t[0] + window)
+    for (tr, values, label, colour), (ax_all, ax_zoom) in zip(rows, axes):
+        ax_all.plot(tr, values, "-", lw=0.6, color=colour)
+        inside = (tr >= zoom[0]) & (tr <= zoom[1])
+        ax_zoom.plot(tr[inside], values[inside], "-", lw=1.0, color=colour)
+        ax_all.set_ylabel(label)
+        ax_zoom.set_ylim(ax_all.get_ylim())
+        for ax in (ax_all, ax_zoom):
+            ax.grid(True, alpha=0.3)
         for phase in ("start", "stop"):
             if phase in phases:
-                ax.axvspan(*phases[phase], **RAMP_SHADE)
-    axes[-1].set_xlabel("time from walk start (s)" if "gait" in phases else "time (s)")
-    title = "Trunk orientation and vertical acceleration (IMU)"
-    if phases:
-        title += "; shaded: start and stop ramps"
-    fig.suptitle(title, x=0.02, ha="left", fontsize=11)
+                ax_all.axvspan(*phases[phase], **RAMP_SHADE)
+        ax_all.axvspan(*zoom, color="C1", alpha=0.12, lw=0)
+    xlabel = "time from walk start (s)" if "gait" in phases else "time (s)"
+    axes[-1, 0].set_xlabel(xlabel)
+    axes[-1, 1].set_xlabel(xlabel)
+    axes[0, 0].set_title("whole run" + ("; grey: start and stop ramps" if phases else ""))
+    axes[0, 1].set_title(f"{window:g} s of the walk (orange in the left column)")
+    fig.suptitle("Trunk orientation and vertical acceleration (IMU)", x=0.01, ha="left", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 0.96))
     return fig
 
