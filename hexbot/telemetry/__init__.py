@@ -2,7 +2,7 @@
 
 - `schemas`: the channels (topics) of a log and their ROS 2 message definitions, in one place;
 - `messages`: hexbot's records (loop ticks, IMU samples, tracked rows) as those messages;
-- `writer`: `TelemetryLog`, written by a background thread off the control loop, flushed every
+- `writer`: `TelemetryLog`, written by a child process off the control loop, flushed every
   second so a killed run keeps all but its last second;
 - `reader`: `read_log`, for closed and truncated logs alike;
 - `summary`: the run report recomputed from a log;
