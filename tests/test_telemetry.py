@@ -174,8 +174,8 @@ def test_put_never_waits_on_a_stalled_writer_and_counts_what_it_drops(tmp_path):
 
     from hexbot.drivers.xbus import ImuSample
 
-    log = TelemetryLog(tmp_path / "stall.mcap", {}, queue_size=10)
-    os.kill(log._process.pid, signal.SIGSTOP)  # the writer stalls: the pipe fills, then the queue
+    log = TelemetryLog(tmp_path / "stall.mcap", {}, pending_limit=10_000)
+    os.kill(log._process.pid, signal.SIGSTOP)  # the writer stalls: the pipe fills, then the buffer
     try:
         sample = ImuSample(packet_counter=1, time=1.0, quaternion=(1.0, 0.0, 0.0, 0.0), acceleration=(0.0, 0.0, 9.8))
         waited = 0.0
@@ -196,12 +196,12 @@ def test_a_run_that_dies_alone_leaves_a_closed_log_without_a_report(tmp_path):
     log = open_run_log(tmp_path / "orphan.mcap", ROBOT, "sway", Sway(), rate_hz=50.0)
     runtime = Runtime(ROBOT, Sway(), Bus(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
     runtime.run(0.5)
-    import time
+    import os
 
-    while not log._queue.empty():
-        time.sleep(0.01)  # the feeder has taken the ticks
-    log._pipe.close()  # as the run's death closes it: the writer finishes the file itself
+    os.close(log._pipe)  # as the run's death closes it: the writer finishes the file itself
     log._process.wait(timeout=30)
+    gone, log._pipe = os.pipe()  # what the dead run's side would find: a pipe nobody reads
+    os.close(gone)
     logged = read_log(log.path)
     assert not logged.truncated and logged.report is None
     assert logged.counts["/loop/tick"] > 0

@@ -62,7 +62,7 @@ def cmd_report(args) -> int:
         print(f"fault: servo {f['servo']} ({f['joint']}) {f['kind']} x{f['count']}, first at {f['first_s']} s")
     written = (log.report or {}).get("log")
     if written and written.get("dropped"):
-        print(f"warning: the run dropped {written['dropped']} records it could not queue for the log")
+        print(f"warning: the run dropped {written['dropped']} records its log's writer fell too far behind to take")
     for line in disagreements(log):
         print(f"warning: {line}")
     return 0

@@ -1,12 +1,14 @@
 """The run log writer: an MCAP file written by a child process, flushed every second.
 
-The control loop only hands records to `TelemetryLog.put`, which queues them without ever
-waiting: if the queue is full (the disk stalled for seconds), the record is dropped and counted,
-and the tick goes on. A feeder thread pickles what is queued (and the IMU's samples) down a pipe
-to a writer process, which turns the records into ROS 2 messages (`messages`), encodes them (CDR,
-with mcap-ros2-support's encoder) and adds them to the MCAP file. Encoding is most of the work
-(~0.3 ms a tick) and in a thread of the loop's process it would hold the interpreter lock the
-loop needs when it wakes; in its own process it costs the loop only the pickling.
+The control loop hands its records to `TelemetryLog.put`, which never waits: every few records
+it pickles the batch (with the IMU's samples since the last one) and writes what the pipe to a
+writer process takes at once; the rest waits in a bounded buffer, and when that is full (the disk
+stalled for many seconds) a batch is dropped and counted, and the tick goes on. The writer process
+turns the records into ROS 2 messages (`messages`), encodes them (CDR, with mcap-ros2-support's
+encoder) and adds them to the MCAP file. Encoding is most of the work (~0.3 ms a tick): in the
+loop's process, even in a thread, it would hold the interpreter lock the loop needs when it
+wakes. No thread of the log's runs in the loop's process at all: the hand-off costs the loop a
+pickle every few ticks, after its bus work, where it cannot delay a wake-up.
 
 Durability: every `flush_interval` (1 s) the writer closes the chunk in progress, writes it and
 fsyncs the file, so a crash, `kill -9` or power cut loses at most the last second. If the run
@@ -22,13 +24,11 @@ import json
 import os
 import pickle
 import platform
-import queue
 import select
 import signal
 import struct
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, is_dataclass
 from functools import partial
@@ -41,8 +41,8 @@ from hexbot.telemetry import messages, schemas
 from hexbot.telemetry.messages import Message, TimeBase
 
 FLUSH_INTERVAL = 1.0  # s: the most a crash can lose
-QUEUE_SIZE = 2000  # records: 40 s of ticks at 50 Hz before anything is dropped
-POLL = 0.05  # s: the longest the feeder waits when no records come (IMU samples wait no longer)
+BATCH = 5  # records handed over together: 0.1 s of ticks at 50 Hz
+PENDING_LIMIT = 8 << 20  # bytes the pipe has not taken yet: ~60 s of a run, then batches are dropped
 
 Converter = Callable[[object], list[Message]]
 ConverterFactory = Callable[[TimeBase], Converter]
@@ -55,7 +55,7 @@ class LogStats:
     """What the writer did, for the run report and `hexbot report`."""
 
     records: int = 0  # records the writer process received
-    dropped: int = 0  # records the loop could not queue (queue full)
+    dropped: int = 0  # records dropped because the writer fell too far behind
     messages: int = 0
     flushes: int = 0
     imu_overflows: int = 0  # IMU samples the log's subscription lost (its queue overflowed)
@@ -63,7 +63,7 @@ class LogStats:
 
 
 class TelemetryLog:
-    """An MCAP run log. `put(record)` from any thread; `close(report)` at the end.
+    """An MCAP run log. `put(record)` from the loop's thread; `close(report)` at the end.
 
     `converters` map a record type to the factory of its converter (see ConverterFactory);
     `follow_imu(imu)` also logs every sample of an IMU (drivers.xsens.XsensMTi) until close.
@@ -71,7 +71,8 @@ class TelemetryLog:
 
     def __init__(self, path: str | Path, metadata: dict[str, str], *,
                  converters: dict[type, ConverterFactory] | None = None, attachments: dict[str, bytes] | None = None,
-                 flush_interval: float = FLUSH_INTERVAL, queue_size: int = QUEUE_SIZE, fsync: bool = True):
+                 flush_interval: float = FLUSH_INTERVAL, pending_limit: int = PENDING_LIMIT, fsync: bool = True,
+                 never_wait: bool = True):
         self.path = Path(path)
         self.time_base = TimeBase.now()
         self.stats = LogStats()
@@ -85,7 +86,10 @@ class TelemetryLog:
         # Its own session: a Ctrl-C at the terminal goes to the run, which closes the log itself.
         self._process = subprocess.Popen([sys.executable, "-c", "from hexbot.telemetry.writer import serve; serve()"],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
-        self._pipe = self._process.stdin
+        self._pipe = self._process.stdin.fileno()
+        self._pending = bytearray()  # pickles the pipe has not taken yet, in order
+        self._pending_limit = pending_limit
+        self._batch: list = []
         self._send(("open", str(self.path), metadata, attachments or {}, factories, self.time_base,
                     flush_interval, fsync))
         # Wait until it has imported what it needs and opened the file: that burst of work must
@@ -93,22 +97,20 @@ class TelemetryLog:
         if self._process.stdout.read(len(_READY)) != _READY:
             self._process.wait()
             raise HexbotError(f"{path}: the log's writer process could not start it")
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        # From here on a full pipe never stops the loop; a log written off any loop (never_wait
+        # False: a whole trial at once) waits for the pipe instead and drops nothing.
+        os.set_blocking(self._pipe, not never_wait)
         self._imu = None
         self._imu_queue = None
         self._closed = False
-        self._feeder = threading.Thread(target=self._feed, name=f"telemetry log {self.path.name}", daemon=True)
-        self._feeder.start()
 
     # --- from the loop ----------------------------------------------------------------------------
 
-    def put(self, record, wait: bool = False) -> None:
-        """Queue a record for the log. Never waits unless told to (off a loop, writing a whole
-        trial): a full queue drops the record and counts the drop."""
-        try:
-            self._queue.put(record, block=wait)
-        except queue.Full:
-            self.stats.dropped += 1
+    def put(self, record) -> None:
+        """Add a record to the log; never waits (a writer too far behind costs dropped records)."""
+        self._batch.append(record)
+        if len(self._batch) >= BATCH:
+            self._ship()
 
     def follow_imu(self, imu, queue_size: int = 4096) -> None:
         """Log every sample of `imu` (an XsensMTi, measuring or not yet) from now until close."""
@@ -125,16 +127,17 @@ class TelemetryLog:
         if self._closed:
             return
         self._closed = True
-        self._queue.put(_STOP)
-        self._feeder.join()
+        self._ship()
         if self._imu is not None:
             self._imu.unsubscribe(self._imu_queue)
             self.stats.imu_overflows = self._imu_queue.overflows
+            self._ship()  # the samples that came since
         if report is not None:
             report = {**report, "log": asdict(self.stats)}
-        self._send(("close", report))
         try:
-            self._pipe.close()
+            os.set_blocking(self._pipe, True)  # the loop is over: now the pipe may take its time
+            self._send(("close", report))
+            os.close(self._pipe)
             written = pickle.load(self._process.stdout)
         except (OSError, EOFError, pickle.UnpicklingError):
             written = LogStats(error=self.stats.error or f"{self.path}: the log's writer process died")
@@ -149,40 +152,41 @@ class TelemetryLog:
     def __exit__(self, *exc_info) -> None:
         self.close()
 
-    # --- the feeder thread ------------------------------------------------------------------------
+    # --- down the pipe ----------------------------------------------------------------------------
 
-    def _feed(self) -> None:
-        while True:
-            try:
-                batch = [self._queue.get(timeout=POLL)]
-            except queue.Empty:
-                batch = []
-            while True:  # whatever else is queued goes down the pipe in the same write
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
-            stop = any(record is _STOP for record in batch)
-            batch = [record for record in batch if record is not _STOP]
-            if self._imu_queue is not None:
-                batch.extend(self._imu_queue.drain())
-            if batch:
-                self._send(("records", batch))
-            if stop:
-                return
+    def _ship(self) -> None:
+        """The batch, and the IMU samples since the last one, down the pipe (or dropped)."""
+        batch, self._batch = self._batch, []
+        if self._imu_queue is not None:
+            batch.extend(self._imu_queue.drain())
+        if not batch:
+            return
+        if len(self._pending) > self._pending_limit:
+            self.stats.dropped += len(batch)
+            self._send_pending()
+            return
+        self._send(("records", batch))
 
     def _send(self, item) -> None:
         if self.stats.error is not None:
             return
+        data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+        self._pending += _FRAME.pack(len(data)) + data
+        self._send_pending()
+
+    def _send_pending(self) -> None:
+        """Write what the pipe takes now (all of it, once the pipe is blocking again)."""
         try:
-            data = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
-            self._pipe.write(_FRAME.pack(len(data)) + data)
-            self._pipe.flush()
-        except (OSError, ValueError) as e:  # the writer process died: stop logging, never stop the run
+            while self._pending:
+                sent = os.write(self._pipe, self._pending)
+                del self._pending[:sent]
+        except BlockingIOError:
+            pass  # the pipe is full: the rest goes with the next batch
+        except OSError as e:  # the writer process died: stop logging, never stop the run
             self.stats.error = f"{self.path}: the log's writer process is gone ({e})"
+            self._pending.clear()
 
 
-_STOP = object()
 _READY = b"ready\n"
 _FRAME = struct.Struct("<I")  # each pickle goes down the pipe after its length
 
@@ -195,7 +199,7 @@ def serve() -> None:
     """The writer process: records from stdin (pickles), the MCAP file, its counters to stdout at the end."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when the log ends
     # On a busy machine the loop comes first: the writer needs ~2 % of a core and its pipe and
-    # queue hold tens of seconds, so running it behind everything else loses nothing.
+    # the run's buffer hold about a minute, so running it behind everything else loses nothing.
     os.nice(10)
     source, sink = sys.stdin.fileno(), sys.stdout.buffer
     try:
@@ -391,8 +395,9 @@ def write_track_log(path: str | Path, result, config, **run) -> LogStats:
     metadata = {key: json.dumps(value) for key, value in {
         "kind": "track", "command": sys.argv, "hexbot_version": hexbot.__version__, "tag_id": config.tag_id,
         "tag_size": config.tag_size, "tag_height": config.tag_height, **run}.items()}
-    log = TelemetryLog(path, metadata, converters={TrackRow: partial(messages.TrackMessages, config.tag_height)})
+    log = TelemetryLog(path, metadata, converters={TrackRow: partial(messages.TrackMessages, config.tag_height)},
+                       never_wait=False)
     for row in result.rows:
-        log.put(row, wait=True)
+        log.put(row)
     log.close(result.summary.to_dict())
     return log.stats
