@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -163,3 +164,30 @@ def test_broken_robot_file_gives_one_line_and_exit_code_2(tmp_path):
     broken.write_text(default_robot_path().read_text().replace("id = 7\n", "id = 700\n"))
     result = hexbot("run", "--robot", str(broken))
     assert_one_line_error(result, f"{broken}: joints.rear_left.coxa.id: must be an integer in 0..253")
+
+
+def test_the_emulators_of_a_run_killed_with_sigkill_end_by_themselves():
+    """`kill -9` of a fake run gives it no chance to stop its emulators: they see it gone."""
+    run = subprocess.Popen([*HEXBOT, "run", "--duration", "30"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        emulators: list[int] = []
+        while len(emulators) < 2 and time.monotonic() < deadline:  # the servo and IMU emulators
+            time.sleep(0.1)
+            emulators = [int(c) for task in Path(f"/proc/{run.pid}/task").iterdir()
+                         for c in (task / "children").read_text().split()]
+        assert len(emulators) == 2
+    finally:
+        run.kill()
+        run.wait(timeout=10)
+    deadline = time.monotonic() + 10
+    while any(Path(f"/proc/{pid}").exists() and "Z" not in _state(pid) for pid in emulators):
+        assert time.monotonic() < deadline, f"emulators {emulators} outlived the run"
+        time.sleep(0.1)
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return "gone"

@@ -48,6 +48,7 @@ from typing import Protocol
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import DAY_TICKS, STANDARD_GRAVITY, TICKS_PER_SECOND, Mid
 from hexbot.errors import HexbotError
+from hexbot.fakes.process import wait_for_stop
 from hexbot.fakes.pty import PtyServer
 
 # Facts of the emulated device (illustrative values of an MTi-30, not of a particular unit).
@@ -592,7 +593,7 @@ def serve(args: argparse.Namespace) -> int:
         with emulator:
             print(emulator.device, flush=True)
             print(_describe(emulator, args), file=sys.stderr, flush=True)
-            signal.sigwait(stop_signals)
+            wait_for_stop(stop_signals)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import select
+import signal
 import subprocess
 import sys
 import tempfile
@@ -17,6 +18,7 @@ from collections.abc import Sequence
 
 from hexbot.errors import HexbotError
 
+PARENT_ENV = "HEXBOT_EMULATOR_PARENT"  # set for the child: the pid whose end ends the emulator
 
 class EmulatorProcess:
     """`hexbot emulate DEVICE` (servos, imu) in a child process in its own session.
@@ -43,8 +45,10 @@ class EmulatorProcess:
         self._stderr = tempfile.TemporaryFile()  # a file, not a pipe: nobody drains it while serving
         # Its own session: a Ctrl-C at the terminal goes to the run, which still needs the
         # emulator until it has stopped; the run ends the emulator itself on the way out.
+        # In its own session it gets no SIGHUP when the run dies (kill -9): it watches its parent.
         self._process = subprocess.Popen([*self.command, *self.args], stdout=subprocess.PIPE,
-                                         stderr=self._stderr, start_new_session=True)
+                                         stderr=self._stderr, start_new_session=True,
+                                         env={**os.environ, PARENT_ENV: str(os.getpid())})
         try:
             self.device = self._read_device()
         except BaseException:
@@ -92,3 +96,15 @@ class EmulatorProcess:
         process.stdout.close()
         self._stderr.close()
         self._process = None
+
+
+def wait_for_stop(stop_signals: set[int], poll: float = 0.5) -> None:
+    """In an emulator's main thread (the signals blocked): return on one of `stop_signals`, or
+    once the process that started it with EmulatorProcess has ended, whatever way it ended."""
+    parent = os.environ.get(PARENT_ENV)
+    if parent is None:
+        signal.sigwait(stop_signals)
+        return
+    while os.getppid() == int(parent):
+        if signal.sigtimedwait(stop_signals, poll) is not None:
+            return

@@ -47,6 +47,7 @@ from hexbot.drivers.ax12 import ACTION, BROADCAST_ID, PING, READ, REG_WRITE, SYN
 from hexbot.errors import HexbotError
 from hexbot.fakes.mounting import MOUNTING_FORMS, Mounting, parse_mounting
 from hexbot.fakes.plant import KinematicPlant, Plant
+from hexbot.fakes.process import wait_for_stop
 from hexbot.fakes.pty import PtyServer
 from hexbot.robot import load_robot
 
@@ -759,7 +760,7 @@ def serve(args: argparse.Namespace) -> int:
             print(_describe(emulator, args.fault), file=sys.stderr, flush=True)
             if args.mounting:
                 print(f"mounting: {mounting.describe()}", file=sys.stderr, flush=True)
-            signal.sigwait(stop_signals)
+            wait_for_stop(stop_signals)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     return 0
