@@ -284,7 +284,9 @@ def _open_imu(args, stack: ExitStack):
         sway = 1.0 / 0.94
         emulator_args = ["--baudrate", str(args.imu_baudrate), "--rate", str(args.imu_rate), "--sway", f"{sway:.4f}"]
         port = stack.enter_context(EmulatorProcess("imu", emulator_args)).device
-    imu = stack.enter_context(XsensMTi(port, args.imu_baudrate))
+    # No main queue: the run's consumers (stability, the log) subscribe, and an unread main queue
+    # would report thousands of overflowing samples that no one lost.
+    imu = stack.enter_context(XsensMTi(port, args.imu_baudrate, queue_size=None))
     imu.connect(rate_hz=args.imu_rate)
     return imu
 

@@ -250,6 +250,21 @@ def test_latest_sample_and_a_bounded_queue_that_keeps_the_newest():
     assert counters == sorted(counters) and counters[-1] >= latest.packet_counter - 5
 
 
+def test_without_a_main_queue_subscribers_get_every_sample_and_nothing_overflows():
+    with ImuEmulator(baudrate=FAST) as emulator:
+        with XsensMTi(emulator.device, FAST, queue_size=None) as imu:
+            subscriber = imu.subscribe(1000)
+            imu.connect(rate_hz=400)
+            while imu.stats.samples < 60:
+                time.sleep(0.01)
+            with pytest.raises(RuntimeError, match="subscribe"):
+                imu.read(0)
+            assert imu.stats.queue_overflows == 0
+            received = subscriber.drain()
+    counters = [s.packet_counter for s in received]
+    assert len(counters) >= 60 and counters == list(range(counters[0], counters[0] + len(counters)))
+
+
 def test_reset_answers_wake_up_and_stays_in_config_mode(emulator):
     with XsensMTi(emulator.device) as imu:
         imu.go_to_config()

@@ -262,12 +262,13 @@ class XsensMTi:
     config_timeout: the longest go_to_config may take before BusError (silent port, wrong baud).
     retry_interval: time between GoToConfig attempts.
     reply_timeout, retries: per request in config mode.
-    queue_size: samples the main queue holds (4096: ~10 s at 400 Hz).
+    queue_size: samples the main queue holds (4096: ~10 s at 400 Hz); None for no main queue,
+    when every consumer subscribes (then read() is refused and nothing counts as overflowing).
     """
 
     def __init__(self, port: str, baudrate: int = DEFAULT_BAUDRATE, *, config_timeout: float = 2.0,
                  retry_interval: float = 0.1, reply_timeout: float = 0.5, retries: int = 2,
-                 queue_size: int = 4096):
+                 queue_size: int | None = 4096):
         if not config_timeout > 0 or not retry_interval > 0 or not reply_timeout > 0:
             raise ValueError("config_timeout, retry_interval and reply_timeout must be positive")
         self.port = port
@@ -288,8 +289,8 @@ class XsensMTi:
         self._errors: Counter = Counter()
         self._wakeups = 0
         self._samples = 0
-        self._queue = SampleQueue(queue_size)
-        self._subscribers: list[SampleQueue] = [self._queue]
+        self._queue = SampleQueue(queue_size) if queue_size is not None else None
+        self._subscribers: list[SampleQueue] = [self._queue] if self._queue is not None else []
         self._subscribers_lock = threading.Lock()
         self._latest: ImuSample | None = None
         self._reader: threading.Thread | None = None
@@ -475,6 +476,8 @@ class XsensMTi:
 
         Raises BusError if the port was lost while streaming.
         """
+        if self._queue is None:
+            raise RuntimeError("this XsensMTi has no main queue (queue_size=None): subscribe() instead")
         sample = self._queue.get(timeout)
         if sample is None and self._reader_error is not None:
             raise self._reader_error
@@ -504,7 +507,8 @@ class XsensMTi:
         """A snapshot of the stream's counters."""
         counts = self._earlier + Counter(self._timeline_counts())
         return ImuStats(samples=self._samples, dropped=counts["dropped"], duplicates=counts["duplicates"],
-                        time_resets=counts["time_resets"], queue_overflows=self._queue.overflows,
+                        time_resets=counts["time_resets"],
+                        queue_overflows=self._queue.overflows if self._queue is not None else 0,
                         device_errors=dict(self._errors), wakeups=self._wakeups,
                         parser=asdict(self._parser.stats))
 
