@@ -322,7 +322,8 @@ class Runtime:
             report.failed = self.stopped_on_fault
             # The stop ramp ignores further stop requests: sitting down is the safe way out.
             self._phase("stop")
-            report.stop_ticks = self._drive(loop, "stop", self._ramp(self.safety.last, self._rest()), None)
+            report.stop_ticks = self._drive(loop, "stop", self._ramp(self.safety.last, self._rest()), health,
+                                            stoppable=False)
         finally:
             report.missed_deadlines = loop.missed
             report.tick_jitter_ms = percentiles_ms(loop.jitter)
@@ -337,15 +338,17 @@ class Runtime:
             self.on_phase(name)
 
     def _drive(self, loop: RateLoop, phase: str, motion: Callable[[float], np.ndarray | None],
-               health: ServoHealth | None) -> int:
+               health: ServoHealth, stoppable: bool = True) -> int:
         """Tick `motion` until it returns None; returns the number of ticks.
 
         `motion` maps the time since the phase began (one period at the first tick) to joint
-        targets. With `health`, a stop request or a persistent fault ends the phase early.
+        targets. Every read goes to `health`; when `stoppable`, a stop request or a persistent
+        fault ends the phase early (the stop phase is not: sitting down is the safe way out, and
+        its faults are only recorded).
         """
         t_begin = loop.k * self.period
         ticks = 0
-        while health is None or self.stop_reason is None:
+        while not (stoppable and self.stop_reason is not None):
             missed = loop.missed
             t = loop.wait()
             woke = TickRecord(phase, loop.k, t, loop.t0 + t, loop.jitter[-1], loop.missed - missed)
@@ -355,7 +358,7 @@ class Runtime:
                 break
             self._observe(self._tick(target, woke, health))
             ticks += 1
-            fault = health.persistent_fault(self.clock.now()) if health else None
+            fault = health.persistent_fault(self.clock.now()) if stoppable else None
             if fault:
                 self.request_stop(f"fault: {fault}", fault=True)
         return ticks
@@ -390,8 +393,7 @@ class Runtime:
                 feedback, error = self.bus.read_feedback(servo_id, retries=0), None
             except ServoError as e:
                 feedback, error = None, e
-            if health is not None:
-                health.observe(servo_id, feedback, error, woke.time, self.clock.now())
+            health.observe(servo_id, feedback, error, woke.time, self.clock.now())
             reads.append(ServoRead(servo_id, feedback, failure_kind(error) if error else None))
         bus = self.clock.now() - begin
         self.bus_times.append(bus)

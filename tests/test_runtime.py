@@ -250,6 +250,17 @@ def test_persistent_alarm_stops_the_run_with_its_name():
     assert any(f.kind == "overheating" and f.servo == 4 for f in report.faults)
 
 
+def test_a_fault_while_sitting_down_is_reported_but_does_not_cut_the_stop_short():
+    walked = make()[0].run(duration=2.0)  # the same run without a fault: when its stop ramp begins
+    runtime, bus, clock = make()
+    bus.silent_after[9] = clock.now() + (walked.start_ticks + walked.ticks) / 50 + 0.3
+    report = runtime.run(duration=2.0)
+    assert report.ended == "completed" and not report.failed
+    assert [f.kind for f in report.faults if f.servo == 9] == ["silent"]
+    assert report.stop_ticks >= 50  # the whole stop ramp, silent servo or not
+    np.testing.assert_allclose(bus.goals()[-1], REST, atol=1e-9)
+
+
 def test_bus_failure_mid_run_ends_with_error_and_torque_off_attempt():
     runtime, bus, clock = make()
     bus.fail_writes_after = clock.now() + 2.0
