@@ -48,8 +48,8 @@ def tick_figures(log: RunLog) -> dict:
     for m in log.topic(schemas.SERVO_HEALTH_CHANNEL):
         h = m.msg
         tick = tick_of.get(h.tick)
-        if tick is None or tick.phase == "stop":
-            continue  # the runtime watches servo health in the start and gait phases only
+        if tick is None:
+            continue
         for i, servo_id in enumerate(h.id):
             failure = schemas.RESULT_NAMES[h.result[i]]
             kinds = [failure] if failure else [e for e in decode_errors(h.error[i]) if e in ALARMS]
