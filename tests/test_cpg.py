@@ -389,20 +389,27 @@ def test_refit_readout_fits_a_target_by_least_squares_within_the_mask():
 # asks for a TorchScript file loadable with torch.jit.load alone.
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_the_step_compiles_with_torchscript_and_computes_the_same():
+    """Scripted and reloaded: the frozen step bit for bit; the training step up to rounding."""
     net = random_init(3, 3, generator(11), target_omega=TARGET_OMEGA)
-    scripted = torch.jit.script(net.freeze())
+    frozen = net.freeze()
+    scripted = torch.jit.script(frozen)
     buffer = io.BytesIO()
     torch.jit.save(scripted, buffer)
     buffer.seek(0)
     loaded = torch.jit.load(buffer)
-    eager_state = scripted_state = loaded_state = net.initial_state()
+    train_state = eager_state = scripted_state = loaded_state = net.initial_state()
     with torch.no_grad():
         for _ in range(200):
-            eager_state, eager_y = net.step(eager_state)
+            train_state, train_y = net.step(train_state)
+            eager_state, eager_y = frozen(eager_state)
             scripted_state, scripted_y = scripted(scripted_state)
             loaded_state, loaded_y = loaded(loaded_state)
             assert torch.equal(eager_state, scripted_state) and torch.equal(eager_y, scripted_y)
             assert torch.equal(eager_state, loaded_state) and torch.equal(eager_y, loaded_y)
+            torch.testing.assert_close(eager_state, train_state, rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(eager_y, train_y, rtol=1e-5, atol=1e-5)
+        fused_state, fused_y = loaded(net.initial_state(), 200)  # the 200 steps in one call
+    assert torch.equal(fused_state, loaded_state) and torch.equal(fused_y, loaded_y)
     one = torch.jit.script(net.freeze(index=1))
     state, y = one(net.initial_state(1))
     assert state.shape == (1, 12) and y.shape == (1, 3)

@@ -36,7 +36,7 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 1
+    assert model.format == "hexbot-cpg" and model.version == 2
     assert list(model.joint_names) == list(ROBOT.joint_names)
     assert model.steps_per_second == pytest.approx(500.0)  # 470 steps per 0.94 s period
     state = model.initial_state()
@@ -44,6 +44,11 @@ def test_exported_file_keeps_the_step_contract(model_file):
     next_state, angles = model(state)
     assert next_state.shape == (1, 72) and angles.shape == (1, 18)
     assert "random, untrained" in model.training_report
+    with torch.no_grad():  # one call of ten steps (a 50 Hz tick) = ten calls of one, bit for bit
+        tick_state, tick_angles = model(state, 10)
+        for _ in range(10):
+            state, angles = model(state)
+    assert torch.equal(tick_state, state) and torch.equal(tick_angles, angles)
 
 
 def test_angles_undo_the_normalization(model_file):

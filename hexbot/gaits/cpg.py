@@ -229,10 +229,21 @@ def readout(states: Tensor, w_out: Tensor, b_out: Tensor) -> Tensor:
 
 
 class CPGStep(nn.Module):
-    """A frozen batch of CPG networks as one Euler step: forward(state) -> (state, y).
+    """A frozen batch of CPG networks as fused Euler steps: forward(state, steps) -> (state, y).
 
-    The effective parameters are buffers (no normalization layer left to evaluate), so the module
-    compiles with torch.jit.script and its step is what the trained network computes.
+    forward runs `steps` Euler steps of dt from state (B, 4N) and returns the state after the last
+    one and its output y (B, n_out); the readout is computed once, at the end. The effective
+    parameters are buffers (no normalization layer left to evaluate), precomputed into the form
+    the loop needs, so it compiles with torch.jit.script and one call runs a whole 50 Hz tick.
+
+    The loop evaluates the same equations as `euler_step` in fewer operations: with u = (u_e, u_f)
+    and v = (v_e, v_f) as rows of 2N, a = dt/Tr, b = dt/Ta and K = [[W, w_fe I], [w_fe I, W]]
+    (every inhibition of a channel by the activity of another),
+
+        u <- lerp(u, c - beta v - g(u) K, a),   v <- lerp(v, g(u), b)
+
+    which differs from euler_step in the last bits only. What the trainer judges (`freeze`, then
+    a free run) is this exported form.
     """
 
     def __init__(self, params: CPGParams, dt: float):
@@ -240,14 +251,29 @@ class CPGStep(nn.Module):
         self.dt = float(dt)
         self.n_units = int(params.w.shape[-1])
         self.n_out = int(params.w_out.shape[1])
-        for name in ("ta", "tr", "w_fe", "beta"):
-            self.register_buffer(name, getattr(params, name).detach().reshape(-1, 1, 1).clone())
-        for name in ("w", "c", "w_out", "b_out"):
-            self.register_buffer(name, getattr(params, name).detach().clone())
+        p = CPGParams(*(x.detach() for x in params))
+        batch, n = p.w.shape[0], self.n_units
+        eye = torch.eye(n, dtype=p.w.dtype).expand(batch, n, n) * p.w_fe.reshape(-1, 1, 1)
+        inhibition = torch.cat([torch.cat([p.w, eye], dim=2), torch.cat([eye, p.w], dim=2)], dim=1)
+        column = (lambda x: x.reshape(-1, 1, 1).clone())
+        self.register_buffer("a", column(self.dt / p.tr))
+        self.register_buffer("b", column(self.dt / p.ta))
+        self.register_buffer("beta", column(p.beta))
+        self.register_buffer("inhibition", inhibition.clone())  # K, (B, 2N, 2N)
+        self.register_buffer("c", p.c.reshape(batch, 1, 2 * n).clone())
+        self.register_buffer("w_out_t", p.w_out.transpose(1, 2).clone())  # (B, 2N, n_out)
+        self.register_buffer("b_out", p.b_out.reshape(batch, 1, -1).clone())
 
-    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        state = euler_step(state, self.ta, self.tr, self.w_fe, self.beta, self.w, self.c, self.dt)
-        return state, readout(state, self.w_out, self.b_out)
+    def forward(self, state: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
+        batch, n2 = state.shape[0], 2 * self.n_units
+        x = state.reshape(batch, 1, 2 * n2)
+        u, v = x[:, :, :n2], x[:, :, n2:]
+        for _ in range(steps):
+            g = torch.relu(u)
+            drive = torch.baddbmm(self.c - self.beta * v, g, self.inhibition, alpha=-1.0)
+            u, v = torch.lerp(u, drive, self.a), torch.lerp(v, g, self.b)
+        y = torch.baddbmm(self.b_out, u, self.w_out_t)
+        return torch.cat([u, v], dim=2).reshape(batch, 2 * n2), y.reshape(batch, self.n_out)
 
 
 # --- the normalization layer ----------------------------------------------------------------------

@@ -4,8 +4,11 @@ The step contract of a hexbot CPG file (format "hexbot-cpg", version 1), loadabl
 `torch.jit.load` alone:
 
     initial_state() -> state            the restart state, (1, 4N) float32
-    forward(state) -> (state, angles)   one Euler step of the network: the next state, and the 18
-                                        joint angles in radians, canonical joint order, (1, 18)
+    forward(state, steps=1)             `steps` Euler steps of the network in one call (a 50 Hz
+        -> (state, angles)              tick of the 0.94 s gait is 10): the state after the last
+                                        step, and its 18 joint angles in radians, canonical joint
+                                        order, (1, 18). Ten calls of one step and one call of ten
+                                        give bit-identical results.
 
 and its metadata, attributes of the module:
 
@@ -38,7 +41,8 @@ from hexbot.gaits.cpg import PERIOD, CPGStep, initial_state
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Version 2: forward takes the number of Euler steps (version 1 ran one step a call)."""
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
 
 
@@ -72,8 +76,8 @@ class CpgPolicy(nn.Module):
         self.register_buffer("lower", torch.as_tensor(lower, dtype=torch.float32).reshape(1, -1))
         self.register_buffer("span", torch.as_tensor(upper - lower, dtype=torch.float32).reshape(1, -1))
 
-    def forward(self, state: Tensor) -> tuple[Tensor, Tensor]:
-        state, y = self.step(state)
+    def forward(self, state: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
+        state, y = self.step(state, steps)
         return state, self.lower + y * self.span
 
     @torch.jit.export
@@ -157,26 +161,21 @@ class CpgGait:
         self.joint_names = robot.joint_names
         self.period = float(model.period)
         self.steps_per_second = float(model.steps_per_second)
-        with torch.no_grad():
-            self._state = model.initial_state()
-            self._angles = None
-            for _ in range(int(model.warmup_steps)):
-                self._step()
-            if self._angles is None:
-                self._step()
+        self._state = model.initial_state()
+        self._step(max(1, int(model.warmup_steps)))
         self._steps_done = 0
 
     def angles(self, t: float) -> np.ndarray:
         """Joint angles (18,) in radians at time t since the gait began."""
         target = int(round(t * self.steps_per_second))
-        with torch.no_grad():
-            while self._steps_done < target:
-                self._step()
-                self._steps_done += 1
+        if target > self._steps_done:
+            self._step(target - self._steps_done)  # one call for the whole tick
+            self._steps_done = target
         return self._angles
 
-    def _step(self) -> None:
-        self._state, angles = self.model(self._state)
+    def _step(self, steps: int) -> None:
+        with torch.no_grad():
+            self._state, angles = self.model(self._state, steps)
         self._angles = angles[0].double().numpy()
 
 

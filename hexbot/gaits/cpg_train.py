@@ -249,8 +249,9 @@ class _Window(torch.autograd.Function):
     """Euler steps from a state with a hand-written backward pass through time.
 
     forward(state (B, 4N), ta, tr, w_fe, beta (B, 1, 1), w (B, N, N), c (B, 2, N), dt, steps, stride)
-    -> the states (B, steps, 4N) after every stride-th step. The same arithmetic as euler_step
-    (it calls it), so training sees exactly the exported dynamics. The backward pass is the
+    -> the states (B, steps, 4N) after every stride-th step. The arithmetic of euler_step (it
+    calls it): the exported CPGStep's equations, which it evaluates in a fused form that differs
+    in the last bits only (the free-run judgement runs the exported form). The backward pass is the
     adjoint of those steps, written out: on networks this small autograd's bookkeeping of ~15
     tiny operations a step, not the arithmetic, is the cost, and the written-out pass is several
     times faster (checked against autograd in tests/test_cpg_train.py).
