@@ -38,7 +38,11 @@
     output RMSE against the unperturbed run after the best phase shift (relative to the output's
     peak-to-peak) and that phase shift (in periods).
 
-    python benchmarks/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0]
+    With --model FILE.pt (a trained hexbot CPG file, e.g. the shipped default), the perturbation
+    test also runs on that trained body and on its first leg alone (its three units, the coxa's
+    coupling to the other legs left out).
+
+    python benchmarks/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
 
 Prints the figures; run by hand, not a test. About three minutes on 2 idle cores.
 """
@@ -230,6 +234,34 @@ def random_bodies(batch: int, seed: int, copies: bool) -> CPGNetwork:
     return merge_legs(legs, coupling)
 
 
+def trained_network(path: str, units: slice | None = None) -> CPGNetwork:
+    """The network of a hexbot CPG file as a CPGNetwork (raw parametrization: the effective
+    parameters as they are), or the sub-network of `units` alone (e.g. slice(0, 3), a leg)."""
+    model = torch.jit.load(path, map_location="cpu")
+    step = model.step
+    n = step.inhibition.shape[-1] // 2
+    units = units if units is not None else slice(0, n)
+    k = units.stop - units.start
+    w = step.inhibition[0, :n, :n][units, units]
+    w_fe = step.inhibition[0, 0, n]
+    c = step.c[0, 0].reshape(2, n)[:, units]
+    w_out = step.w_out_t[0].T.reshape(-1, 2, n)[:, :, units].reshape(-1, 2 * k)
+    rows = (w_out != 0).any(dim=1)
+    config = CPGConfig(parametrization="raw", dt=float(model.dt))
+    net = CPGNetwork(k, int(rows.sum()), 1, config, coupling_mask=(w != 0).float())
+    with torch.no_grad():
+        net.ta_hat.fill_(math.log(float(model.dt) / float(step.b)))
+        net.tr_hat.fill_(math.log(float(model.dt) / float(step.a)))
+        net.w_fe_hat.fill_(math.log(float(w_fe)))
+        net.beta_hat.fill_(math.log(float(step.beta)))
+        net.w_hat[0] = torch.where(w > 0, w.clamp_min(1e-30).log(), torch.zeros_like(w))
+        fraction = ((c - config.c_min) / (config.c_max - config.c_min)).clamp(1e-6, 1 - 1e-6)
+        net.c_hat[0] = torch.log(fraction / (1 - fraction))
+        net.w_out[0] = w_out[rows]
+        net.b_out[0] = step.b_out[0, 0][rows]
+    return net
+
+
 def distance_to_cycle(states: np.ndarray, cycle: np.ndarray) -> np.ndarray:
     """For each state (T, 4N), the distance to the nearest point of cycle (L, 4N), relative to its size."""
     size = np.linalg.norm(np.ptp(cycle, axis=0))
@@ -358,6 +390,7 @@ def main() -> None:
     parser.add_argument("--networks", type=int, default=1000, help="random networks per parametrization")
     parser.add_argument("--kicked", type=int, default=20, help="periodic networks perturbed, for leg and body")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", help="also kick this trained CPG file's body and its first leg")
     args = parser.parse_args()
     torch.set_num_threads(1)  # the batches are small: threads only add overhead
     start = time.perf_counter()
@@ -370,6 +403,9 @@ def main() -> None:
                        random_bodies(12 * args.kicked, args.seed, copies=False), args.kicked)
     perturbation_table("body, 18 units, six copies of a random leg",
                        random_bodies(4 * args.kicked, args.seed, copies=True), args.kicked)
+    if args.model:
+        perturbation_table(f"trained body, 18 units ({args.model})", trained_network(args.model), 1)
+        perturbation_table("its first leg alone, 3 units", trained_network(args.model, slice(0, 3)), 1)
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
 
 

@@ -14,12 +14,12 @@ import pytest
 import torch
 
 from hexbot.errors import HexbotError
-from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, random_init
+from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
 from hexbot.gaits.cpg_eval import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
-from hexbot.gaits.cpg_train import (PhaseConfig, Progress, TrainConfig, _join, _restart, _share_unit, _window_rmse,
-                                    calibrate_frequency, cmd_train, fit, fit_readout, initial_coupling, measured_period, train_unit,
-                                    window_states)
+from hexbot.gaits.cpg_train import (PhaseConfig, Progress, TrainConfig, _restart, _share_unit, _window_rmse,
+                                    calibrate_frequency, cmd_train, fit, fit_readout, initial_coupling, leg_copies,
+                                    measured_period, tie_leg_copies, train_unit, window_states)
 from hexbot.gaits.ik_dataset import record_ik
 from hexbot.robot import load_robot
 
@@ -41,14 +41,14 @@ def target(dataset):
 
 
 def legs_of(unit, inits: int, seed: int = 1):
-    legs = random_init(inits * len(LEGS), 3, generator(seed))
+    """Phase (b)'s networks: one 3-unit leg per initialization, with all six legs' readouts."""
+    legs = random_init(inits, 3, generator(seed), n_out=3 * len(LEGS))
     _share_unit(legs, unit)
     return legs
 
 
-def leg_target(target: PeriodicTarget, inits: int) -> PeriodicTarget:
-    tables = [target.table[:, :, 3 * l:3 * l + 3] for l in range(len(LEGS))]
-    return PeriodicTarget(torch.cat(tables * inits))
+def body_of(legs, fraction: float = 0.9):
+    return merge_legs(leg_copies(legs), initial_coupling(legs, fraction), keep_beta=True)
 
 
 # --- the target and the evaluation -------------------------------------------------------------
@@ -126,41 +126,57 @@ def test_phase_a_reduces_the_error_and_lands_on_the_target_frequency():
 def test_phase_b_on_a_leg_reduces_its_error(target):
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
     legs = legs_of(unit, inits=1)
-    targets = leg_target(target, 1)
-    calibrate_frequency(legs, group=len(LEGS))
-    fit_readout(legs, targets, skip_periods=1.0)
-    config = PhaseConfig(inits=1, iterations=40, lr=0.003, window_periods=1.0)
+    calibrate_frequency(legs)
+    fit_readout(legs, target, skip_periods=1.0)
+    config = PhaseConfig(inits=1, iterations=40, lr=0.003, window_periods=1.0, settled_periods=2.0)
     state, step = _restart(legs, config.skip_periods)
     span = config.windows_per_restart * config.window_periods  # what the training windows cover
-    before = _window_rmse(legs, targets, state, step, window_periods=span)
-    fit(legs, targets, config, QUIET, "legs", shared_units=len(LEGS))
-    after = _window_rmse(legs, targets, state, step, window_periods=span)
+    before = _window_rmse(legs, target, state, step, window_periods=span)
+    fit(legs, target, config, QUIET, "legs")
+    after = _window_rmse(legs, target, state, step, window_periods=span)
     assert after.mean() < before.mean()
-    for hat in legs.unit_parameters():  # trained, but still one set shared by the six legs
-        assert torch.equal(hat, hat[:1].expand_as(hat))
 
 
 def test_merge_and_least_squares_refit_do_not_increase_the_error(target):
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
-    legs = legs_of(unit, inits=2)
-    body, _ = _join(legs, 2, initial_coupling(legs, 2, fraction=0.9))
+    body = body_of(legs_of(unit, inits=2))
     state, step = _restart(body, 3.0)
     before = _window_rmse(body, target, state, step, window_periods=2.0)
     after = fit_readout(body, target, skip_periods=3.0, window_periods=2.0)
     assert (after <= before + 1e-6).all()
 
 
-def test_the_initial_coupling_keeps_the_fixed_point_condition():
+def test_the_initial_coupling_keeps_the_fixed_point_condition_and_gives_every_coxa_the_same():
     unit = random_init(1, 1, generator(2), target_omega=TARGET_OMEGA)
     legs = legs_of(unit, inits=2, seed=3)
-    body, kept_beta = _join(legs, 2, initial_coupling(legs, 2, fraction=0.9))
-    assert kept_beta  # the coupling fits under the legs' beta, which merge_legs then keeps
+    coupling = initial_coupling(legs, fraction=0.9)
+    body = merge_legs(leg_copies(legs), coupling, keep_beta=True)  # raises if beta had no room
+    assert torch.allclose(coupling.sum(-1), coupling.sum(-1)[:, :1].expand(-1, len(LEGS)))
+    with torch.no_grad():
+        margins = fixed_point_margins(body.params(), body.config)
+    assert (margins.oscillation > 0).all() and (margins.stationary > 0).all()
+
+
+def test_the_leg_copies_move_in_step_and_stay_copies_while_the_body_trains(target):
+    unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
+    body = body_of(legs_of(unit, inits=1))
+    fit(body, target, PhaseConfig(inits=1, iterations=3, lr=0.01, window_periods=0.5), QUIET, "body",
+        tie=tie_leg_copies)
+    with torch.no_grad():
+        p = body.params()
+        blocks = [p.w[0, 3 * l:3 * l + 3, 3 * l:3 * l + 3] for l in range(len(LEGS))]
+        states = body.trajectory(body.initial_state(), 2 * STEPS_PER_PERIOD)[0].reshape(-1, 4, len(LEGS), 3)
+    assert all(torch.equal(block, blocks[0]) for block in blocks)
+    c = p.c[0].reshape(2, len(LEGS), 3)
+    assert torch.equal(c, c[:, :1].expand_as(c))
+    coxa = p.w[0].sum(-1)[0::3]  # each coxa's row sum: its leg's and the other coxae's
+    assert torch.allclose(coxa, coxa[:1].expand_as(coxa))
+    assert (states - states[:, :, :1]).abs().max() < 1e-3  # the six legs in step (up to rounding)
 
 
 def test_structural_zeros_stay_zero_after_training(target):
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
-    legs = legs_of(unit, inits=1)
-    body, _ = _join(legs, 1, initial_coupling(legs, 1, fraction=0.9))
+    body = body_of(legs_of(unit, inits=1))
     fit(body, target, PhaseConfig(inits=1, iterations=3, lr=0.01, window_periods=0.5), QUIET, "body")
     with torch.no_grad():
         p = body.params()

@@ -2,12 +2,14 @@
 
     (a) unit   one Matsuoka unit learns 0.5 + 0.5 sin(t/2), the gait frequency in model units; its
                Ta, Tr, w_fe, beta become the shared unit parameters of every later network.
-    (b) legs   six 3-unit legs (coxa, femur, tibia) learn their joints' signals with (a)'s unit
-               parameters frozen; coupling within a leg, tonic inputs and readout are learned.
-    (c) body   the legs are merged into one 18-unit network, coupled coxa to coxa only, with an
-               initial coupling the fixed-point condition allows (`max_coupling`), the
-               block-diagonal W_out refitted by least squares, then everything is trained, with
-               the frequency regularizer off (coupling biases the frequency estimate).
+    (b) legs   a 3-unit leg network (coxa, femur, tibia) learns the joint signals of all six legs,
+               one readout per leg, starting from (a)'s unit parameters: the six legs of the
+               body are copies of it, so they share its period exactly (see train_legs).
+    (c) body   six copies are merged into one 18-unit network, coupled coxa to coxa only, with an
+               initial coupling the fixed-point condition allows (`max_coupling`), the same on
+               every coxa, the block-diagonal W_out refitted by least squares, then everything is
+               trained, with the frequency regularizer off (coupling biases the frequency
+               estimate), and the readout refitted once more.
 
 Each phase trains a batch of random initializations at once (one forward pass) with RMSprop and
 keeps the best, judged by a free run from the initial state (hexbot.gaits.cpg_eval).
@@ -22,7 +24,9 @@ longer runs of an oscillator only adds exploding gradients. Each window's target
 its first window's output, one shift for all joints the network drives, and kept for the other
 windows until the next restart: a network whose frequency is off then drifts away from its
 target as it would on the robot, and pays for it, whereas a shift chosen anew for every window
-would forgive most of a frequency error.
+would forgive most of a frequency error. Phases (b) and (c) also train, every iteration, one window
+of a run that is never restarted (`PhaseConfig.settled_periods`): the cycle the network settles
+on, which it must keep for 150 periods.
 
 A network is judged only on what it does freely from the initial state, never on its training
 windows: a network can fit its windows and still settle on a worse cycle when run for long.
@@ -38,6 +42,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -49,7 +54,7 @@ from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import (PERIOD, STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, UnitParams,
                               euler_step, frequency_penalty, max_coupling, merge_legs, oscillation_period, random_init,
                               refit_readout)
-from hexbot.gaits.cpg_eval import (JOINTS_PER_LEG, LEGS, Evaluation, PeriodicTarget, evaluate, free_run,
+from hexbot.gaits.cpg_eval import (JOINTS_PER_LEG, LEGS, Evaluation, FreeRun, PeriodicTarget, evaluate, free_run,
                                    write_figures)
 from hexbot.gaits.ik_dataset import IkDataset
 
@@ -74,7 +79,10 @@ class PhaseConfig:
     windows before the next restart from the initial state; grad_clip: largest gradient norm of
     one batch member (its spikes would otherwise throw RMSprop off); frequency_threshold: relative
     frequency error above which the frequency regularizer |omega - target| / target applies, None
-    for off.
+    for off; settled_periods: if set, every iteration also trains one window of a second run that
+    started settled_periods after the initial state and is never restarted (each window at its
+    own best shift): the limit cycle the network settles on, which the windows after a restart
+    do not reach when the network locks slowly. None: off.
     """
 
     inits: int
@@ -85,6 +93,7 @@ class PhaseConfig:
     windows_per_restart: int = 4
     grad_clip: float = 1.0
     frequency_threshold: float | None = None
+    settled_periods: float | None = None
 
     def __post_init__(self):
         if not 0 < self.window_periods <= 2:
@@ -102,15 +111,16 @@ class TrainConfig:
     leaves free; eval_windows: the free-run windows (periods) the networks are judged on;
     warmup_periods: the transient the exported model skips before its output is used (the
     first evaluation window starts there, so what is judged is what the robot gets);
-    refit_periods: the periods of the free run the readout is refitted on at the merge (the
-    coupled legs take several periods to find their common rhythm).
+    refit_periods: the periods of the free run the readout is refitted on by least squares at the
+    merge (c); refit_windows: the windows of one free run it is refitted on after (b) and (c).
     """
 
     unit: PhaseConfig = PhaseConfig(inits=8, iterations=300, lr=0.02, frequency_threshold=0.02)
-    legs: PhaseConfig = PhaseConfig(inits=4, iterations=400, lr=0.003)
-    body: PhaseConfig = PhaseConfig(inits=4, iterations=400, lr=0.003)
-    coupling_fraction: float = 0.9
-    refit_periods: tuple[float, float] = (3.0, 9.0)
+    legs: PhaseConfig = PhaseConfig(inits=6, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
+    body: PhaseConfig = PhaseConfig(inits=6, iterations=100, lr=0.0003, skip_periods=3.0, settled_periods=10.0)
+    coupling_fraction: float = 0.1
+    refit_periods: tuple[float, float] = (5.0, 10.0)
+    refit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
     eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
     warmup_periods: float = 5.0
 
@@ -200,11 +210,11 @@ class Progress:
 
 
 def fit(net: CPGNetwork, target: PeriodicTarget, config: PhaseConfig, progress: Progress,
-        phase: str, shared_units: int = 1) -> tuple[float, float]:
+        phase: str, tie: Callable[[CPGNetwork], None] | None = None) -> tuple[float, float]:
     """Train net's trainable parameters on windows from the initial state (module docstring).
 
-    shared_units: runs of that many consecutive members share their unit parameters (the legs of
-    one body): their gradients are averaged, so equal hats get equal steps and stay equal.
+    tie: called after each backward pass to make the gradients of parameters that must stay
+    equal equal (e.g. `tie_leg_copies`): equal hats then get equal RMSprop steps and stay equal.
     Returns the window RMSE of the median member, averaged over the first and over the last
     restart's windows.
     """
@@ -217,25 +227,23 @@ def fit(net: CPGNetwork, target: PeriodicTarget, config: PhaseConfig, progress: 
     window = round(config.window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
     history = []
     state, step = None, 0
+    settled = None if config.settled_periods is None else _restart(net, config.settled_periods)
     for iteration in range(config.iterations):
         if iteration % config.windows_per_restart == 0:
             state, step = _restart(net, config.skip_periods)
-            shift = None
-        states = window_states(net, state, window)
-        steps = step + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
-        y = net.output(states)
-        if shift is None:  # one shift for the whole run since the restart, as the evaluation has
-            shift = target.best_shift(y, steps)
-        mse = (y - target.at(steps, shift).to(y.dtype)).pow(2).mean(dim=(1, 2))
+            shift = None  # one shift for the whole run since the restart, as the evaluation has
+        mse, state, step, shift = _window_mse(net, target, state, step, window, shift)
         loss = mse.sum() + _frequency_loss(net, config.frequency_threshold)
+        if settled is not None:  # the cycle itself, at whatever phase it is now
+            settled_mse, *settled, _ = _window_mse(net, target, *settled, window, None)
+            loss = loss + settled_mse.sum()
         optimizer.zero_grad()
         loss.backward()
         _clip_per_member(params, config.grad_clip)
-        if shared_units > 1:
-            _share_gradients(net.unit_parameters(), shared_units)
+        if tie is not None:
+            tie(net)
         optimizer.step()
         schedule.step()
-        state, step = states[:, -1].detach(), int(steps[-1])
         # the median member: one diverging initialization must not hide how the others do
         history.append(mse.detach().sqrt().median().item())
         progress.update(phase, iteration + 1, config.iterations, history[-1])
@@ -243,6 +251,22 @@ def fit(net: CPGNetwork, target: PeriodicTarget, config: PhaseConfig, progress: 
         return math.nan, math.nan
     per_restart = config.windows_per_restart
     return float(np.mean(history[:per_restart])), float(np.mean(history[-per_restart:]))
+
+
+def _window_mse(net: CPGNetwork, target: PeriodicTarget, state: Tensor, step: int, window: int,
+                shift: Tensor | None) -> tuple[Tensor, Tensor, int, Tensor]:
+    """One training window of `window` samples from state (at Euler step `step`).
+
+    Returns (MSE (B,) against the target at `shift`, or at the window's best shift if None; the
+    last state, cut from the graph; its step; the shift used).
+    """
+    states = window_states(net, state, window)
+    steps = step + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
+    y = net.output(states)
+    if shift is None:
+        shift = target.best_shift(y, steps)
+    mse = (y - target.at(steps, shift).to(y.dtype)).pow(2).mean(dim=(1, 2))
+    return mse, states[:, -1].detach(), int(steps[-1]), shift
 
 
 class _Window(torch.autograd.Function):
@@ -333,11 +357,28 @@ def _frequency_loss(net: CPGNetwork, threshold: float | None) -> Tensor | float:
     return frequency_penalty(net.omega() / TARGET_OMEGA, 1.0, threshold).sum()
 
 
-def _share_gradients(hats: list[Tensor], group: int) -> None:
-    """Replace each (B,) hat's gradient by its mean over each run of `group` members."""
-    for hat in hats:
-        if hat.grad is not None:
-            hat.grad.copy_(hat.grad.reshape(-1, group).mean(1, keepdim=True).expand(-1, group).reshape(-1))
+@torch.no_grad()
+def tie_leg_copies(body: CPGNetwork) -> None:
+    """Keep a body of six leg copies (train_body) six copies while it trains.
+
+    Each leg's coupling and tonic-input gradients are replaced by their mean over the six legs,
+    and every coxa-to-coxa coupling hat gets the mean of theirs (so the couplings keep their
+    ratios, and every coxa its equal share). The readouts stay each leg's own.
+    """
+    k, legs = JOINTS_PER_LEG, len(LEGS)
+    c = body.c_hat.grad
+    if c is not None:
+        c.copy_(c.reshape(body.batch, 2, legs, k).mean(2, keepdim=True).expand(-1, -1, legs, -1).reshape(c.shape))
+    w = body.w_hat.grad
+    if w is not None:
+        blocks = [w[:, l * k:(l + 1) * k, l * k:(l + 1) * k] for l in range(legs)]
+        mean = torch.stack(blocks).mean(0)
+        for block in blocks:
+            block.copy_(mean)
+        between = body.coupling_upper.clone()
+        for l in range(legs):
+            between[l * k:(l + 1) * k, l * k:(l + 1) * k] = False
+        w[:, between] = w[:, between].mean(-1, keepdim=True)
 
 
 def _clip_per_member(params: list[Tensor], max_norm: float) -> None:
@@ -358,8 +399,12 @@ def _clip_per_member(params: list[Tensor], max_norm: float) -> None:
 
 
 @torch.no_grad()
-def measured_period(net: CPGNetwork, first_period: float = 3.0, periods: float = 12.0) -> Tensor:
-    """The free-run period (B,) in model units: median over units of u_e - u_f's period."""
+def measured_period(net: CPGNetwork, first_period: float = 5.0, periods: float = 30.0) -> Tensor:
+    """The free-run period (B,) in model units: median over units of u_e - u_f's period.
+
+    By default from period 5 (where the evaluation starts) over 30 periods: a network that
+    settles slowly has its cycle's period only after its transient.
+    """
     start = round(first_period * STEPS_PER_PERIOD)
     states = net.trajectory(net.initial_state(), start + round(periods * STEPS_PER_PERIOD))[:, start:]
     n, dt = net.n_units, PERIOD / STEPS_PER_PERIOD
@@ -370,17 +415,15 @@ def measured_period(net: CPGNetwork, first_period: float = 3.0, periods: float =
     return torch.tensor(result, dtype=net.ta_hat.dtype)
 
 
-def calibrate_frequency(net: CPGNetwork, rounds: int = 2, group: int = 1) -> Tensor:
+def calibrate_frequency(net: CPGNetwork, rounds: int = 2) -> Tensor:
     """Scale each member's time so its free run has the gait period; returns the total factors (B,).
 
     Two rounds, because the Euler step does not scale with the time constants: after the first
-    the remaining error is that small discretization effect (well under 0.1 %). group: runs of
-    that many consecutive members sharing their unit parameters get one factor, their median.
+    the remaining error is that small discretization effect (well under 0.1 %).
     """
     total = torch.ones(net.batch, dtype=net.ta_hat.dtype)
     for _ in range(rounds):
         period = measured_period(net)
-        period = period.reshape(-1, group).nanmedian(dim=1, keepdim=True).values.expand(-1, group).reshape(-1)
         factor = torch.where(torch.isfinite(period), PERIOD / period, torch.ones_like(period))
         net.scale_time(factor)
         total = total * factor
@@ -394,10 +437,24 @@ def judge(net: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     return evaluate(run, target, config.eval_windows, joint_names)
 
 
-def _best(evaluations: list[Evaluation]) -> int:
-    """The member with the lowest worst-window RMSE (non-finite counts as worst)."""
-    scores = [e.rmse if math.isfinite(e.rmse) else math.inf for e in evaluations]
-    return int(np.argmin(scores))
+def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
+    """The member with the lowest worst-window RMSE (non-finite counts as worst).
+
+    With limits (TARGETS["body"]): the member furthest inside all of them, i.e. with the lowest
+    worst ratio of a figure (early and late RMSE, frequency error, amplitude drift, tripod phase
+    error) to its limit.
+    """
+    def score(e: Evaluation) -> float:
+        if limits is None:
+            value = e.rmse
+        else:
+            figures = {"rmse_early": e.windows[0].rmse, "rmse_late": e.windows[-1].rmse,
+                       "frequency_error": abs(e.frequency_error), "amplitude_drift": e.amplitude_drift,
+                       "tripod_phase_error": e.tripod_phase_error}
+            value = max(figures[name] / limit for name, limit in limits.items())
+        return value if math.isfinite(value) else math.inf
+
+    return int(np.argmin([score(e) for e in evaluations]))
 
 
 # --- the phases ----------------------------------------------------------------------------------
@@ -429,37 +486,42 @@ def _unit_values(net: CPGNetwork) -> dict:
 
 def train_legs(unit: CPGNetwork, target: PeriodicTarget, config: TrainConfig, generator: torch.Generator,
                progress: Progress) -> tuple[CPGNetwork, PhaseReport]:
-    """Phase (b): six legs per initialization, as one batch of 6 x inits 3-unit networks.
+    """Phase (b): one leg CPG (3 units) per initialization, with the readouts of all six legs.
 
-    Member r * 6 + l is leg l of initialization r. Each leg has its own phase shift, as a leg
-    alone has no phase to keep with the others: the phase relation between the legs is the
-    body's to learn, in (c).
+    The six legs of the body are copies of one leg network, each with its own readout: a batch
+    member is a 3-unit network with 18 outputs, leg l's three joints in outputs 3l..3l+2. Why one
+    network: the legs must keep one period to the cycle for 150 periods, and six separately
+    trained legs do not (their own coupling and tonic inputs move each one's frequency by several
+    %, more than coxa coupling weak enough for the fixed-point condition can lock). Copies of one
+    network have its period exactly and, started from the same initial state, move in step; the
+    tripod gait's phases are in the readouts (a unit's u_e and u_f are half a period apart, so a
+    linear readout of them has both tripods' phases). Each leg is still judged on its own joints.
 
-    The unit parameters start as (a)'s and stay shared by the six legs of an initialization (as
-    merge_legs needs), but they are trained: a leg's own coupling and tonic inputs move its
-    frequency (measured: 3-10 % faster than the unit alone), and with Ta, Tr frozen a leg cannot
-    get back onto the gait's period without distorting its cycle. Their time scale is first set
-    from the legs' measured periods (median per initialization), then the readout is fitted by
-    least squares, then everything is trained.
+    The unit parameters start as (a)'s and are trained with the rest (a leg's coupling and tonic
+    inputs move its frequency; its time scale is set from its measured period first, and again
+    after training). Windows after each restart teach the transient into the cycle, the settled
+    run (PhaseConfig.settled_periods) the cycle itself.
     """
     started = time.monotonic()
     phase = config.legs
-    batch = phase.inits * len(LEGS)
-    legs = random_init(batch, JOINTS_PER_LEG, generator)
+    legs = random_init(phase.inits, JOINTS_PER_LEG, generator, n_out=len(LEGS) * JOINTS_PER_LEG)
     _share_unit(legs, unit)
-    leg_target = PeriodicTarget(torch.cat([_leg_table(target, l) for l in range(len(LEGS))] * phase.inits))
-    calibrate_frequency(legs, group=len(LEGS))
-    fit_readout(legs, leg_target, phase.skip_periods)
-    start_rmse, end_rmse = fit(legs, leg_target, phase, progress, "legs", shared_units=len(LEGS))
-    evaluations = judge(legs, leg_target, config)
-    worst = np.array([e.rmse for e in evaluations]).reshape(phase.inits, len(LEGS))
-    kept = int(np.nanargmin(np.where(np.isfinite(worst), worst, np.inf).max(axis=1)))
-    kept_legs = evaluations[kept * len(LEGS):(kept + 1) * len(LEGS)]
-    leg_rmse = [e.rmse for e in kept_legs]
-    evaluation = {"rmse": max(leg_rmse), "leg_rmse": leg_rmse, "legs": [e.to_dict() for e in kept_legs]}
+    calibrate_frequency(legs)
+    fit_readout(legs, target, phase.skip_periods)
+    start_rmse, end_rmse = fit(legs, target, phase, progress, "legs")
+    factors = calibrate_frequency(legs)
+    fit_readout_to_run(legs, target, config.refit_windows)
+    run = free_run(legs.freeze(), legs.initial_state(), config.eval_periods)
+    per_leg = [evaluate(FreeRun(run.outputs[:, :, l * JOINTS_PER_LEG:(l + 1) * JOINTS_PER_LEG], run.states),
+                        PeriodicTarget(_leg_table(target, l)), config.eval_windows) for l in range(len(LEGS))]
+    worst = np.array([[e.rmse for e in leg] for leg in per_leg]).T  # (inits, legs)
+    kept = int(np.argmin(np.where(np.isfinite(worst), worst, np.inf).max(axis=1)))
+    kept_legs = [leg[kept] for leg in per_leg]
+    evaluation = {"rmse": float(worst[kept].max()), "leg_rmse": [e.rmse for e in kept_legs],
+                  "legs": [e.to_dict() for e in kept_legs]}
     report = PhaseReport("legs", time.monotonic() - started, phase.iterations, phase.inits, start_rmse, end_rmse,
-                         kept, evaluation)
-    progress.done(f"legs: worst leg rmse {max(evaluation['leg_rmse']):.4f}, {report.seconds:.0f} s")
+                         kept, evaluation, notes={"time_scale": float(factors[kept])})
+    progress.done(f"legs: worst leg rmse {evaluation['rmse']:.4f}, {report.seconds:.0f} s")
     return legs, report
 
 
@@ -506,68 +568,101 @@ def fit_readout(net: CPGNetwork, target: PeriodicTarget, skip_periods: float,
     return refit_readout(net, states, target.at(steps, shift))
 
 
-def _join(legs: CPGNetwork, inits: int, coupling: Tensor | None) -> tuple[CPGNetwork, bool]:
-    """The body of each initialization (batch inits, 18 units): legs merged, coxae coupled.
+@torch.no_grad()
+def fit_readout_to_run(net: CPGNetwork, target: PeriodicTarget,
+                       windows: tuple[tuple[float, float], ...]) -> Tensor:
+    """Refit W_out, b_out by least squares on several windows (periods) of one free run from the
+    initial state; returns the RMSE (B,) over them.
 
-    coupling (inits, 6, 6) or None (no coupling, the legs exactly as they were). Returns the body
-    and whether beta kept the legs' value (False: it had no room for the coupling and was raised
-    with it, the normalization layer's way of keeping the guarantee).
+    Each window's target is at that window's best common shift for the current readout (a
+    network whose phase creeps by a fraction of a % a period is at another phase 100 periods
+    on); the readout then serves the early cycle and the settled one alike.
     """
-    members = [legs.select([r * len(LEGS) + l for r in range(inits)]) for l in range(len(LEGS))]
-    if coupling is None:
-        coupling = torch.zeros(len(LEGS), len(LEGS))
-    try:
-        return merge_legs(members, coupling, keep_beta=True), True
-    except ValueError:
-        return merge_legs(members, coupling, keep_beta=False), False
+    end = round(max(last for _, last in windows) * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
+    states = net.trajectory(net.initial_state(), end, stride=STEPS_PER_SAMPLE)
+    steps = STEPS_PER_SAMPLE * torch.arange(1, end + 1)
+    picked, targets = [], []
+    for first, last in windows:
+        rows = slice(round(first * STEPS_PER_PERIOD / STEPS_PER_SAMPLE), round(last * STEPS_PER_PERIOD / STEPS_PER_SAMPLE))
+        shift = target.best_shift(net.output(states[:, rows]), steps[rows])
+        picked.append(states[:, rows])
+        targets.append(target.at(steps[rows], shift))
+    return refit_readout(net, torch.cat(picked, dim=1), torch.cat(targets, dim=1))
 
 
-def initial_coupling(legs: CPGNetwork, inits: int, fraction: float) -> Tensor:
-    """The coxa coupling (inits, 6, 6): `fraction` of what the fixed-point condition leaves free.
+def leg_copies(legs: CPGNetwork) -> list[CPGNetwork]:
+    """The six legs of phase (b)'s networks for merge_legs: leg l is a copy of each member with
+    only leg l's readout rows (batch as legs)."""
+    copies = []
+    for l in range(len(LEGS)):
+        rows = slice(l * JOINTS_PER_LEG, (l + 1) * JOINTS_PER_LEG)
+        leg = CPGNetwork(JOINTS_PER_LEG, JOINTS_PER_LEG, legs.batch, legs.config, legs.coupling_mask,
+                         legs.output_mask[rows]).to(legs.w_hat.dtype)
+        with torch.no_grad():
+            for name in ("ta_hat", "tr_hat", "w_fe_hat", "beta_hat", "w_hat", "c_hat"):
+                getattr(leg, name).copy_(getattr(legs, name))
+            leg.w_out.copy_(legs.w_out[:, rows])
+            leg.b_out.copy_(legs.b_out[:, rows])
+        copies.append(leg)
+    return copies
 
-    The merged beta is the legs' largest; max_coupling says how large a row sum of W it allows
-    (with the log-sum-exp margin for 18 units). The coxa rows already hold their leg's coupling;
-    what is left, shared over a coxa's neighbours (at most 3), is the free room.
+
+def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
+    """The coxa coupling (B, 6, 6) of phase (b)'s networks: `fraction` of the fixed-point room,
+    the same total on every coxa.
+
+    The room: max_coupling (with the log-sum-exp margin for 18 units) less the coxa's own row sum
+    in its leg. The side pairs (front-middle, middle-rear) and the middle legs' left-right pair
+    get a third of it each, the front and rear left-right pairs two thirds, so every coxa's
+    row sums to the same value: six legs in step then feel the same inhibition, and stay in step.
     """
-    config = legs.config
-    w = legs.coupling().detach().reshape(inits, len(LEGS), JOINTS_PER_LEG, JOINTS_PER_LEG)
-    unit = legs.unit_params()
-    beta = unit.beta.detach().reshape(inits, len(LEGS)).amax(dim=1)
-    first = slice(0, inits * len(LEGS), len(LEGS))
-    merged_unit = UnitParams(unit.ta[first].detach(), unit.tr[first].detach(), unit.w_fe[first].detach(), beta)
-    limit = max_coupling(merged_unit, config, n_units=len(LEGS) * JOINTS_PER_LEG)
-    coxa_rows = w[:, :, 0].sum(-1).amax(dim=1)  # (inits,)
-    degree = max(sum(leg in pair for pair in COXA_PAIRS) for leg in range(len(LEGS)))
-    weight = (fraction * (limit - coxa_rows) / degree).clamp_min(1e-3)
-    coupling = torch.zeros(inits, len(LEGS), len(LEGS))
-    for a, b in COXA_PAIRS:
-        coupling[:, a, b] = coupling[:, b, a] = weight
+    room = max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG) \
+        - legs.coupling()[:, 0].sum(-1)
+    third = (fraction * room.detach() / 3).clamp_min(1e-4)
+    weights = {(0, 1): 1, (1, 2): 1, (3, 4): 1, (4, 5): 1, (1, 4): 1, (0, 3): 2, (2, 5): 2}
+    coupling = torch.zeros(legs.batch, len(LEGS), len(LEGS), dtype=legs.w_hat.dtype)
+    for (a, b), share in weights.items():
+        coupling[:, a, b] = coupling[:, b, a] = share * third
     return coupling
 
 
 def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
                progress: Progress) -> tuple[CPGNetwork, PhaseReport]:
-    """Phase (c): merge, refit the readout, train everything, calibrate the frequency, keep the best."""
+    """Phase (c): six copies of each leg network merged into a body, coxae coupled, trained whole.
+
+    Every member of (b) becomes one body; the readout is refitted by least squares at the merge.
+    The bodies are trained with the copies tied (`tie_leg_copies`), then the frequency is
+    calibrated and the readout refitted on the free run, and the same is done to the bodies as
+    merged, untrained: the best of both sets is kept (training the whole body does not always
+    improve on the merge; the report says which was kept and how both did).
+    """
     started = time.monotonic()
     phase = config.body
-    inits = config.legs.inits
-    coupling = initial_coupling(legs, inits, config.coupling_fraction)
-    body, kept_beta = _join(legs, inits, coupling)
+    coupling = initial_coupling(legs, config.coupling_fraction)
+    body = merge_legs(leg_copies(legs), coupling, keep_beta=True)
     first, last = config.refit_periods
     state, step = _restart(body, first)
     before = _window_rmse(body, target, state, step, window_periods=last - first)
     after = fit_readout(body, target, first, window_periods=last - first)
-    start_rmse, end_rmse = fit(body, target, phase, progress, "body")
-    factors = calibrate_frequency(body)
-    evaluations = judge(body, target, config, _joint_names())
-    kept = _best(evaluations)
-    notes = {"coxa_coupling": float(coupling[kept, 0, 1]), "beta_kept_at_merge": kept_beta,
+    merged = body.select(list(range(body.batch)))
+    start_rmse, end_rmse = fit(body, target, phase, progress, "body", tie=tie_leg_copies)
+    candidates = {}
+    for name, net in (("trained", body), ("merged", merged)):
+        factors = calibrate_frequency(net)
+        fit_readout_to_run(net, target, config.refit_windows)
+        evaluations = judge(net, target, config, _joint_names())
+        kept = _best(evaluations, TARGETS["body"])
+        candidates[name] = (net, kept, evaluations[kept], float(factors[kept]))
+    choice = _best([candidates[name][2] for name in candidates], TARGETS["body"])
+    name = list(candidates)[choice]
+    net, kept, evaluation, factor = candidates[name]
+    notes = {"kept": name, "coxa_coupling_row": float(coupling[kept].sum(-1)[0]),
              "merge_rmse_before_refit": float(before[kept]), "merge_rmse_after_refit": float(after[kept]),
-             "time_scale": float(factors[kept])}
-    report = PhaseReport("body", time.monotonic() - started, phase.iterations, inits, start_rmse, end_rmse,
-                         kept, evaluations[kept].to_dict(), notes)
-    progress.done(f"body: free-run rmse {evaluations[kept].rmse:.4f}, {report.seconds:.0f} s")
-    return body.select(kept), report
+             "time_scale": factor, **{f"{other}_rmse": candidates[other][2].rmse for other in candidates}}
+    report = PhaseReport("body", time.monotonic() - started, phase.iterations, body.batch, start_rmse, end_rmse,
+                         kept, evaluation.to_dict(), notes)
+    progress.done(f"body: free-run rmse {evaluation.rmse:.4f} ({name}), {report.seconds:.0f} s")
+    return net.select(kept), report
 
 
 @torch.no_grad()
