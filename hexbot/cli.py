@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--gait", default="ik", help="gait to run: ik (the IK tripod, default) or cpg "
                      "(a learned CPG, see --model)")
     run.add_argument("--model", type=Path, help="--gait cpg: the TorchScript CPG file from 'hexbot "
-                     "train' (needed until a model that meets its accuracy targets ships with hexbot)")
+                     "train' (default: the model that ships with hexbot)")
     run.add_argument("--backend", choices=("fake", "hardware"), default="fake",
                      help="fake: start the servo emulator on a pseudo-terminal; hardware: the robot "
                      "on --port (default: fake)")

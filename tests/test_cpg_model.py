@@ -149,3 +149,10 @@ def test_a_model_that_is_not_a_cpg_is_refused_before_torque(tmp_path):
                              "--backend", "fake"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"hexbot: {path}: not a hexbot CPG model (it has no hexbot-cpg metadata)"]
+
+
+def test_the_cpg_gait_runs_the_shipped_model_without_model():
+    gait = make_gait("cpg", ROBOT)  # no model: the one that ships (hexbot/gaits/cpg_default.pt)
+    angles = gait.angles(0.02)
+    assert angles.shape == (18,) and np.isfinite(angles).all()
+    assert gait.period == pytest.approx(0.94)

@@ -73,16 +73,16 @@ each side, and left-right for each pair of legs, the neighbours that walk in ant
 class PhaseConfig:
     """How one phase trains.
 
-    inits: random initializations trained at once (in (b): per leg); iterations: RMSprop steps,
-    one window each; lr: RMSprop learning rate; window_periods: length of a window (<= 2);
-    skip_periods: transient run without gradient after each restart; windows_per_restart:
-    windows before the next restart from the initial state; grad_clip: largest gradient norm of
-    one batch member (its spikes would otherwise throw RMSprop off); frequency_threshold: relative
-    frequency error above which the frequency regularizer |omega - target| / target applies, None
-    for off; settled_periods: if set, every iteration also trains one window of a second run that
-    started settled_periods after the initial state and is never restarted (each window at its
-    own best shift): the limit cycle the network settles on, which the windows after a restart
-    do not reach when the network locks slowly. None: off.
+    inits: random initializations trained at once (not read in (c): each of (b)'s becomes one body);
+    iterations: RMSprop steps, one window each; lr: RMSprop learning rate; window_periods: length of
+    a window (<= 2); skip_periods: transient run without gradient after each restart;
+    windows_per_restart: windows before the next restart from the initial state; grad_clip: largest
+    gradient norm of one batch member (its spikes would otherwise throw RMSprop off);
+    frequency_threshold: relative frequency error above which the frequency regularizer |omega -
+    target| / target applies, None for off; settled_periods: if set, every iteration also trains one
+    window of a second run that started settled_periods after the initial state and is never
+    restarted (each window at its own best shift): the limit cycle the network settles on, which the
+    windows after a restart do not reach when the network locks slowly. None: off.
     """
 
     inits: int
@@ -115,8 +115,8 @@ class TrainConfig:
     merge (c); refit_windows: the windows of one free run it is refitted on after (b) and (c).
     """
 
-    unit: PhaseConfig = PhaseConfig(inits=8, iterations=300, lr=0.02, frequency_threshold=0.02)
-    legs: PhaseConfig = PhaseConfig(inits=6, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
+    unit: PhaseConfig = PhaseConfig(inits=8, iterations=600, lr=0.02, frequency_threshold=0.02)
+    legs: PhaseConfig = PhaseConfig(inits=12, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
     body: PhaseConfig = PhaseConfig(inits=6, iterations=100, lr=0.0003, skip_periods=3.0, settled_periods=10.0)
     coupling_fraction: float = 0.1
     refit_periods: tuple[float, float] = (5.0, 10.0)
