@@ -30,7 +30,7 @@ on, which it must keep for 150 periods.
 
 A network is judged only on what it does freely from the initial state, never on its training
 windows: a network can fit its windows and still settle on a worse cycle when run for long.
-After (a) and (c) the period of that free run is measured and the time constants scaled to put
+After each phase the period of that free run is measured and the time constants scaled to put
 it exactly on the target (`calibrate_frequency`): scaling Ta and Tr together changes the
 frequency and nothing else (see CPGNetwork.scale_time).
 """
@@ -578,12 +578,15 @@ def fit_readout_to_run(net: CPGNetwork, target: PeriodicTarget,
     network whose phase creeps by a fraction of a % a period is at another phase 100 periods
     on); the readout then serves the early cycle and the settled one alike.
     """
-    end = round(max(last for _, last in windows) * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
+    def sample(period: float) -> int:
+        return round(period * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
+
+    end = sample(max(last for _, last in windows))
     states = net.trajectory(net.initial_state(), end, stride=STEPS_PER_SAMPLE)
     steps = STEPS_PER_SAMPLE * torch.arange(1, end + 1)
     picked, targets = [], []
     for first, last in windows:
-        rows = slice(round(first * STEPS_PER_PERIOD / STEPS_PER_SAMPLE), round(last * STEPS_PER_PERIOD / STEPS_PER_SAMPLE))
+        rows = slice(sample(first), sample(last))
         shift = target.best_shift(net.output(states[:, rows]), steps[rows])
         picked.append(states[:, rows])
         targets.append(target.at(steps[rows], shift))
