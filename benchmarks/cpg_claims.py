@@ -359,17 +359,17 @@ def kick_all(settled: Settled) -> dict[float, list[Recovery]]:
     return results
 
 
-def perturbation_table(name: str, net: CPGNetwork, networks: int) -> None:
+def perturbation_table(name: str, net: CPGNetwork, networks: int, what: str = "random networks") -> None:
     settled = settle(net, networks)
     if not settled.periods:
-        print(f"\n  {name}: none of {settled.looked} random networks settles on a limit cycle (their motion "
+        print(f"\n  {name}: none of {settled.looked} {what} settles on a limit cycle (their motion "
               f"still drifts {AFTER_PERIODS} periods after a {TRANSIENT_PERIODS}-period transient)")
         return
     results = kick_all(settled)
     periods = np.array(settled.periods) / STEPS_PER_PERIOD
     found = len(settled.periods)
     which = f"the first {found}" if found == networks else f"only {found}"
-    print(f"\n  {name}: {which} of {settled.looked} random networks settle on a limit cycle (periods "
+    print(f"\n  {name}: {which} of {settled.looked} {what} settle on a limit cycle (periods "
           f"{periods.min():.2f}-{periods.max():.2f} gait periods)")
     print(f"  {'delta':>6} {'back on its cycle':>18} {'on another cycle':>17} {'neither':>8} "
           f"{'median periods':>15} {'| first:':>9} {'back':>5} {'periods':>8} {'kick':>6} {'end':>9} "
@@ -404,8 +404,8 @@ def main() -> None:
     perturbation_table("body, 18 units, six copies of a random leg",
                        random_bodies(4 * args.kicked, args.seed, copies=True), args.kicked)
     if args.model:
-        perturbation_table(f"trained body, 18 units ({args.model})", trained_network(args.model), 1)
-        perturbation_table("its first leg alone, 3 units", trained_network(args.model, slice(0, 3)), 1)
+        perturbation_table(f"trained body, 18 units ({args.model})", trained_network(args.model), 1, "networks")
+        perturbation_table("its first leg alone, 3 units", trained_network(args.model, slice(0, 3)), 1, "networks")
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
 
 

@@ -515,14 +515,20 @@ def train_legs(unit: CPGNetwork, target: PeriodicTarget, config: TrainConfig, ge
     per_leg = [evaluate(FreeRun(run.outputs[:, :, l * JOINTS_PER_LEG:(l + 1) * JOINTS_PER_LEG], run.states),
                         PeriodicTarget(_leg_table(target, l)), config.eval_windows) for l in range(len(LEGS))]
     worst = np.array([[e.rmse for e in leg] for leg in per_leg]).T  # (inits, legs)
+    members = [{"rmse": float(worst[m].max()), "leg_rmse": [leg[m].rmse for leg in per_leg],
+                "legs": [leg[m].to_dict() for leg in per_leg], "time_scale": float(factors[m])}
+               for m in range(phase.inits)]
     kept = int(np.argmin(np.where(np.isfinite(worst), worst, np.inf).max(axis=1)))
-    kept_legs = [leg[kept] for leg in per_leg]
-    evaluation = {"rmse": float(worst[kept].max()), "leg_rmse": [e.rmse for e in kept_legs],
-                  "legs": [e.to_dict() for e in kept_legs]}
     report = PhaseReport("legs", time.monotonic() - started, phase.iterations, phase.inits, start_rmse, end_rmse,
-                         kept, evaluation, notes={"time_scale": float(factors[kept])})
-    progress.done(f"legs: worst leg rmse {evaluation['rmse']:.4f}, {report.seconds:.0f} s")
+                         kept, members[kept], notes={"members": members})
+    progress.done(f"legs: worst leg rmse {members[kept]['rmse']:.4f}, {report.seconds:.0f} s")
     return legs, report
+
+
+def _report_member(report: PhaseReport, member: int) -> None:
+    """Make phase (b)'s report describe `member`, the leg network the kept body is made of."""
+    report.kept = member
+    report.evaluation = report.notes["members"][member]
 
 
 def _share_unit(net: CPGNetwork, unit: CPGNetwork) -> None:
@@ -696,6 +702,7 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
         unit, unit_report = train_unit(config, generator, display)
         legs, legs_report = train_legs(unit, target, config, generator, display)
         body, body_report = train_body(legs, target, config, display)
+        _report_member(legs_report, body_report.kept)  # (b)'s figures are those of the body's legs
     seconds = time.monotonic() - started
     phases = [unit_report, legs_report, body_report]
     report = TrainingReport(seed, asdict(config), phases, body_report.evaluation,
