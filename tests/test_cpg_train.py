@@ -229,3 +229,18 @@ def test_the_shipped_model_does_what_its_training_report_claims(target):
     if report["targets"]["body.tripod_phase_error"]["met"]:
         assert e.tripod_phase_error <= report["targets"]["body.tripod_phase_error"]["limit"]
     assert model.warmup_steps >= 5 * STEPS_PER_PERIOD  # the transient the evaluation skips
+
+
+def test_the_body_kept_meets_the_targets_first_then_keeps_every_unit_in_the_rhythm():
+    from hexbot.gaits.cpg_eval import Evaluation, WindowFit
+    from hexbot.gaits.cpg_train import TARGETS, _best
+
+    def body(rmse, spread):
+        return Evaluation(periods=150.0, windows=(WindowFit(5, 10, rmse, 0.0), WindowFit(145, 150, rmse, 0.0)),
+                          frequency_error=0.0, amplitude_drift=0.0, unit_period_spread=spread,
+                          tripod_phase=0.5, target_tripod_phase=0.5)
+
+    free_unit, in_step, missed = body(0.02, 0.1), body(0.05, 0.0), body(0.09, 0.0)
+    assert _best([free_unit, in_step, missed], TARGETS["body"]) == 1
+    assert _best([missed, free_unit]) == 1  # without limits: the lowest RMSE
+    assert _best([missed, free_unit], TARGETS["body"]) == 1  # a missed target outweighs a free unit

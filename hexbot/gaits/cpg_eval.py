@@ -184,6 +184,9 @@ class Evaluation:
         oscillation (u_e - u_f, median over units) after the first window's start.
     amplitude_drift: the largest relative change of a joint's peak-to-peak from the first window
         to the last.
+    unit_period_spread: the largest |unit period / target period - 1| over the units (inf if one
+        does not oscillate): 0 when every unit keeps the gait's rhythm, larger when one runs free
+        (the network is then not on a strict limit cycle, whatever the median says).
     tripod_phase: the phase (periods) of the second tripod's femurs behind the first's in the
         run, and target_tripod_phase the same in the target (0.5: antiphase); None for networks
         that are not the whole body.
@@ -194,6 +197,7 @@ class Evaluation:
     windows: tuple[WindowFit, ...]
     frequency_error: float
     amplitude_drift: float
+    unit_period_spread: float
     tripod_phase: float | None = None
     target_tripod_phase: float | None = None
     leg_rmse: tuple[float, ...] | None = None
@@ -226,7 +230,7 @@ def evaluate(run: FreeRun, target: PeriodicTarget, windows: Sequence[tuple[float
     """
     fits = [_window_fits(run, target, first, last) for first, last in windows]
     drift = _amplitude_drift(run, windows[0], windows[-1])
-    frequency = _frequency_error(run, windows[0][0])
+    frequency, spread = _frequency_error(run, windows[0][0])
     body = joint_names is not None and len(joint_names) == len(LEGS) * JOINTS_PER_LEG
     tripods = _tripod_phases(run, target, windows[0], joint_names) if body else None
     legs = _leg_rmse(run, target, windows[0]) if body else None
@@ -237,6 +241,7 @@ def evaluate(run: FreeRun, target: PeriodicTarget, windows: Sequence[tuple[float
             windows=tuple(WindowFit(first, last, float(rmse[b]), float(shift[b]) / STEPS_PER_PERIOD)
                           for (first, last), (rmse, shift) in zip(windows, fits)),
             frequency_error=float(frequency[b]),
+            unit_period_spread=float(spread[b]),
             amplitude_drift=float(drift[b]),
             tripod_phase=None if tripods is None else float(tripods[0][b]),
             target_tripod_phase=None if tripods is None else float(tripods[1]),
@@ -260,8 +265,9 @@ def _amplitude_drift(run: FreeRun, early: tuple[float, float], late: tuple[float
     return (last / first.clamp_min(1e-12) - 1).abs().amax(dim=1)
 
 
-def _frequency_error(run: FreeRun, from_period: float) -> np.ndarray:
-    """(measured - target) / target period (B,), median over the units' u_e - u_f.
+def _frequency_error(run: FreeRun, from_period: float) -> tuple[np.ndarray, np.ndarray]:
+    """(measured - target) / target period (B,), median over the units' u_e - u_f, and the largest
+    |unit period / target - 1| (B,): how far the unit furthest from the gait's rhythm is.
 
     The units, not the outputs: a joint's signal may cross its mean more than twice a period,
     a Matsuoka unit's u_e - u_f crosses it twice.
@@ -269,11 +275,13 @@ def _frequency_error(run: FreeRun, from_period: float) -> np.ndarray:
     start = round(from_period * STEPS_PER_PERIOD)
     n_units = run.states.shape[-1] // 4
     dt = PERIOD / STEPS_PER_PERIOD
-    errors = []
+    errors, spreads = [], []
     for states in run.states[:, start:]:
-        periods = [oscillation_period((states[:, i] - states[:, n_units + i]).numpy(), dt) for i in range(n_units)]
+        periods = np.array([oscillation_period((states[:, i] - states[:, n_units + i]).numpy(), dt)
+                            for i in range(n_units)])
         errors.append(np.nanmedian(periods) / PERIOD - 1 if not np.isnan(periods).all() else math.inf)
-    return np.array(errors)
+        spreads.append(np.abs(periods / PERIOD - 1).max() if not np.isnan(periods).any() else math.inf)
+    return np.array(errors), np.array(spreads)
 
 
 def _first_harmonic_phase(y: Tensor, steps: Tensor) -> Tensor:

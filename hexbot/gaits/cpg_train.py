@@ -437,24 +437,31 @@ def judge(net: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     return evaluate(run, target, config.eval_windows, joint_names)
 
 
+UNIT_LOCK = 0.01
+"""A unit whose own period is more than this fraction off the gait's runs free of the others."""
+
+
 def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
     """The member with the lowest worst-window RMSE (non-finite counts as worst).
 
-    With limits (TARGETS["body"]): the member furthest inside all of them, i.e. with the lowest
-    worst ratio of a figure (early and late RMSE, frequency error, amplitude drift, tripod phase
-    error) to its limit.
+    With limits (TARGETS["body"]): members meeting every limit first, among them those whose units
+    all keep the gait's rhythm (unit_period_spread <= UNIT_LOCK: a true limit cycle), then the one
+    furthest inside the limits, i.e. with the lowest worst ratio of a figure (early and late RMSE,
+    frequency error, amplitude drift, tripod phase error) to its limit.
     """
-    def score(e: Evaluation) -> float:
+    def score(e: Evaluation) -> tuple:
         if limits is None:
             value = e.rmse
-        else:
-            figures = {"rmse_early": e.windows[0].rmse, "rmse_late": e.windows[-1].rmse,
-                       "frequency_error": abs(e.frequency_error), "amplitude_drift": e.amplitude_drift,
-                       "tripod_phase_error": e.tripod_phase_error}
-            value = max(figures[name] / limit for name, limit in limits.items())
-        return value if math.isfinite(value) else math.inf
+            return (value if math.isfinite(value) else math.inf,)
+        figures = {"rmse_early": e.windows[0].rmse, "rmse_late": e.windows[-1].rmse,
+                   "frequency_error": abs(e.frequency_error), "amplitude_drift": e.amplitude_drift,
+                   "tripod_phase_error": e.tripod_phase_error}
+        value = max(figures[name] / limit for name, limit in limits.items())
+        value = value if math.isfinite(value) else math.inf
+        return (value > 1, not e.unit_period_spread <= UNIT_LOCK, value)
 
-    return int(np.argmin([score(e) for e in evaluations]))
+    scores = [score(e) for e in evaluations]
+    return min(range(len(scores)), key=scores.__getitem__)
 
 
 # --- the phases ----------------------------------------------------------------------------------
