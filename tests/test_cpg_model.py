@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import subprocess
 import sys
 
@@ -36,7 +37,7 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 1
+    assert model.format == "hexbot-cpg" and model.version == 2
     assert list(model.joint_names) == list(ROBOT.joint_names)
     assert model.steps_per_second == pytest.approx(500.0)  # 470 steps per 0.94 s period
     state = model.initial_state()
@@ -44,6 +45,11 @@ def test_exported_file_keeps_the_step_contract(model_file):
     next_state, angles = model(state)
     assert next_state.shape == (1, 72) and angles.shape == (1, 18)
     assert "random, untrained" in model.training_report
+    with torch.no_grad():  # one call of ten steps (a 50 Hz tick) = ten calls of one, bit for bit
+        tick_state, tick_angles = model(state, 10)
+        for _ in range(10):
+            state, angles = model(state)
+    assert torch.equal(tick_state, state) and torch.equal(tick_angles, angles)
 
 
 def test_angles_undo_the_normalization(model_file):
@@ -144,3 +150,11 @@ def test_a_model_that_is_not_a_cpg_is_refused_before_torque(tmp_path):
                              "--backend", "fake"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [f"hexbot: {path}: not a hexbot CPG model (it has no hexbot-cpg metadata)"]
+
+
+def test_the_cpg_gait_runs_the_shipped_model_without_model():
+    gait = make_gait("cpg", ROBOT)  # no model: the one that ships (hexbot/gaits/cpg_default.pt)
+    angles = gait.angles(0.02)
+    assert angles.shape == (18,) and np.isfinite(angles).all()
+    assert gait.period == pytest.approx(0.94)
+    assert gc.get_freeze_count() > 0  # torch's objects out of the collector's reach (its pauses miss ticks)
