@@ -166,7 +166,7 @@ def main() -> None:
         detectors["pupil-apriltags"] = PupilDetector(decimate=1.0)
         detectors["pupil-apriltags, decimate 2"] = PupilDetector(decimate=2.0)
     except ImportError:
-        print("pupil-apriltags is not installed: pip install pupil-apriltags (benchmark only)", file=sys.stderr)
+        print("pupil-apriltags is not installed: pip install -e \".[bench]\" (benchmark only)", file=sys.stderr)
     results: dict[str, list[Run]] = {}
     for name, detector in detectors.items():
         for use_roi in (False, True):
