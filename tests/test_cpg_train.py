@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 import numpy as np
 import pytest
@@ -231,9 +232,9 @@ def test_the_shipped_model_does_what_its_training_report_claims(target):
     assert model.warmup_steps >= 5 * STEPS_PER_PERIOD  # the transient the evaluation skips
 
 
-def test_the_body_kept_meets_the_targets_first_then_keeps_every_unit_in_the_rhythm():
+def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():
     from hexbot.gaits.cpg_eval import Evaluation, WindowFit
-    from hexbot.gaits.cpg_train import TARGETS, _best
+    from hexbot.gaits.cpg_train import TARGETS, UNIT_LOCK, _best
 
     def body(rmse, spread):
         return Evaluation(periods=150.0, windows=(WindowFit(5, 10, rmse, 0.0), WindowFit(145, 150, rmse, 0.0)),
@@ -241,6 +242,26 @@ def test_the_body_kept_meets_the_targets_first_then_keeps_every_unit_in_the_rhyt
                           tripod_phase=0.5, target_tripod_phase=0.5)
 
     free_unit, in_step, missed = body(0.02, 0.1), body(0.05, 0.0), body(0.09, 0.0)
+    assert TARGETS["body"]["unit_period_spread"] == TARGETS["legs"]["unit_period_spread"] == UNIT_LOCK
     assert _best([free_unit, in_step, missed], TARGETS["body"]) == 1
     assert _best([missed, free_unit]) == 1  # without limits: the lowest RMSE
-    assert _best([missed, free_unit], TARGETS["body"]) == 1  # a missed target outweighs a free unit
+    # a unit running free is a missed target like any other: 10 times its limit is further off
+    # than an RMSE 1.1 times its own
+    assert _best([free_unit, missed], TARGETS["body"]) == 1
+    assert _best([free_unit, body(0.02, math.inf)], TARGETS["body"]) == 0  # a unit at rest is worst
+
+
+def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm():
+    from hexbot.gaits.cpg_train import PhaseReport, check_targets
+
+    def phase(name, evaluation):
+        return PhaseReport(name, 1.0, 1, 1, 0.1, 0.05, 0, evaluation)
+
+    unit = {"rmse": 0.01, "frequency_error": 0.001, "amplitude_drift": 0.001}
+    legs = {"leg_rmse": [0.04] * 6, "legs": [{"unit_period_spread": 0.1}] * 6}
+    body = {"windows": [{"rmse": 0.04}, {"rmse": 0.05}], "frequency_error": 0.001, "amplitude_drift": 0.01,
+            "tripod_phase_error": 0.0, "unit_period_spread": 0.002}
+    targets = check_targets([phase("unit", unit), phase("legs", legs), phase("body", body)], 100.0)
+    missed = sorted(name for name, t in targets.items() if not t["met"])
+    assert missed == ["legs.unit_period_spread"]
+    assert targets["body.unit_period_spread"] == {"value": 0.002, "limit": 0.01, "met": True}

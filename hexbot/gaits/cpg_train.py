@@ -129,15 +129,22 @@ class TrainConfig:
         return self.eval_windows[-1][1]
 
 
+UNIT_LOCK = 0.01
+"""A unit whose own period is more than this fraction off the gait's runs free of the others."""
+
 TARGETS = {
     "unit": {"rmse": 0.02, "frequency_error": 0.005, "amplitude_drift": 0.01},
-    "legs": {"leg_rmse": 0.05},
+    "legs": {"leg_rmse": 0.05, "unit_period_spread": UNIT_LOCK},
     "body": {"rmse_early": 0.08, "rmse_late": 0.10, "frequency_error": 0.01, "amplitude_drift": 0.05,
-             "tripod_phase_error": 0.05},
+             "tripod_phase_error": 0.05, "unit_period_spread": UNIT_LOCK},
     "pipeline_seconds": 15 * 60,
 }
-"""The issue's targets. tripod_phase_error (periods) is ours: "antiphase kept" means the second
-tripod lags the first by the target's half period within 5 % of a period."""
+"""The issue's targets, and two of ours. tripod_phase_error (periods): "antiphase kept" means the
+second tripod lags the first by the target's half period within 5 % of a period.
+unit_period_spread: every unit of the leg network and of the body keeps the gait's rhythm
+(Evaluation.unit_period_spread), so the network is on a true limit cycle, the one the paper's
+perturbation test kicks it off and expects it back on; a unit running free of the others makes
+the output differ from one period to the next."""
 
 
 # --- reports -------------------------------------------------------------------------------------
@@ -437,17 +444,12 @@ def judge(net: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     return evaluate(run, target, config.eval_windows, joint_names)
 
 
-UNIT_LOCK = 0.01
-"""A unit whose own period is more than this fraction off the gait's runs free of the others."""
-
-
 def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
     """The member with the lowest worst-window RMSE (non-finite counts as worst).
 
-    With limits (TARGETS["body"]): members meeting every limit first, among them those whose units
-    all keep the gait's rhythm (unit_period_spread <= UNIT_LOCK: a true limit cycle), then the one
-    furthest inside the limits, i.e. with the lowest worst ratio of a figure (early and late RMSE,
-    frequency error, amplitude drift, tripod phase error) to its limit.
+    With limits (TARGETS["body"]): members meeting every limit first, then the one furthest inside
+    the limits, i.e. with the lowest worst ratio of a figure (early and late RMSE, frequency error,
+    amplitude drift, tripod phase error, unit period spread) to its limit.
     """
     def score(e: Evaluation) -> tuple:
         if limits is None:
@@ -455,10 +457,10 @@ def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
             return (value if math.isfinite(value) else math.inf,)
         figures = {"rmse_early": e.windows[0].rmse, "rmse_late": e.windows[-1].rmse,
                    "frequency_error": abs(e.frequency_error), "amplitude_drift": e.amplitude_drift,
-                   "tripod_phase_error": e.tripod_phase_error}
+                   "tripod_phase_error": e.tripod_phase_error, "unit_period_spread": e.unit_period_spread}
         value = max(figures[name] / limit for name, limit in limits.items())
         value = value if math.isfinite(value) else math.inf
-        return (value > 1, not e.unit_period_spread <= UNIT_LOCK, value)
+        return (value > 1, value)
 
     scores = [score(e) for e in evaluations]
     return min(range(len(scores)), key=scores.__getitem__)
@@ -737,11 +739,13 @@ def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
         "unit.frequency_error": abs(unit["frequency_error"]),
         "unit.amplitude_drift": unit["amplitude_drift"],
         "legs.leg_rmse": max(legs["leg_rmse"]),
+        "legs.unit_period_spread": legs["legs"][0]["unit_period_spread"],
         "body.rmse_early": body["windows"][0]["rmse"],
         "body.rmse_late": body["windows"][-1]["rmse"],
         "body.frequency_error": abs(body["frequency_error"]),
         "body.amplitude_drift": body["amplitude_drift"],
         "body.tripod_phase_error": body["tripod_phase_error"],
+        "body.unit_period_spread": body["unit_period_spread"],
         "pipeline_seconds": seconds,
     }
     result = {}
