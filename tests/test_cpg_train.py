@@ -265,3 +265,19 @@ def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm
     missed = sorted(name for name, t in targets.items() if not t["met"])
     assert missed == ["legs.unit_period_spread"]
     assert targets["body.unit_period_spread"] == {"value": 0.002, "limit": 0.01, "met": True}
+
+
+def test_a_leg_network_whose_own_coupling_leaves_no_room_is_not_merged(target):
+    from hexbot.gaits.cpg_train import coupling_room, train_body
+
+    unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
+    legs = legs_of(unit, inits=3)
+    with torch.no_grad():
+        legs.beta_hat[1] = -10.0  # beta at the bound of the leg's own coupling: no room above it
+    room = coupling_room(legs)
+    assert room[1] < 0 < room[0] and room[2] > 0
+    config = TrainConfig(body=PhaseConfig(inits=1, iterations=0, lr=0.0003), eval_windows=SHORT,
+                         refit_periods=(1.0, 2.0), refit_windows=((1.0, 2.0),))
+    body, report = train_body(legs, target, config, QUIET)  # merging member 1 would raise
+    assert report.inits == 2 and report.kept in (0, 2)
+    assert body.batch == 1 and body.n_units == 18

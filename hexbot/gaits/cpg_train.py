@@ -116,7 +116,7 @@ class TrainConfig:
     """
 
     unit: PhaseConfig = PhaseConfig(inits=8, iterations=600, lr=0.02, frequency_threshold=0.02)
-    legs: PhaseConfig = PhaseConfig(inits=12, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
+    legs: PhaseConfig = PhaseConfig(inits=24, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
     body: PhaseConfig = PhaseConfig(inits=6, iterations=100, lr=0.0003, skip_periods=3.0, settled_periods=10.0)
     coupling_fraction: float = 0.1
     refit_periods: tuple[float, float] = (5.0, 10.0)
@@ -625,6 +625,20 @@ def leg_copies(legs: CPGNetwork) -> list[CPGNetwork]:
     return copies
 
 
+MIN_COUPLING = 1e-4
+"""The weakest initial coxa coupling (a third of a coxa's row): a leg network needs 3 times this
+room (coupling_room) to be merged."""
+
+
+@torch.no_grad()
+def coupling_room(legs: CPGNetwork) -> Tensor:
+    """What the fixed-point condition leaves (B,) for a coxa's coupling to the other legs' coxae:
+    max_coupling (with the log-sum-exp margin for 18 units) less the coxa's own row sum in its leg.
+    A leg network whose own coupling leaves (next to) none cannot be merged into a body."""
+    return max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG) \
+        - legs.coupling()[:, 0].sum(-1)
+
+
 def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
     """The coxa coupling (B, 6, 6) of phase (b)'s networks: `fraction` of the fixed-point room,
     the same total on every coxa.
@@ -634,9 +648,7 @@ def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
     get a third of it each, the front and rear left-right pairs two thirds, so every coxa's
     row sums to the same value: six legs in step then feel the same inhibition, and stay in step.
     """
-    room = max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG) \
-        - legs.coupling()[:, 0].sum(-1)
-    third = (fraction * room.detach() / 3).clamp_min(1e-4)
+    third = (fraction * coupling_room(legs) / 3).clamp_min(MIN_COUPLING)
     weights = {(0, 1): 1, (1, 2): 1, (3, 4): 1, (4, 5): 1, (1, 4): 1, (0, 3): 2, (2, 5): 2}
     coupling = torch.zeros(legs.batch, len(LEGS), len(LEGS), dtype=legs.w_hat.dtype)
     for (a, b), share in weights.items():
@@ -648,7 +660,8 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
                progress: Progress) -> tuple[CPGNetwork, PhaseReport]:
     """Phase (c): six copies of each leg network merged into a body, coxae coupled, trained whole.
 
-    Every member of (b) becomes one body; the readout is refitted by least squares at the merge.
+    Every member of (b) whose own coupling leaves room for the coxa coupling (`coupling_room`)
+    becomes one body; the readout is refitted by least squares at the merge.
     The bodies are trained with the copies tied (`tie_leg_copies`), then the frequency is
     calibrated and the readout refitted on the free run, and the same is done to the bodies as
     merged, untrained: the best of both sets is kept (training the whole body does not always
@@ -656,6 +669,10 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     """
     started = time.monotonic()
     phase = config.body
+    mergeable = torch.nonzero(coupling_room(legs) > 3 * MIN_COUPLING).squeeze(1).tolist()
+    if not mergeable:
+        raise HexbotError("no leg network of phase (b) leaves the fixed-point condition room for coxa coupling")
+    legs = legs.select(mergeable)
     coupling = initial_coupling(legs, config.coupling_fraction)
     body = merge_legs(leg_copies(legs), coupling, keep_beta=True)
     first, last = config.refit_periods
@@ -678,7 +695,7 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
              "merge_rmse_before_refit": float(before[kept]), "merge_rmse_after_refit": float(after[kept]),
              "time_scale": factor, **{f"{other}_rmse": candidates[other][2].rmse for other in candidates}}
     report = PhaseReport("body", time.monotonic() - started, phase.iterations, body.batch, start_rmse, end_rmse,
-                         kept, evaluation.to_dict(), notes)
+                         mergeable[kept], evaluation.to_dict(), notes)
     progress.done(f"body: free-run rmse {evaluation.rmse:.4f} ({name}), {report.seconds:.0f} s")
     return net.select(kept), report
 
