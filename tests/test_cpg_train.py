@@ -268,7 +268,7 @@ def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm
 
 
 def test_a_leg_network_whose_own_coupling_leaves_no_room_is_not_merged(target):
-    from hexbot.gaits.cpg_train import coupling_room, train_body
+    from hexbot.gaits.cpg_train import coupling_room, initial_coupling, leg_copies, train_body
 
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
     legs = legs_of(unit, inits=3)
@@ -276,6 +276,14 @@ def test_a_leg_network_whose_own_coupling_leaves_no_room_is_not_merged(target):
         legs.beta_hat[1] = -10.0  # beta at the bound of the leg's own coupling: no room above it
     room = coupling_room(legs)
     assert room[1] < 0 < room[0] and room[2] > 0
+    femur_tibia = random_init(1, 3, generator(2), n_out=3 * len(LEGS))
+    with torch.no_grad():  # the coxa barely coupled, beta at the bound of the femur-tibia pair:
+        femur_tibia.w_hat[0] = -10.0  # that row alone exceeds what 18 units allow
+        femur_tibia.w_hat[0, 1, 2] = 0.0
+        femur_tibia.beta_hat[0] = -10.0
+    assert coupling_room(femur_tibia)[0] < 0
+    with pytest.raises(ValueError):
+        merge_legs(leg_copies(femur_tibia), initial_coupling(femur_tibia, 0.1), keep_beta=True)
     config = TrainConfig(body=PhaseConfig(inits=1, iterations=0, lr=0.0003), eval_windows=SHORT,
                          refit_periods=(1.0, 2.0), refit_windows=((1.0, 2.0),))
     body, report = train_body(legs, target, config, QUIET)  # merging member 1 would raise

@@ -634,9 +634,12 @@ room (coupling_room) to be merged."""
 def coupling_room(legs: CPGNetwork) -> Tensor:
     """What the fixed-point condition leaves (B,) for a coxa's coupling to the other legs' coxae:
     max_coupling (with the log-sum-exp margin for 18 units) less the coxa's own row sum in its leg.
+    If another unit's row already exceeds what 18 units allow, there is none (the negative excess).
     A leg network whose own coupling leaves (next to) none cannot be merged into a body."""
-    return max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG) \
-        - legs.coupling()[:, 0].sum(-1)
+    limit = max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG)
+    rows = legs.coupling().sum(-1)  # (B, 3)
+    over = (rows > limit.unsqueeze(-1)).any(-1)
+    return torch.where(over, limit - rows.amax(-1), limit - rows[:, 0])
 
 
 def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
