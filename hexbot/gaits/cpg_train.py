@@ -116,7 +116,7 @@ class TrainConfig:
     """
 
     unit: PhaseConfig = PhaseConfig(inits=8, iterations=600, lr=0.02, frequency_threshold=0.02)
-    legs: PhaseConfig = PhaseConfig(inits=12, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
+    legs: PhaseConfig = PhaseConfig(inits=24, iterations=600, lr=0.005, skip_periods=3.0, settled_periods=10.0)
     body: PhaseConfig = PhaseConfig(inits=6, iterations=100, lr=0.0003, skip_periods=3.0, settled_periods=10.0)
     coupling_fraction: float = 0.1
     refit_periods: tuple[float, float] = (5.0, 10.0)
@@ -129,15 +129,22 @@ class TrainConfig:
         return self.eval_windows[-1][1]
 
 
+UNIT_LOCK = 0.01
+"""A unit whose own period is more than this fraction off the gait's runs free of the others."""
+
 TARGETS = {
     "unit": {"rmse": 0.02, "frequency_error": 0.005, "amplitude_drift": 0.01},
-    "legs": {"leg_rmse": 0.05},
+    "legs": {"leg_rmse": 0.05, "unit_period_spread": UNIT_LOCK},
     "body": {"rmse_early": 0.08, "rmse_late": 0.10, "frequency_error": 0.01, "amplitude_drift": 0.05,
-             "tripod_phase_error": 0.05},
+             "tripod_phase_error": 0.05, "unit_period_spread": UNIT_LOCK},
     "pipeline_seconds": 15 * 60,
 }
-"""The issue's targets. tripod_phase_error (periods) is ours: "antiphase kept" means the second
-tripod lags the first by the target's half period within 5 % of a period."""
+"""The issue's targets, and two of ours. tripod_phase_error (periods): "antiphase kept" means the
+second tripod lags the first by the target's half period within 5 % of a period.
+unit_period_spread: every unit of the leg network and of the body keeps the gait's rhythm
+(Evaluation.unit_period_spread), so the network is on a true limit cycle, the one the paper's
+perturbation test kicks it off and expects it back on; a unit running free of the others makes
+the output differ from one period to the next."""
 
 
 # --- reports -------------------------------------------------------------------------------------
@@ -437,17 +444,12 @@ def judge(net: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     return evaluate(run, target, config.eval_windows, joint_names)
 
 
-UNIT_LOCK = 0.01
-"""A unit whose own period is more than this fraction off the gait's runs free of the others."""
-
-
 def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
     """The member with the lowest worst-window RMSE (non-finite counts as worst).
 
-    With limits (TARGETS["body"]): members meeting every limit first, among them those whose units
-    all keep the gait's rhythm (unit_period_spread <= UNIT_LOCK: a true limit cycle), then the one
-    furthest inside the limits, i.e. with the lowest worst ratio of a figure (early and late RMSE,
-    frequency error, amplitude drift, tripod phase error) to its limit.
+    With limits (TARGETS["body"]): members meeting every limit first, then the one furthest inside
+    the limits, i.e. with the lowest worst ratio of a figure (early and late RMSE, frequency error,
+    amplitude drift, tripod phase error, unit period spread) to its limit.
     """
     def score(e: Evaluation) -> tuple:
         if limits is None:
@@ -455,10 +457,10 @@ def _best(evaluations: list[Evaluation], limits: dict | None = None) -> int:
             return (value if math.isfinite(value) else math.inf,)
         figures = {"rmse_early": e.windows[0].rmse, "rmse_late": e.windows[-1].rmse,
                    "frequency_error": abs(e.frequency_error), "amplitude_drift": e.amplitude_drift,
-                   "tripod_phase_error": e.tripod_phase_error}
+                   "tripod_phase_error": e.tripod_phase_error, "unit_period_spread": e.unit_period_spread}
         value = max(figures[name] / limit for name, limit in limits.items())
         value = value if math.isfinite(value) else math.inf
-        return (value > 1, not e.unit_period_spread <= UNIT_LOCK, value)
+        return (value > 1, value)
 
     scores = [score(e) for e in evaluations]
     return min(range(len(scores)), key=scores.__getitem__)
@@ -623,6 +625,23 @@ def leg_copies(legs: CPGNetwork) -> list[CPGNetwork]:
     return copies
 
 
+MIN_COUPLING = 1e-4
+"""The weakest initial coxa coupling (a third of a coxa's row): a leg network needs 3 times this
+room (coupling_room) to be merged."""
+
+
+@torch.no_grad()
+def coupling_room(legs: CPGNetwork) -> Tensor:
+    """What the fixed-point condition leaves (B,) for a coxa's coupling to the other legs' coxae:
+    max_coupling (with the log-sum-exp margin for 18 units) less the coxa's own row sum in its leg.
+    If another unit's row already exceeds what 18 units allow, there is none (the negative excess).
+    A leg network whose own coupling leaves (next to) none cannot be merged into a body."""
+    limit = max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG)
+    rows = legs.coupling().sum(-1)  # (B, 3)
+    over = (rows > limit.unsqueeze(-1)).any(-1)
+    return torch.where(over, limit - rows.amax(-1), limit - rows[:, 0])
+
+
 def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
     """The coxa coupling (B, 6, 6) of phase (b)'s networks: `fraction` of the fixed-point room,
     the same total on every coxa.
@@ -632,9 +651,7 @@ def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
     get a third of it each, the front and rear left-right pairs two thirds, so every coxa's
     row sums to the same value: six legs in step then feel the same inhibition, and stay in step.
     """
-    room = max_coupling(legs.unit_params(), legs.config, n_units=len(LEGS) * JOINTS_PER_LEG) \
-        - legs.coupling()[:, 0].sum(-1)
-    third = (fraction * room.detach() / 3).clamp_min(1e-4)
+    third = (fraction * coupling_room(legs) / 3).clamp_min(MIN_COUPLING)
     weights = {(0, 1): 1, (1, 2): 1, (3, 4): 1, (4, 5): 1, (1, 4): 1, (0, 3): 2, (2, 5): 2}
     coupling = torch.zeros(legs.batch, len(LEGS), len(LEGS), dtype=legs.w_hat.dtype)
     for (a, b), share in weights.items():
@@ -646,7 +663,8 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
                progress: Progress) -> tuple[CPGNetwork, PhaseReport]:
     """Phase (c): six copies of each leg network merged into a body, coxae coupled, trained whole.
 
-    Every member of (b) becomes one body; the readout is refitted by least squares at the merge.
+    Every member of (b) whose own coupling leaves room for the coxa coupling (`coupling_room`)
+    becomes one body; the readout is refitted by least squares at the merge.
     The bodies are trained with the copies tied (`tie_leg_copies`), then the frequency is
     calibrated and the readout refitted on the free run, and the same is done to the bodies as
     merged, untrained: the best of both sets is kept (training the whole body does not always
@@ -654,6 +672,10 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     """
     started = time.monotonic()
     phase = config.body
+    mergeable = torch.nonzero(coupling_room(legs) > 3 * MIN_COUPLING).squeeze(1).tolist()
+    if not mergeable:
+        raise HexbotError("no leg network of phase (b) leaves the fixed-point condition room for coxa coupling")
+    legs = legs.select(mergeable)
     coupling = initial_coupling(legs, config.coupling_fraction)
     body = merge_legs(leg_copies(legs), coupling, keep_beta=True)
     first, last = config.refit_periods
@@ -676,7 +698,7 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
              "merge_rmse_before_refit": float(before[kept]), "merge_rmse_after_refit": float(after[kept]),
              "time_scale": factor, **{f"{other}_rmse": candidates[other][2].rmse for other in candidates}}
     report = PhaseReport("body", time.monotonic() - started, phase.iterations, body.batch, start_rmse, end_rmse,
-                         kept, evaluation.to_dict(), notes)
+                         mergeable[kept], evaluation.to_dict(), notes)
     progress.done(f"body: free-run rmse {evaluation.rmse:.4f} ({name}), {report.seconds:.0f} s")
     return net.select(kept), report
 
@@ -737,11 +759,13 @@ def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
         "unit.frequency_error": abs(unit["frequency_error"]),
         "unit.amplitude_drift": unit["amplitude_drift"],
         "legs.leg_rmse": max(legs["leg_rmse"]),
+        "legs.unit_period_spread": legs["legs"][0]["unit_period_spread"],
         "body.rmse_early": body["windows"][0]["rmse"],
         "body.rmse_late": body["windows"][-1]["rmse"],
         "body.frequency_error": abs(body["frequency_error"]),
         "body.amplitude_drift": body["amplitude_drift"],
         "body.tripod_phase_error": body["tripod_phase_error"],
+        "body.unit_period_spread": body["unit_period_spread"],
         "pipeline_seconds": seconds,
     }
     result = {}
