@@ -261,8 +261,8 @@ class Runtime:
         self.period = 1.0 / config.rate
         self.rest_pose = rest_pose
         self.on_phase = on_phase  # told "gait" and "stop" as those phases begin (e.g. to record the IMU)
-        # Called with every wake-up's TickRecord, inside the tick: it must return at once (the
-        # telemetry log only queues the record).
+        # Called with every wake-up's TickRecord, after the tick's bus work: it must return at
+        # once (the telemetry log batches records and never waits on its pipe).
         self.on_tick = on_tick
         self.stop_reason: str | None = None
         self.stopped_on_fault = False

@@ -550,18 +550,17 @@ class ServoEmulator(PtyServer):
             servo.refresh_feedback(self._clock())
             return servo.get(name)
 
-    def positions(self) -> tuple[float, dict[int, float]]:
-        """The clock's now and every servo's position (rad from centre) at that instant, read together."""
+    def sample_joints(self) -> tuple[float, tuple[float, ...]]:
+        """The clock's now and where every joint physically is at that instant (rad, canonical
+        order), through the mounting."""
+        mounting = self._require_mounting()
         with self._lock:
             now = self._clock()
-            return now, {servo_id: self.plant.state(servo_id, now).position for servo_id in self.ids}
+            return now, mounting.joint_angles({i: self.plant.state(i, now).position for i in self._servos})
 
     def physical_joint_angles(self) -> tuple[float, ...]:
         """Where every joint physically is now (rad, canonical order), through the mounting."""
-        mounting = self._require_mounting()
-        now = self._clock()
-        with self._lock:
-            return mounting.joint_angles({i: self.plant.state(i, now).position for i in self._servos})
+        return self.sample_joints()[1]
 
     def move_by_hand(self, joint_angles: Mapping[str, float]) -> None:
         """Turn limp joints by hand to these physical angles (rad), by joint name.
@@ -773,8 +772,8 @@ def _body_trajectory(emulator: ServoEmulator, design, path: str):
     from hexbot.fakes.body import LegOdometry, TrajectoryRecorder
 
     def sample():
-        now, servo_angles = emulator.positions()
-        return now, np.asarray(emulator.mounting.joint_angles(servo_angles))
+        now, joint_angles = emulator.sample_joints()
+        return now, np.asarray(joint_angles)
 
     return TrajectoryRecorder(sample, LegOdometry(design), path, clock=time.monotonic)
 
