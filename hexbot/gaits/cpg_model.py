@@ -189,6 +189,6 @@ def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:
     """The CPG gait from a model file (default: the model shipped with hexbot)."""
     path = Path(model) if model is not None else DEFAULT_MODEL
     if model is None and not path.is_file():
-        raise HexbotError("no CPG model ships with this hexbot yet; train one with 'hexbot train' "
-                          "and pass it with --model FILE.pt")
+        raise HexbotError(f"the CPG model shipped with hexbot is missing ({path}): reinstall hexbot, "
+                          "or train one with 'hexbot train' and pass it with --model FILE.pt")
     return CpgGait(load_cpg(path, robot), robot)
