@@ -212,7 +212,6 @@ def test_cmd_train_refuses_a_missing_dataset_and_a_bad_out_directory(tmp_path):
 # --- the shipped model -------------------------------------------------------------------------
 
 
-@pytest.mark.skipif(not DEFAULT_MODEL.is_file(), reason="no model ships yet")
 def test_the_shipped_model_does_what_its_training_report_claims(target):
     """Loaded as the robot loads it, run 10 periods: the early-window figures of its report.
 
