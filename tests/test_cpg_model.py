@@ -140,7 +140,9 @@ def test_hexbot_run_drives_the_fake_robot_with_a_cpg_model(model_file, tmp_path)
     import json
 
     report = json.loads(report_path.read_text())
-    assert report["gait"] == "cpg" and report["ticks"] == 100 and report["torque_off"] is True
+    assert report["gait"] == "cpg" and report["ended"] == "completed" and report["torque_off"] is True
+    # 2 s at 50 Hz: 100 ticks, less any deadline a loaded machine skipped.
+    assert report["ticks"] <= 100 and report["ticks"] + report["missed_deadlines"] >= 100
 
 
 def test_a_model_that_is_not_a_cpg_is_refused_before_torque(tmp_path):

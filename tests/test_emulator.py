@@ -87,9 +87,10 @@ class Bus:
 
 @pytest.fixture(autouse=True)
 def fast_sdk_timeouts(monkeypatch):
-    # The SDK waits 2 * LATENCY_TIMER + 2 ms for an answer: 18 ms instead of 34 ms per timeout.
-    # Not 1 (4 ms): on a loaded 2-core machine a first answer can take 3-4 ms to be scheduled.
-    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 8)
+    # The SDK waits 2 * LATENCY_TIMER + 2 ms for an answer: 52 ms instead of 34 ms, as patient as
+    # the driver tests. A 2-core machine running other jobs can leave the emulator's thread
+    # unscheduled for tens of milliseconds (18 ms was seen to time out answers there).
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 25)
 
 
 @pytest.fixture

@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
 
@@ -43,7 +45,9 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
     assert summary.returncode == 0, summary.stderr
     assert json.loads(summary.stdout) == report
     text = hexbot("report", str(log_path)).stdout
-    assert text.splitlines()[0].startswith("completed: 100 ticks at 50 Hz") and "closed" in text
+    # The run's own summary line, from the log alone (how many ticks depends on the machine's load).
+    assert text.splitlines()[0] == result.stdout.splitlines()[0] and text.startswith("completed: ")
+    assert "closed" in text
 
     result = hexbot("plot", str(log_path), "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
@@ -87,8 +91,9 @@ def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path)
     assert summary["truncated"] is True and summary["ended"].startswith("unknown: the log was truncated")
     log = read_log(log_path)
     ticks = [m.msg for m in log.topic(schemas.LOOP_TICKS)]
-    # Everything before the last flush: every deadline from the first on, none missing between.
-    assert [t.index for t in ticks] == list(range(ticks[0].index, ticks[0].index + len(ticks)))
+    # Everything before the last flush: every deadline from the first on, none missing between
+    # (a deadline the loop skipped after an overrun is told by the wake-up that follows it).
+    assert [t.index for t in ticks] == list(ticks[0].index + np.cumsum([0] + [1 + t.missed for t in ticks[1:]]))
     ticked = sum(t.ticked for t in ticks)
     assert log.counts[schemas.JOINT_COMMANDS.topic] == log.counts[schemas.JOINT_STATES.topic] == ticked
     assert summary["start_ticks"] + summary["ticks"] + summary["stop_ticks"] == ticked
