@@ -44,7 +44,7 @@
 
     python benchmarks/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
 
-Prints the figures; run by hand, not a test. About three minutes on 2 idle cores.
+Prints the figures; run by hand, not a test. About four minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ STILL = 1e-4  # peak-to-peak of u below which a unit's channel does not move
 PERIODIC = 0.02  # recurrence tolerance, relative to the largest peak-to-peak, for "periodic"
 
 TRANSIENT_PERIODS = 100  # weakly coupled legs take ~100 periods to lock their phases
-AFTER_PERIODS = 40
+AFTER_PERIODS = 80  # a trained body kicked by +0.5 or more takes ~60 periods to come back
 RETURNED = 0.01  # distance to the cycle, relative to its size, below which the state is back on it
 DELTAS = (0.3, 0.5, 0.7, 0.9)
 LEG_PAIRS = ((0, 1), (1, 2), (3, 4), (4, 5), (0, 3), (1, 4), (2, 5))  # FL-ML, ML-RL, FR-MR, MR-RR, FL-FR, ...
