@@ -214,6 +214,8 @@ def cmd_run(args) -> int:
     summary.update(backend=args.backend, port=port, robot=robot.source, bus=asdict(bus.stats))
     if stability:
         summary["imu"] = stability.summary(imu)
+        if summary["imu"] and args.backend == "fake":
+            summary["imu"]["body"] = FAKE_IMU_BODY  # so no one reads these figures as the gait's
     if log:
         log.close(summary)
         if log.stats.error or log.stats.dropped:
@@ -270,6 +272,10 @@ def _start_emulator(args, stack: ExitStack, video=None) -> str:
     return emulator.device
 
 
+FAKE_IMU_BODY = "emulated: a scripted sway once a gait cycle, the same for every gait, not the gait's own motion"
+"""What moves the fake backend's IMU; the report says so beside the stability figures."""
+
+
 def _open_imu(args, stack: ExitStack):
     """The IMU measuring at --imu-rate: the emulator's on the fake backend, --imu-port's on hardware."""
     if args.backend == "hardware" and not args.imu_port:
@@ -280,7 +286,7 @@ def _open_imu(args, stack: ExitStack):
     if args.backend == "fake":
         from hexbot.fakes.process import EmulatorProcess
 
-        # The emulated body sways once a gait cycle, so its variances are not noise alone.
+        # The emulated body sways once a gait cycle (FAKE_IMU_BODY), so its variances are not noise alone.
         sway = 1.0 / 0.94
         emulator_args = ["--baudrate", str(args.imu_baudrate), "--rate", str(args.imu_rate), "--sway", f"{sway:.4f}"]
         port = stack.enter_context(EmulatorProcess("imu", emulator_args)).device

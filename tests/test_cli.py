@@ -66,6 +66,7 @@ def test_ik_run_on_the_fake_robot_walks_and_ends_with_torque_off(tmp_path):
     assert imu["sample_rate_hz"] == pytest.approx(100, rel=0.01)
     assert 1.8 <= imu["duration_s"] <= 2.2 and imu["dropped_samples"] == 0
     assert imu["acc_z_var"] > 0 and imu["pitch_var"] > 0 and imu["roll_var"] > 0
+    assert imu["body"].startswith("emulated: a scripted sway")  # not to be read as the gait's figures
     assert report["bus"]["transactions"] > 200 * 6
 
 

@@ -47,7 +47,7 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
     text = hexbot("report", str(log_path)).stdout
     # The run's own summary line, from the log alone (how many ticks depends on the machine's load).
     assert text.splitlines()[0] == result.stdout.splitlines()[0] and text.startswith("completed: ")
-    assert "closed" in text
+    assert "closed" in text and "the IMU's body: emulated" in text
 
     result = hexbot("plot", str(log_path), "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr

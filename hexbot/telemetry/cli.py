@@ -58,6 +58,8 @@ def cmd_report(args) -> int:
         print(f"IMU over the walk: {imu['samples']} samples at {imu['sample_rate_hz']} Hz, "
               f"{imu['dropped_samples']} dropped; var acc_z {imu['acc_z_var']} m^2/s^4, "
               f"pitch {imu['pitch_var']} rad^2, roll {imu['roll_var']} rad^2")
+        if imu.get("body"):
+            print(f"  the IMU's body: {imu['body']}")
     for f in summary["faults"]:
         print(f"fault: servo {f['servo']} ({f['joint']}) {f['kind']} x{f['count']}, first at {f['first_s']} s")
     written = (log.report or {}).get("log")
