@@ -49,6 +49,7 @@ from hexbot.drivers.camera import Frame, to_gray
 from hexbot.errors import HexbotError
 
 TAG_FAMILY = cv2.aruco.DICT_APRILTAG_36h11
+NEXT_CORNER = [1, 2, 3, 0]  # corners[NEXT_CORNER][i] ends the side from corner i (np.roll costs ~10 us)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,7 +74,7 @@ class TagDetection:
     @property
     def side_px(self) -> float:
         """Mean side length in pixels."""
-        return float(np.mean(np.linalg.norm(self.corners - np.roll(self.corners, -1, axis=0), axis=1)))
+        return float(np.mean(np.linalg.norm(self.corners - self.corners[NEXT_CORNER], axis=1)))
 
 
 def _diagonal_intersection(c: np.ndarray) -> np.ndarray:
@@ -152,7 +153,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, max_passes: int = 2) -
     0.07 deg and the speed error from 1.8 % to 0.16 %. On the benchmark frames the first pass
     moves corners by ~0.05 cell and is the only one.
     """
-    side = float(np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)))
+    side = float(np.mean(np.linalg.norm(corners - corners[NEXT_CORNER], axis=1)))
     cell = side / TAG_CELLS
     if cell < 3.0:
         return None
@@ -175,13 +176,13 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, max_passes: int = 2) -
 
 def _fit_edges(gray: np.ndarray, corners: np.ndarray, reach: float) -> tuple[np.ndarray, np.ndarray] | None:
     """Lines (a point and a unit direction each, 4 x 2) of the dark-to-bright edges of the quad's sides."""
-    a, b = corners, np.roll(corners, -1, axis=0)  # side i runs from corner i to corner i + 1
+    a, b = corners, corners[NEXT_CORNER]  # side i runs from corner i to corner i + 1
     lengths = np.linalg.norm(b - a, axis=1)
     d = (b - a) / lengths[:, None]
     n = np.column_stack([-d[:, 1], d[:, 0]])
     outwards = np.sum(n * ((a + b) / 2 - corners.mean(axis=0)), axis=1) > 0
     n[~outwards] *= -1  # from the black border to the white paper
-    along = np.linspace(0.12, 0.88, int(np.clip(lengths.min() / 2, 6, 40)))  # off the rounded corners
+    along = np.linspace(0.12, 0.88, int(min(max(lengths.min() / 2, 6), 40)))  # off the rounded corners
     offsets = np.linspace(-reach, reach, 2 * int(math.ceil(reach * 4)) + 1)
     points = (a[:, None, None, :] + (along[None, :, None, None] * lengths[:, None, None, None]) * d[:, None, None, :]
               + offsets[None, None, :, None] * n[:, None, None, :])  # side x sample x offset x 2
@@ -189,8 +190,8 @@ def _fit_edges(gray: np.ndarray, corners: np.ndarray, reach: float) -> tuple[np.
     if profiles is None:
         return None
     k = max(1, len(offsets) // 5)
-    dark = np.median(profiles[:, :, :k].reshape(4, -1), axis=1)[:, None, None]
-    bright = np.median(profiles[:, :, -k:].reshape(4, -1), axis=1)[:, None, None]
+    ends = np.concatenate([profiles[:, :, :k].reshape(4, -1), profiles[:, :, -k:].reshape(4, -1)])
+    dark, bright = np.median(ends, axis=1).reshape(2, 4, 1, 1)  # each side's black border, its white paper
     if np.any(bright - dark < 15.0):
         return None
     normalised = (profiles - dark) / (bright - dark)
@@ -207,16 +208,22 @@ def _fit_edges(gray: np.ndarray, corners: np.ndarray, reach: float) -> tuple[np.
     w = keep[..., None].astype(np.float64)
     centre = (edge * w).sum(axis=1) / w.sum(axis=1)
     centred = (edge - centre[:, None, :]) * w
-    scatter = np.einsum("sni,snj->sij", centred, centred)
-    _, vectors = np.linalg.eigh(scatter)
-    return centre, vectors[:, :, 1]  # the direction of largest spread
+    x, y = centred[..., 0], centred[..., 1]
+    # The direction of largest spread: the scatter matrix's main eigenvector, in closed form for 2 x 2.
+    angle = 0.5 * np.arctan2(2 * (x * y).sum(axis=1), (x * x).sum(axis=1) - (y * y).sum(axis=1))
+    return centre, np.column_stack([np.cos(angle), np.sin(angle)])
 
 
 def _sample(gray: np.ndarray, points: np.ndarray) -> np.ndarray | None:
-    """Bilinear samples of the image at sub-pixel points, from a float copy of just the patch they cover."""
+    """Bilinear samples of the image at sub-pixel points, from a float copy of just the patch they cover.
+
+    `points` (side x sample x offset x 2) is an affine grid on each side, so the patch is the
+    bounding box of the grids' corners (a min over all the points costs ~90 us: a tenth of the fit).
+    """
     flat = points.reshape(-1, 2)
-    lo = np.floor(flat.min(axis=0)).astype(int) - 1
-    hi = np.ceil(flat.max(axis=0)).astype(int) + 2
+    corners = points[:, [0, -1]][:, :, [0, -1]].reshape(-1, 2)
+    lo = np.floor(corners.min(axis=0)).astype(int) - 1
+    hi = np.ceil(corners.max(axis=0)).astype(int) + 2
     if np.any(lo < 0) or hi[0] > gray.shape[1] or hi[1] > gray.shape[0]:
         return None
     patch = gray[lo[1]:hi[1], lo[0]:hi[0]].astype(np.float32)
@@ -754,7 +761,7 @@ class TagTracker:
 
 
 def _is_square(corners: np.ndarray, size: float, tolerance: float) -> bool:
-    sides = np.linalg.norm(corners - np.roll(corners, -1, axis=0), axis=1)
+    sides = np.linalg.norm(corners - corners[NEXT_CORNER], axis=1)
     diagonals = np.linalg.norm(corners[:2] - corners[2:], axis=1)
     return bool(np.all(np.abs(sides / size - 1) <= tolerance) and
                 np.all(np.abs(diagonals / (size * math.sqrt(2)) - 1) <= tolerance))
