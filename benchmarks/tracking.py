@@ -16,9 +16,12 @@ floor, floor found from the first 30 frames) by:
 Figures: mean speed error against the true 0.15 m/s, position error (distance between the
 tracked and the true tag centre, camera frame, so the floor estimate's errors are included),
 corner error, detection rate, and the time per frame of detection + pose, single-threaded
-(cv2.setNumThreads(1), nthreads=1), median and 95th percentile.
+(cv2.setNumThreads(1), nthreads=1), median and 95th percentile. This machine's speed drifts
+by tens of percent within minutes (other virtual machines on the host), so every detector runs
+over every video `--repeats` times, in rounds (each round runs them all once), and each frame's
+time is its best over the rounds: a slow spell then costs all detectors alike.
 
-    python benchmarks/tracking.py [--videos 3] [--duration 8] [--keep DIR]
+    python benchmarks/tracking.py [--videos 3] [--duration 8] [--repeats 3] [--keep DIR]
 
 Run by hand; not a test.
 """
@@ -26,6 +29,7 @@ Run by hand; not a test.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import shutil
@@ -132,6 +136,16 @@ def run(video: Path, camera: SyntheticCamera, detector, use_roi: bool) -> Run:
     return Run(speed_error, positions, corners, summary.detection_rate, frame_ms, wall_ms)
 
 
+def best_times(runs: list[Run]) -> Run:
+    """The first of the same detector's runs over one video, with each frame's best time of them all.
+
+    The tracking is deterministic, so only the times differ between rounds (checked here)."""
+    first = runs[0]
+    assert all(r.position_errors == first.position_errors for r in runs), "rounds tracked differently"
+    return dataclasses.replace(first, frame_ms=list(np.min([r.frame_ms for r in runs], axis=0)),
+                               wall_ms=list(np.min([r.wall_ms for r in runs], axis=0)))
+
+
 def table(results: dict[str, list[Run]]) -> str:
     head = (f"{'detector':<40} {'speed err %':>12} {'pos err mm':>17} {'corner px':>10} {'detected':>9} "
             f"{'CPU ms/frame p50':>17} {'p95':>6} {'wall p50':>9}")
@@ -153,6 +167,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--videos", type=int, default=3)
     parser.add_argument("--duration", type=float, default=8.0, help="seconds per video (default 8: 1.2 m of walk)")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds over every detector and video (default 3)")
     parser.add_argument("--keep", type=Path, help="write the videos here and keep them (~95 MB each)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
@@ -167,15 +182,19 @@ def main() -> None:
         detectors["pupil-apriltags, decimate 2"] = PupilDetector(decimate=2.0)
     except ImportError:
         print("pupil-apriltags is not installed: pip install -e \".[bench]\" (benchmark only)", file=sys.stderr)
-    results: dict[str, list[Run]] = {}
-    for name, detector in detectors.items():
-        for use_roi in (False, True):
-            label = f"{name}, {'ROI' if use_roi else 'full frame'}"
-            results[label] = [run(v, c, detector, use_roi) for v, c in videos]
-            print(f"  {label}: done", flush=True)
+    rounds: list[dict[str, list[Run]]] = []
+    for k in range(args.repeats):
+        rounds.append({})
+        for name, detector in detectors.items():
+            for use_roi in (False, True):
+                label = f"{name}, {'ROI' if use_roi else 'full frame'}"
+                rounds[-1][label] = [run(v, c, detector, use_roi) for v, c in videos]
+        print(f"  round {k + 1}/{args.repeats}: done", flush=True)
+    results = {label: [best_times([r[label][v] for r in rounds]) for v in range(len(videos))] for label in rounds[0]}
     print()
     print(f"{args.videos} videos x {args.duration:g} s, 1280x720 at 30 fps, tag {TAG_SIZE * 1000:g} mm at ~1.4 m, "
-          f"{SPEED} m/s; speed error = worst video, detected = worst video")
+          f"{SPEED} m/s; speed error = worst video, detected = worst video; times: each frame's best of "
+          f"{args.repeats} rounds")
     print(table(results))
     sys.stdout.flush()
     if args.keep is None:
