@@ -370,7 +370,7 @@ def cmd_scan(args) -> int:
     robot = load_robot(args.robot)
     with Ax12Bus(args.port, args.baudrate) as bus:
         _warn_latency_timer(bus)
-        found = bus.scan()
+        found = bus.scan(expected=robot.servo_ids)
     rows = [{"id": s.servo_id, "model": s.model, "firmware": s.firmware,
              "joint": _joint_name(robot, s.servo_id)} for s in found]
     if args.json:

@@ -70,6 +70,26 @@ def test_scan_finds_exactly_the_eighteen_ax12a_trying_each_id_once(bus):
     assert (bus.stats.transactions, bus.stats.retries) == (24, 0)  # no retries for absent ids
 
 
+def test_a_scan_asks_a_silent_servo_of_the_robot_again_before_calling_it_absent(emulator, default_bus):
+    emulator.faults.silent.add(SERVO)
+    found = default_bus.scan(range(0, 24), expected=IDS)
+    assert [info.servo_id for info in found] == sorted(set(IDS) - {SERVO})
+    # One try for every id, and the bus's retries for the robot's silent servo alone.
+    assert default_bus.stats.transactions == 24 + default_bus.retries
+
+
+def test_a_scan_finds_a_servo_of_the_robot_whose_first_answers_are_lost(emulator, bus):
+    emulator.faults.drop_rate = 0.5  # the emulator's drops are seeded: the same ones every run
+    once = [info.servo_id for info in bus.scan(IDS)]
+    emulator.faults.drop_rate = 0.0
+    missed = sorted(set(IDS) - set(once))
+    assert missed  # half the answers lost: a one-try scan misses servos
+    emulator.faults.drop_rate = 0.5
+    again = [info.servo_id for info in bus.scan(missed, expected=missed)]
+    # Each is lost only if all three tries are (1 in 8): most of them answer now.
+    assert len(again) > len(missed) / 2 and bus.stats.retries > 0, (missed, again)
+
+
 def test_ping_reports_model_and_firmware(bus, emulator):
     assert bus.ping(SERVO) == ServoInfo(SERVO, ax12.MODEL_NUMBER, emulator.read_register(SERVO, "firmware_version"))
 

@@ -301,17 +301,21 @@ class Ax12Bus:
         """Ask a servo what it is (one READ of its model number and firmware version)."""
         return self._ping(servo_id, retries=None)
 
-    def scan(self, ids: Iterable[int] = range(0, ax12.MAX_ID + 1)) -> list[ServoInfo]:
+    def scan(self, ids: Iterable[int] = range(0, ax12.MAX_ID + 1), expected: Iterable[int] = ()) -> list[ServoInfo]:
         """The servos that answer among `ids`, in order. An absent id costs one timeout.
 
+        An `expected` id (a servo of the robot) that does not answer at once is asked again with
+        the bus's retries before it counts as absent: a reply that came a little late (a busy
+        computer, a noisy cable) must not make a servo of the robot look missing.
         Raises ServoCorrupt for a servo that answers, but only with broken packets.
         """
+        expected = set(expected)
         found = []
         for servo_id in ids:
             try:
-                found.append(self._ping(servo_id, retries=0))
+                found.append(self._ping(servo_id, retries=0 if servo_id not in expected else None))
             except ServoTimeout:
-                continue  # nobody there; retrying would only make the scan slow
+                continue  # nobody there; retrying an id nobody expects would only make the scan slow
             except ServoCorrupt:
                 found.append(self.ping(servo_id))  # something is there: give it its retries
         return found
