@@ -336,7 +336,7 @@ def _warn_latency_timer(bus) -> None:
 def _summary_line(report) -> str:
     j, b = report.tick_jitter_ms, report.bus_cycle_ms
     torque = "torque off" if report.torque_off else (
-        f"TORQUE NOT CONFIRMED OFF on servos {report.torque_unconfirmed}")
+        f"TORQUE NOT CONFIRMED OFF on servos {report.torque_unconfirmed}: switch the servo power off")
     faults = f", {sum(f.count for f in report.faults)} faults" if report.faults else ""
     return (f"{report.ended}: {report.ticks} ticks at {report.rate_hz:g} Hz, "
             f"{report.missed_deadlines} missed deadlines, jitter p99 {j['p99']:.3f} ms, "

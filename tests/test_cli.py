@@ -11,8 +11,12 @@ import time
 from pathlib import Path
 
 import pytest
+from process_helpers import command_line, descendants
+
+from hexbot.robot import load_robot
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
+ROBOT_IDS = load_robot().servo_ids
 
 
 def hexbot(*args, timeout=120):
@@ -99,6 +103,29 @@ def test_sigterm_mid_run_sits_down_and_disables_torque(tmp_path):
     assert report["ticks"] < 60 * 50
     assert report["stop_ticks"] + report["missed_deadlines"] >= 50
     assert report["torque_off"] is True
+
+
+def test_a_servo_bus_lost_mid_run_is_reported_not_a_traceback(tmp_path):
+    report_path = tmp_path / "r.json"
+    process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60",
+                                "--report", str(report_path)], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)  # into the gait phase
+        # The servo emulator dies: its pseudo-terminal closes, as a USB adapter unplugged mid-run.
+        (servos,) = [pid for pid in descendants(process.pid) if "emulate servos" in command_line(pid)]
+        os.kill(servos, signal.SIGKILL)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 1, stderr
+    assert "Traceback" not in stderr
+    line = stdout.splitlines()[0]
+    assert line.startswith("error: ") and "lost the serial port" in line and "check the USB cable" in line
+    assert "TORQUE NOT CONFIRMED OFF" in line  # nothing can reach the servos: say so, never claim it
+    report = json.loads(report_path.read_text())
+    assert report["failed"] is True and report["torque_off"] is False
+    assert sorted(report["torque_unconfirmed"]) == sorted(ROBOT_IDS)
 
 
 def test_a_second_ctrl_c_stops_at_once():

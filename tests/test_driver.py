@@ -94,6 +94,21 @@ def test_ping_reports_model_and_firmware(bus, emulator):
     assert bus.ping(SERVO) == ServoInfo(SERVO, ax12.MODEL_NUMBER, emulator.read_register(SERVO, "firmware_version"))
 
 
+def test_a_bus_whose_port_is_gone_says_so_in_one_line_on_every_call():
+    emulator = ServoEmulator(IDS)
+    emulator.start()
+    bus = Ax12Bus(emulator.device, timeout=PATIENT, echo=False)
+    bus.open()
+    bus.write_goals([SERVO], [0.0])  # a bus that has sent goals tries to switch torque off at close
+    emulator.stop()  # the pty's other end closes, as when the USB adapter is unplugged
+    for call in (lambda: bus.ping(SERVO), lambda: bus.write_goals([SERVO], [0.0]),
+                 lambda: bus.read_feedback(SERVO), bus.disable_torque_all):
+        with pytest.raises(BusError, match="lost the serial port .*Input/output error.*check the USB cable") as e:
+            call()
+        assert "\n" not in str(e.value)
+    bus.close()  # quietly: the calls above told it, and nothing more can be sent
+
+
 def test_an_adapter_without_echo_is_detected_as_such(default_bus):
     assert default_bus.echo is False
 

@@ -11,9 +11,9 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
+from process_helpers import descendants
 
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
@@ -54,11 +54,6 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
     for name in ("joints.png", "phase_portraits.png", "imu.png", "timing.png"):
         png = tmp_path / name
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
-
-
-def descendants(pid: int) -> list[int]:
-    children = [int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
-    return children + [d for c in children for d in descendants(c)]
 
 
 def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path):

@@ -38,6 +38,11 @@ from pathlib import Path
 from typing import TypeVar
 
 import serial
+
+try:
+    from termios import error as TermiosError
+except ImportError:  # not POSIX: pyserial does not use termios there
+    TermiosError = OSError
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL, PacketHandler, PortHandler
 from dynamixel_sdk.protocol1_packet_handler import PKT_LENGTH, PKT_PARAMETER0
 
@@ -236,6 +241,7 @@ class Ax12Bus:
         self._lock = threading.Lock()
         self._port: Ax12Port | None = None
         self._torque_ever_enabled = False
+        self._port_lost = False  # a call found the port gone (adapter unplugged): nothing reaches the servos
 
     # --- connection ---------------------------------------------------------------------------
 
@@ -260,11 +266,15 @@ class Ax12Bus:
         self._port = port
 
     def close(self) -> None:
-        """Switch torque off (if this bus ever switched it on or sent goals), then close the port."""
+        """Switch torque off (if this bus ever switched it on or sent goals), then close the port.
+
+        A port already found gone is closed without trying: the call that found it raised
+        BusError then, and whoever ran the servos (the runtime) reports their torque unconfirmed.
+        """
         if self._port is None:
             return
         try:
-            if self._torque_ever_enabled:
+            if self._torque_ever_enabled and not self._port_lost:
                 self.disable_torque_all()  # the last safety net: no servo left holding a pose
         finally:
             self._port.closePort()
@@ -490,8 +500,12 @@ class Ax12Bus:
         with self._lock:
             try:
                 return call(port)
-            except OSError as e:
-                raise BusError(f"{self.port}: lost the serial port ({e}); check the USB cable") from None
+            except (OSError, TermiosError) as e:
+                # pyserial flushes with termios.tcflush, whose error is no OSError: an adapter
+                # unplugged mid-run shows up there first, as (EIO, 'Input/output error').
+                reason = e if isinstance(e, OSError) or not e.args else e.args[-1]
+                self._port_lost = True
+                raise BusError(f"{self.port}: lost the serial port ({reason}); check the USB cable") from None
             finally:
                 # The SDK sets is_using when it sends and clears it only on its own paths; after
                 # an exception here (a KeyboardInterrupt included) every later call would fail

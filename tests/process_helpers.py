@@ -1,0 +1,19 @@
+"""Helpers for tests that reach into the processes a `hexbot` command starts (its emulators, its log writer)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def descendants(pid: int) -> list[int]:
+    """The pids of every process below `pid`, children first."""
+    children = [int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
+    return children + [d for c in children for d in descendants(c)]
+
+
+def command_line(pid: int) -> str:
+    """The process's command line, arguments separated by spaces ("" once it has ended)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
