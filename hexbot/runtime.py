@@ -132,6 +132,7 @@ class Bus(Protocol):
 
 
 GIL_SWITCH_INTERVAL = 0.0005  # s, while a run is on; see Runtime.run
+TORQUE_OFF_ROUNDS = 3  # broadcasts of torque off, each followed by reading back the servos not yet off
 
 
 @dataclass(frozen=True)
@@ -430,20 +431,29 @@ class Runtime:
         return self.rest_pose
 
     def _disable_torque(self, report: RunReport) -> None:
-        """Broadcast torque off (works with a silent servo), then confirm servo by servo."""
-        unconfirmed = []
-        try:
-            self.bus.disable_torque_all()
-        except HexbotError:
-            unconfirmed = list(self.ids)
-        for servo_id in [] if unconfirmed else self.ids:
+        """Broadcast torque off (works with a silent servo), then confirm servo by servo.
+
+        Up to TORQUE_OFF_ROUNDS rounds, each broadcasting again and asking the servos not yet
+        confirmed: one late answer (a noisy cable, a starved computer) must not leave a run
+        reporting torque on, nor one lost broadcast a servo holding its pose.
+        """
+        unconfirmed = list(self.ids)
+        for _ in range(TORQUE_OFF_ROUNDS):
             try:
-                if self.bus.read_register(servo_id, "torque_enable") != 0:
-                    unconfirmed.append(servo_id)
-            except ServoError:
-                unconfirmed.append(servo_id)
+                self.bus.disable_torque_all()
+            except HexbotError:
+                break  # the bus itself is gone: nothing more can be sent
+            unconfirmed = [servo_id for servo_id in unconfirmed if not self._torque_is_off(servo_id)]
+            if not unconfirmed:
+                break
         report.torque_off = not unconfirmed
         report.torque_unconfirmed = unconfirmed
+
+    def _torque_is_off(self, servo_id: int) -> bool:
+        try:
+            return self.bus.read_register(servo_id, "torque_enable") == 0
+        except ServoError:
+            return False
 
 
 @contextmanager

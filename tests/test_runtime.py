@@ -242,6 +242,24 @@ def test_silent_servo_mid_run_keeps_rate_and_stops_after_the_bound():
     assert report.torque_unconfirmed == [9]  # torque off was broadcast; 9 cannot confirm it
 
 
+def test_torque_off_is_asked_again_of_a_servo_whose_answer_was_lost():
+    runtime, bus, clock = make()
+    lost = {7: 2}  # the first two read-backs of servo 7 go unanswered, then it answers again
+    read_register = bus.read_register
+
+    def flaky(servo_id, name):
+        if lost.get(servo_id):
+            lost[servo_id] -= 1
+            raise ServoTimeout(servo_id, "no answer")
+        return read_register(servo_id, name)
+
+    bus.read_register = flaky
+    report = runtime.run(duration=1.0)
+    assert report.torque_off and report.torque_unconfirmed == []
+    # One broadcast a round, three rounds: the third read-back of servo 7 confirmed it.
+    assert [c for c in bus.calls if c == ("torque_all_off",)] == [("torque_all_off",)] * 3
+
+
 def test_persistent_alarm_stops_the_run_with_its_name():
     runtime, bus, clock = make()
     bus.alarm[4] = ("overheating",)
