@@ -168,8 +168,8 @@ class RunReport:
     start_ticks: int = 0
     stop_ticks: int = 0
     missed_deadlines: int = 0
-    tick_jitter_ms: dict[str, float] = field(default_factory=dict)
-    bus_cycle_ms: dict[str, float] = field(default_factory=dict)
+    tick_jitter_ms: dict[str, float] = field(default_factory=lambda: percentiles_ms([]))  # zeros until it ticks
+    bus_cycle_ms: dict[str, float] = field(default_factory=lambda: percentiles_ms([]))
     clamped_ticks: int = 0
     faults: list[FaultRecord] = field(default_factory=list)
     max_temperature_c: float | None = None  # hottest servo seen in the feedback reads

@@ -260,6 +260,19 @@ def test_torque_off_is_asked_again_of_a_servo_whose_answer_was_lost():
     assert [c for c in bus.calls if c == ("torque_all_off",)] == [("torque_all_off",)] * 3
 
 
+def test_a_servo_that_fails_as_torque_comes_on_ends_the_run_with_a_whole_report():
+    runtime, bus, clock = make()
+
+    def refuse(servo_id, name, value):
+        raise ServoTimeout(servo_id, f"servo {servo_id} did not answer")
+
+    bus.write_register = refuse  # the moving speed written before torque on
+    report = runtime.run(duration=1.0)
+    assert report.ended == "error: servo 1 did not answer" and report.failed and report.ticks == 0
+    assert report.tick_jitter_ms == report.bus_cycle_ms == {"p50": 0.0, "p99": 0.0, "max": 0.0}
+    assert report.torque_off and ("torque", True) not in bus.calls
+
+
 def test_persistent_alarm_stops_the_run_with_its_name():
     runtime, bus, clock = make()
     bus.alarm[4] = ("overheating",)
