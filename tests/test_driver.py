@@ -250,10 +250,29 @@ def test_a_silent_servo_times_out_after_retries_plus_one_attempts(default_bus, e
     with pytest.raises(ServoTimeout) as error:
         bus.read_feedback(SERVO)
     assert one_line(error.value) == (
-        f"servo 7 (rear_left.coxa) did not answer on {emulator.device} within 4 ms (3 tries); check power and wiring"
+        f"servo 7 (rear_left.coxa) did not answer on {emulator.device} within 4, 8 and 16 ms (3 tries); "
+        "check power and wiring"
     )
     assert error.value.servo_id == SERVO
     assert (bus.stats.transactions, bus.stats.retries, bus.stats.timeouts) == (3, 2, 3)
+
+
+def test_each_retry_waits_twice_as_long_for_its_reply(default_bus, emulator, monkeypatch):
+    waits = []
+    set_timeout = Ax12Port.setPacketTimeout
+
+    def recording(port, packet_length):
+        waits.append(port.reply_timeout_ms)
+        set_timeout(port, packet_length)
+
+    monkeypatch.setattr(Ax12Port, "setPacketTimeout", recording)
+    emulator.faults.silent.add(SERVO)
+    with pytest.raises(ServoTimeout):
+        default_bus.read_feedback(SERVO)
+    assert waits == [4.0, 8.0, 16.0]
+    waits.clear()
+    default_bus.read_feedback(SERVO - 1, retries=0)  # the next transaction starts from 4 ms again
+    assert waits == [4.0]
 
 
 def test_retries_can_be_overridden_per_read(default_bus, emulator):

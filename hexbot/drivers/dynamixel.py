@@ -204,7 +204,8 @@ class Ax12Bus:
     """A serial bus of AX-12A servos, Protocol 1.0.
 
     Every call is one or a few transactions on the bus, each bounded: at most `retries` + 1
-    attempts of `timeout` seconds (plus wire time) before ServoTimeout or ServoCorrupt.
+    attempts, the first waiting `timeout` seconds for its reply (plus wire time) and each retry
+    twice as long as the one before, then ServoTimeout or ServoCorrupt.
     Transactions never interleave: each runs under the bus's lock. Use the bus as a context
     manager, or open() and close(); close() switches the torque of every servo off if this bus
     ever switched it on or sent goals.
@@ -476,11 +477,19 @@ class Ax12Bus:
 
     def _attempt(self, exchange: Callable[[Ax12Port], tuple[T, int, int]], attempts: int) -> tuple[T, int, int]:
         """Run `exchange` until it succeeds, at most `attempts` times, counting every attempt
-        in `stats`: its last (payload, SDK result, status error byte)."""
+        in `stats`: its last (payload, SDK result, status error byte).
+
+        Each retry waits twice as long for its reply as the attempt before (4, 8, 16 ms by
+        default): a reply late because the computer was busy, or a USB adapter slow to pass it
+        on, gets a second chance that a retry as short as the first would not give it. A servo
+        that is really gone costs 28 ms instead of 12; the 50 Hz loop's reads never retry.
+        """
         for attempt in range(attempts):
             self.stats.transactions += 1
             if attempt:
                 self.stats.retries += 1
+            if self._port is not None:
+                self._port.reply_timeout_ms = self.timeout * 1000.0 * 2 ** attempt
             payload, result, error = self._exchange(exchange)
             if result == COMM_SUCCESS:
                 break
@@ -517,7 +526,7 @@ class Ax12Bus:
         if result == COMM_RX_TIMEOUT:
             return ServoTimeout(
                 servo_id,
-                f"{who} did not answer on {self.port} within {self.timeout * 1000:g} ms ({tries}); "
+                f"{who} did not answer on {self.port} within {_waits(self.timeout, attempts)} ({tries}); "
                 "check power and wiring",
             )
         if result == COMM_TX_FAIL:
@@ -549,6 +558,12 @@ class Ax12Bus:
 
 def _tries(attempts: int) -> str:
     return f"{attempts} {'try' if attempts == 1 else 'tries'}"
+
+
+def _waits(timeout: float, attempts: int) -> str:
+    """How long the attempts waited for a reply, e.g. "4 ms" or "4, 8 and 16 ms" (see _attempt)."""
+    waits = [f"{timeout * 1000 * 2 ** k:g}" for k in range(attempts)]
+    return f"{', '.join(waits[:-1])} and {waits[-1]} ms" if len(waits) > 1 else f"{waits[0]} ms"
 
 
 def _is_integer(value) -> bool:
