@@ -38,16 +38,16 @@ from pathlib import Path
 from typing import TypeVar
 
 import serial
-
-try:
-    from termios import error as TermiosError
-except ImportError:  # not POSIX: pyserial does not use termios there
-    TermiosError = OSError
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL, PacketHandler, PortHandler
 from dynamixel_sdk.protocol1_packet_handler import PKT_LENGTH, PKT_PARAMETER0
 
 from hexbot.drivers import ax12
 from hexbot.errors import BusError, HexbotError, ServoCorrupt, ServoError, ServoTimeout
+
+try:
+    from termios import error as TermiosError
+except ImportError:  # not POSIX: pyserial does not use termios there
+    TermiosError = OSError
 
 USB_SERIAL_DEVICES = Path("/sys/bus/usb-serial/devices")
 """Where Linux lists USB-serial adapters; each has a latency_timer file (ms)."""
@@ -488,9 +488,7 @@ class Ax12Bus:
             self.stats.transactions += 1
             if attempt:
                 self.stats.retries += 1
-            if self._port is not None:
-                self._port.reply_timeout_ms = self.timeout * 1000.0 * 2 ** attempt
-            payload, result, error = self._exchange(exchange)
+            payload, result, error = self._exchange(exchange, self.timeout * 1000.0 * 2 ** attempt)
             if result == COMM_SUCCESS:
                 break
             if result == COMM_RX_TIMEOUT:
@@ -501,12 +499,13 @@ class Ax12Bus:
                 raise BusError(f"{self.port}: dynamixel-sdk: {self._packets.getTxRxResult(result)}")
         return payload, result, error
 
-    def _exchange(self, call: Callable[[Ax12Port], T]) -> T:
-        """Run one SDK call on the port, under the bus lock."""
+    def _exchange(self, call: Callable[[Ax12Port], T], reply_timeout_ms: float) -> T:
+        """Run one SDK call on the port, under the bus lock, waiting up to `reply_timeout_ms` for a reply."""
         port = self._port
         if port is None:
             raise BusError(f"{self.port}: the bus is not open; call open() or use it in a with block")
         with self._lock:
+            port.reply_timeout_ms = reply_timeout_ms  # under the lock: another thread's retry may wait longer
             try:
                 return call(port)
             except (OSError, TermiosError) as e:
