@@ -197,11 +197,10 @@ def cmd_run(args) -> int:
 
     with ExitStack() as stack:
         port = args.port if args.backend == "hardware" else _start_emulator(args, stack, video)
-        names = {j.servo_id: j.name for j in robot.joints}
-        bus = stack.enter_context(Ax12Bus(port, robot.baudrate, names=names))
+        bus = stack.enter_context(Ax12Bus(port, robot.baudrate, names=robot.servo_names))
         _warn_latency_timer(bus)
         imu = _open_imu(args, stack)
-        stability = _StabilityOverWalk(imu) if imu else None
+        stability = _StabilityOverWalk(imu, FAKE_IMU_BODY if args.backend == "fake" else None) if imu else None
         log = _open_log(args, robot, gait, port, imu, stack) if args.log else None
         runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate),
                           on_phase=_tell_each(stability, video), on_tick=log.put if log else None)
@@ -214,8 +213,6 @@ def cmd_run(args) -> int:
     summary.update(backend=args.backend, port=port, robot=robot.source, bus=asdict(bus.stats))
     if stability:
         summary["imu"] = stability.summary(imu)
-        if summary["imu"] and args.backend == "fake":
-            summary["imu"]["body"] = FAKE_IMU_BODY  # so no one reads these figures as the gait's
     if log:
         log.close(summary)
         if log.stats.error or log.stats.dropped:
@@ -304,10 +301,11 @@ class _StabilityOverWalk:
     the indicators are computed in finish(), after the run.
     """
 
-    def __init__(self, imu):
+    def __init__(self, imu, body: str | None = None):
         from hexbot.stability import StabilityRecorder
 
         self.recorder = StabilityRecorder(imu)
+        self.body = body  # what moves an emulated IMU, told beside its figures (None: a real IMU)
         self.result = None
 
     def __call__(self, phase: str) -> None:
@@ -323,7 +321,8 @@ class _StabilityOverWalk:
     def summary(self, imu) -> dict | None:
         if self.result is None:
             return None  # the run stopped before it walked
-        return {**self.result.to_dict(), "device": imu.info.to_dict(), "link": imu.stats.to_dict()}
+        body = {"body": self.body} if self.body else {}
+        return {**self.result.to_dict(), **body, "device": imu.info.to_dict(), "link": imu.stats.to_dict()}
 
 
 def _warn_latency_timer(bus) -> None:
