@@ -81,7 +81,7 @@ def add_servo_parser(sub) -> None:
 def _open_bus(port: str, robot):
     from hexbot.drivers.dynamixel import Ax12Bus
 
-    return Ax12Bus(port, robot.baudrate, names={j.servo_id: j.name for j in robot.joints})
+    return Ax12Bus(port, robot.baudrate, names=robot.servo_names)
 
 
 def cmd_calibrate(args) -> int:

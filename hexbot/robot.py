@@ -85,6 +85,11 @@ class Robot:
     def servo_ids(self) -> tuple[int, ...]:
         return tuple(j.servo_id for j in self.joints)
 
+    @property
+    def servo_names(self) -> dict[int, str]:
+        """Each servo's joint name by servo id, e.g. {7: "rear_left.coxa"} (the bus names servos with it)."""
+        return {j.servo_id: j.name for j in self.joints}
+
     def leg(self, name: str) -> Leg:
         for leg in self.legs:
             if leg.name == name:

@@ -30,7 +30,7 @@ from hexbot.fakes.servo_emulator import ServoEmulator
 from hexbot.robot import default_robot_path, load_robot
 
 ROBOT = load_robot()
-NAMES = {j.servo_id: j.name for j in ROBOT.joints}
+NAMES = ROBOT.servo_names
 REFERENCE = {j.name: reference_angle(j.segment) for j in ROBOT.joints}
 PATIENT = 0.05  # s: a loaded machine can stall the emulator's thread for milliseconds
 TICK = ax12.RAD_PER_TICK

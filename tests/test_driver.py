@@ -28,7 +28,7 @@ from hexbot.robot import load_robot
 
 ROBOT = load_robot()
 IDS = ROBOT.servo_ids
-NAMES = {joint.servo_id: joint.name for joint in ROBOT.joints}
+NAMES = ROBOT.servo_names
 SERVO = 7  # the servo the fault tests pick on: rear_left.coxa
 PATIENT = 0.05  # s: a loaded test machine can stall the emulator's thread for milliseconds
 
