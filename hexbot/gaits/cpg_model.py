@@ -1,6 +1,6 @@
 """The exported CPG: a TorchScript file with a documented step contract, and the gait that runs it.
 
-The step contract of a hexbot CPG file (format "hexbot-cpg", version 1), loadable with
+The step contract of a hexbot CPG file (format "hexbot-cpg", version 2), loadable with
 `torch.jit.load` alone:
 
     initial_state() -> state            the restart state, (1, 4N) float32
@@ -12,7 +12,7 @@ The step contract of a hexbot CPG file (format "hexbot-cpg", version 1), loadabl
 
 and its metadata, attributes of the module:
 
-    format, version      "hexbot-cpg", 1
+    format, version      "hexbot-cpg", 2
     joint_names          the canonical joint order the angles follow
     dt                   the Euler step in model time units
     steps_per_second     Euler steps per second of wall time (the real-time scaling: the model's
