@@ -89,12 +89,20 @@ def test_silent_servo_mid_run_stops_safely_and_names_the_joint(tmp_path):
     assert "TORQUE NOT CONFIRMED OFF on servos [7]" in result.stdout
 
 
+def wait_until_ticking(log_path, timeout: float = 60.0) -> None:
+    """Until a run's log has had its first flushes, its loop is ticking: a fixed sleep is not
+    enough on a loaded machine, where starting the run and its emulators can take seconds."""
+    deadline = time.monotonic() + timeout
+    while not (log_path.exists() and log_path.stat().st_size > 20_000) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def test_sigterm_mid_run_sits_down_and_disables_torque(tmp_path):
-    report_path = tmp_path / "r.json"
+    report_path, log_path = tmp_path / "r.json", tmp_path / "r.mcap"
     process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60",
-                                "--report", str(report_path)], stdout=subprocess.PIPE,
+                                "--report", str(report_path), "--log", str(log_path)], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)  # into the gait phase
+    wait_until_ticking(log_path)
     process.send_signal(signal.SIGTERM)
     stdout, stderr = process.communicate(timeout=30)
     assert process.returncode == 0, stderr
@@ -106,12 +114,12 @@ def test_sigterm_mid_run_sits_down_and_disables_torque(tmp_path):
 
 
 def test_a_servo_bus_lost_mid_run_is_reported_not_a_traceback(tmp_path):
-    report_path = tmp_path / "r.json"
+    report_path, log_path = tmp_path / "r.json", tmp_path / "r.mcap"
     process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60",
-                                "--report", str(report_path)], stdout=subprocess.PIPE,
+                                "--report", str(report_path), "--log", str(log_path)], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(3.0)  # into the gait phase
+        wait_until_ticking(log_path)  # a port lost before the start is another test
         # The servo emulator dies: its pseudo-terminal closes, as a USB adapter unplugged mid-run.
         (servos,) = [pid for pid in descendants(process.pid) if "emulate servos" in command_line(pid)]
         os.kill(servos, signal.SIGKILL)
@@ -128,10 +136,11 @@ def test_a_servo_bus_lost_mid_run_is_reported_not_a_traceback(tmp_path):
     assert sorted(report["torque_unconfirmed"]) == sorted(ROBOT_IDS)
 
 
-def test_a_second_ctrl_c_stops_at_once():
-    process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60"],
+def test_a_second_ctrl_c_stops_at_once(tmp_path):
+    log_path = tmp_path / "r.mcap"
+    process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60", "--log", str(log_path)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
+    wait_until_ticking(log_path)
     process.send_signal(signal.SIGINT)
     time.sleep(0.2)  # within the stop ramp
     process.send_signal(signal.SIGINT)
