@@ -175,6 +175,7 @@ def cmd_run(args) -> int:
     from hexbot.drivers.dynamixel import Ax12Bus
     from hexbot.errors import HexbotError
     from hexbot.gaits import make_gait
+    from hexbot.hardware.ax12_joints import Ax12Joints
     from hexbot.robot import load_robot
     from hexbot.runtime import Runtime, RuntimeConfig, stop_on_signals
 
@@ -202,7 +203,7 @@ def cmd_run(args) -> int:
         imu = _open_imu(args, stack)
         stability = _StabilityOverWalk(imu, FAKE_IMU_BODY if args.backend == "fake" else None) if imu else None
         log = _open_log(args, robot, gait, port, imu, stack) if args.log else None
-        runtime = Runtime(robot, gait, bus, RuntimeConfig(rate=args.rate),
+        runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=args.rate),
                           on_phase=_tell_each(stability, video), on_tick=log.put if log else None)
         with stop_on_signals(runtime):
             report = runtime.run(args.duration, gait_name=args.gait)

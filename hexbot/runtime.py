@@ -1,8 +1,9 @@
 """The gait runtime: a fixed-rate loop that takes a gait to the servos, safely.
 
-Each tick: gait -> joint targets -> safety (clamp to limits, cap joint speed) -> calibration ->
-bus (one SYNC_WRITE of all goals, then a round-robin subset of feedback reads). This is the only
-place where gaits and drivers meet.
+Each tick: gait -> joint targets -> safety (clamp to limits, cap joint speed) -> the hardware
+boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick).
+The runtime speaks joint angles and SI units only; what a servo register or a serial port is, the
+hardware implementation knows.
 
 A run has three phases. start: read the present pose, enable torque, ramp to the gait's first
 pose. gait: step the gait for the requested duration. stop: ramp to the rest pose (sitting on the
@@ -24,9 +25,9 @@ from typing import Callable, Iterator, Protocol, Sequence
 
 import numpy as np
 
-from hexbot.calibration import Calibration
-from hexbot.drivers.ax12 import ALARMS, speed_to_units
-from hexbot.errors import HexbotError, ServoError, ServoTimeout
+from hexbot.errors import HexbotError
+from hexbot.gaits import Gait
+from hexbot.hardware import Hardware, JointRead
 from hexbot.robot import Robot
 from hexbot.safety import SafetyFilter
 
@@ -80,15 +81,6 @@ class RateLoop:
 
 
 @dataclass(frozen=True)
-class ServoRead:
-    """One feedback read of a tick: the servo's Feedback, or the kind of failure ("silent", "corrupt")."""
-
-    servo_id: int
-    feedback: object | None  # hexbot.drivers.dynamixel.Feedback when the servo answered
-    failure: str | None = None
-
-
-@dataclass(frozen=True)
 class TickRecord:
     """One wake-up of the loop, as told to a tick observer (e.g. the telemetry log).
 
@@ -105,34 +97,10 @@ class TickRecord:
     command: np.ndarray | None = None  # joint goals sent, rad, canonical order (after safety)
     clamped: bool = False  # the safety filter changed the target
     bus: float = 0.0  # time spent writing goals and reading feedback
-    reads: tuple[ServoRead, ...] = ()
-
-
-def failure_kind(error: ServoError) -> str:
-    """What a failed read is called in reports: "silent" (no reply) or "corrupt"."""
-    return "silent" if isinstance(error, ServoTimeout) else "corrupt"
-
-
-class Bus(Protocol):
-    """What the runtime needs of a servo bus (hexbot.drivers.dynamixel.Ax12Bus provides it)."""
-
-    def write_goals(self, ids: Sequence[int], angles: Sequence[float]) -> None: ...
-
-    def read_feedback(self, servo_id: int, retries: int | None = None): ...
-
-    def set_torque(self, ids: Sequence[int], enabled: bool) -> None: ...
-
-    def write_register(self, servo_id: int, name: str, value: int) -> None: ...
-
-    def read_register(self, servo_id: int, name: str) -> int: ...
-
-    def disable_torque_all(self) -> None: ...
-
-    stats: object  # counters of transactions, retries, timeouts, corrupt replies
+    reads: tuple[JointRead, ...] = ()
 
 
 GIL_SWITCH_INTERVAL = 0.0005  # s, while a run is on; see Runtime.run
-TORQUE_OFF_ROUNDS = 3  # broadcasts of torque off, each followed by reading back the servos not yet off
 
 
 @dataclass(frozen=True)
@@ -140,7 +108,6 @@ class RuntimeConfig:
     """How the loop runs; the defaults suit an AX-12A hexapod at 50 Hz."""
 
     rate: float = 50.0  # Hz
-    reads_per_tick: int = 6  # feedback reads per tick, round robin: each servo every 3 ticks
     silence_timeout: float = 0.5  # s without a clean reply from a servo before the run stops
     ramp_speed: float = 1.0  # rad/s of the largest joint move in the start and stop ramps
     min_ramp: float = 1.0  # s, the shortest start or stop ramp
@@ -221,18 +188,17 @@ class ServoHealth:
         self.records[key].count += 1
         self.last_kind[servo_id] = kind
 
-    def observe(self, servo_id: int, feedback, error: ServoError | None, t: float, now: float) -> None:
-        if error is not None:
-            self.record(servo_id, failure_kind(error), t)
+    def observe(self, read: JointRead, t: float, now: float) -> None:
+        if read.feedback is None:
+            self.record(read.servo_id, read.failure, t)
             return
-        first = self.max_temperature is None
+        feedback, first = read.feedback, self.max_temperature is None
         self.max_temperature = feedback.temperature if first else max(self.max_temperature, feedback.temperature)
         self.min_voltage = feedback.voltage if first else min(self.min_voltage, feedback.voltage)
-        alarms = [e for e in feedback.errors if e in ALARMS]
-        for alarm in alarms:
-            self.record(servo_id, alarm, t)
-        if not alarms:
-            self.last_clean[servo_id] = now
+        for alarm in read.alarms:
+            self.record(read.servo_id, alarm, t)
+        if not read.alarms:
+            self.last_clean[read.servo_id] = now
 
     def persistent_fault(self, now: float) -> str | None:
         """A one-line reason to stop, or None while every servo is healthy."""
@@ -246,19 +212,17 @@ class ServoHealth:
 
 
 class Runtime:
-    """Runs a gait on a bus once: safe start, fixed-rate gait loop, safe stop. See the module doc."""
+    """Runs a gait on the hardware once: safe start, fixed-rate gait loop, safe stop. See the module doc."""
 
-    def __init__(self, robot: Robot, gait, bus: Bus, config: RuntimeConfig = RuntimeConfig(),
+    def __init__(self, robot: Robot, gait: Gait, hardware: Hardware, config: RuntimeConfig = RuntimeConfig(),
                  clock: Clock | None = None, rest_pose: np.ndarray | None = None,
                  on_phase: Callable[[str], None] | None = None,
                  on_tick: Callable[[TickRecord], None] | None = None):
         self.robot = robot
         self.gait = gait
-        self.bus = bus
+        self.hardware = hardware
         self.config = config
         self.clock = clock or MonotonicClock()
-        self.calibration = Calibration.from_robot(robot)
-        self.ids = list(robot.servo_ids)
         self.period = 1.0 / config.rate
         self.rest_pose = rest_pose
         self.on_phase = on_phase  # told "gait" and "stop" as those phases begin (e.g. to record the IMU)
@@ -267,10 +231,8 @@ class Runtime:
         self.on_tick = on_tick
         self.stop_reason: str | None = None
         self.stopped_on_fault = False
-        self.safety = SafetyFilter(self.calibration.lower, self.calibration.upper,
-                                   robot.max_joint_speed, self.period)
+        self.safety = SafetyFilter.for_robot(robot, self.period)
         self.bus_times: list[float] = []
-        self._next_read = 0
 
     def request_stop(self, reason: str, fault: bool = False) -> None:
         """Ask the run to end: the current phase ends at the next tick and the robot sits down."""
@@ -286,15 +248,14 @@ class Runtime:
         """
         report = RunReport(gait=gait_name, rate_hz=self.config.rate, duration_s=duration)
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        present_servo = self._read_present_servo_angles()
-        present = self.calibration.to_joint(present_servo)
+        present = self.hardware.read_pose()
         # Reader threads share this process (the IMU's): when the loop wakes, it would wait up
         # to the interpreter's switch interval (5 ms) for the GIL. 0.5 ms keeps jitter low.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, GIL_SWITCH_INTERVAL))
         try:
             if self.stop_reason is None:
-                self._enable_torque(present_servo)
+                self._enable_torque(present)
                 self._run_phases(present, duration, report)
             else:  # asked to stop before torque was ever on: leave it off
                 report.ended = self.stop_reason
@@ -302,7 +263,8 @@ class Runtime:
             report.ended, report.failed = f"error: {e}", True
         finally:
             sys.setswitchinterval(switch_interval)
-            self._disable_torque(report)
+            report.torque_unconfirmed = self.hardware.disable_torque()
+            report.torque_off = not report.torque_unconfirmed
             report.cpu_s = round(time.process_time() - cpu0, 3)
             report.wall_s = round(time.perf_counter() - wall0, 3)
             report.peak_rss_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
@@ -379,81 +341,30 @@ class Runtime:
 
         return motion
 
-    def _tick(self, target: np.ndarray, woke: TickRecord, health: ServoHealth | None) -> TickRecord:
-        """Send the goals and read this tick's round-robin share of feedback; returns what was done."""
+    def _tick(self, target: np.ndarray, woke: TickRecord, health: ServoHealth) -> TickRecord:
+        """Send the goals and take this tick's feedback; returns what was done."""
         clamped = self.safety.clamped_ticks
         command = self.safety(target)
-        servo = self.calibration.to_servo(command)
         begin = self.clock.now()
-        self.bus.write_goals(self.ids, servo.tolist())
-        reads = []
-        for _ in range(min(self.config.reads_per_tick, len(self.ids))):
-            servo_id = self.ids[self._next_read]
-            self._next_read = (self._next_read + 1) % len(self.ids)
-            try:
-                feedback, error = self.bus.read_feedback(servo_id, retries=0), None
-            except ServoError as e:
-                feedback, error = None, e
-            health.observe(servo_id, feedback, error, woke.time, self.clock.now())
-            reads.append(ServoRead(servo_id, feedback, failure_kind(error) if error else None))
-        bus = self.clock.now() - begin
-        self.bus_times.append(bus)
-        return replace(woke, command=command, clamped=self.safety.clamped_ticks > clamped, bus=bus,
-                       reads=tuple(reads))
+        reads = tuple(self.hardware.cycle(command))
+        end = self.clock.now()
+        for read in reads:
+            health.observe(read, woke.time, end)
+        self.bus_times.append(end - begin)
+        return replace(woke, command=command, clamped=self.safety.clamped_ticks > clamped, bus=end - begin,
+                       reads=reads)
 
-    def _read_present_servo_angles(self) -> np.ndarray:
-        """Every servo's present position (servo angles); refuses to start if one is missing."""
-        angles, missing = [], []
-        for servo_id in self.ids:
-            try:
-                angles.append(self.bus.read_feedback(servo_id).position)
-            except ServoError:
-                missing.append(self.robot.describe_servo(servo_id))
-        if missing:
-            raise HexbotError(f"cannot start: {', '.join(missing)} did not answer; "
-                              "check power and wiring, then run 'hexbot scan'")
-        return np.array(angles)
-
-    def _enable_torque(self, present_servo: np.ndarray) -> None:
-        # The servos' own speed limit backs up the software cap (a RAM register, not EEPROM).
-        units = speed_to_units(self.robot.max_joint_speed)
-        for servo_id in self.ids:
-            self.bus.write_register(servo_id, "moving_speed", units)
-        # A servo keeps its last goal while limp: one turned by hand since (calibration does
-        # that) would jump back toward it as torque comes on. Hold it where it stands instead.
-        self.bus.write_goals(self.ids, present_servo.tolist())
-        self.bus.set_torque(self.ids, True)
+    def _enable_torque(self, present: np.ndarray) -> None:
+        # The servos' own speed limit backs up the software cap; the joints hold where they
+        # stand as torque comes on (calibration turns them by hand while limp).
+        self.hardware.set_speed_cap(self.robot.max_joint_speed)
+        self.hardware.enable_torque(hold=present)
 
     def _rest(self) -> np.ndarray:
         if self.rest_pose is None:
             from hexbot.kinematics import rest_pose
             self.rest_pose = rest_pose(self.robot)
         return self.rest_pose
-
-    def _disable_torque(self, report: RunReport) -> None:
-        """Broadcast torque off (works with a silent servo), then confirm servo by servo.
-
-        Up to TORQUE_OFF_ROUNDS rounds, each broadcasting again and asking the servos not yet
-        confirmed: one late answer (a noisy cable, a starved computer) must not leave a run
-        reporting torque on, nor one lost broadcast a servo holding its pose.
-        """
-        unconfirmed = list(self.ids)
-        for _ in range(TORQUE_OFF_ROUNDS):
-            try:
-                self.bus.disable_torque_all()
-            except HexbotError:
-                break  # the bus itself is gone: nothing more can be sent
-            unconfirmed = [servo_id for servo_id in unconfirmed if not self._torque_is_off(servo_id)]
-            if not unconfirmed:
-                break
-        report.torque_off = not unconfirmed
-        report.torque_unconfirmed = unconfirmed
-
-    def _torque_is_off(self, servo_id: int) -> bool:
-        try:
-            return self.bus.read_register(servo_id, "torque_enable") == 0
-        except ServoError:
-            return False
 
 
 @contextmanager

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from hexbot.robot import Robot
+
 
 class SafetyFilter:
     """Clamp joint targets to [lower, upper] and limit each joint to max_speed (rad/s)."""
@@ -19,6 +21,12 @@ class SafetyFilter:
         self.max_step = max_speed * period
         self.last: np.ndarray | None = None
         self.clamped_ticks = 0  # ticks on which a limit or the speed cap changed the target
+
+    @classmethod
+    def for_robot(cls, robot: Robot, period: float) -> SafetyFilter:
+        """The robot file's joint limits and speed cap, for a loop ticking every `period` seconds."""
+        return cls(np.array([j.lower for j in robot.joints]), np.array([j.upper for j in robot.joints]),
+                   robot.max_joint_speed, period)
 
     def reset(self, pose: np.ndarray) -> None:
         """Start from the pose the joints are in (clamped to the limits)."""

@@ -259,10 +259,11 @@ class GoalRecorder:
 def walk(rig: Rig, robot, clock: FakeClock) -> tuple[np.ndarray, np.ndarray]:
     """Run the IK gait for 1 s from the reference pose: (physical goals a tick, final physical pose)."""
     from hexbot.gaits import make_gait
+    from hexbot.hardware.ax12_joints import Ax12Joints
     from hexbot.runtime import Runtime
 
     recorder = GoalRecorder(rig.bus)
-    report = Runtime(robot, make_gait("ik", robot), recorder, clock=clock).run(1.0, gait_name="ik")
+    report = Runtime(robot, make_gait("ik", robot), Ax12Joints(robot, recorder), clock=clock).run(1.0, gait_name="ik")
     assert report.ended == "completed" and report.torque_off
     goals = np.array([rig.mounting.joint_angles(g) for g in recorder.goals])
     return goals, np.array(rig.emulator.physical_joint_angles())

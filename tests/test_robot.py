@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from hexbot.calibration import Calibration
+from hexbot.hardware.joint_map import JointMap
 from hexbot.errors import RobotFileError
 from hexbot.robot import default_robot_path, load_robot
 
@@ -28,7 +28,7 @@ def test_default_robot_has_trossen_numbering_in_canonical_order():
 
 def test_calibration_round_trips_and_applies_direction_and_offset():
     robot = load_robot()
-    cal = Calibration.from_robot(robot)
+    cal = JointMap.from_robot(robot)
     angles = np.linspace(-1, 1, 18)
     np.testing.assert_allclose(cal.to_joint(cal.to_servo(angles)), angles)
     tibia = robot.joint_names.index("front_right.tibia")

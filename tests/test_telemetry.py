@@ -1,7 +1,7 @@
 """Run logs: what the writer puts in an MCAP file, that standard readers decode it, that a log cut
 short reads back as truncated, and that the summary from a log is the run's report.
 
-In-process runs use an injected clock and a bus that answers at once (as in test_runtime.py);
+In-process runs use an injected clock and hardware that answers at once (as in test_runtime.py);
 the end-to-end runs, in test_telemetry_cli.py, use the real driver and the emulators.
 """
 
@@ -14,83 +14,56 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from hexbot.calibration import Calibration
-from hexbot.drivers.dynamixel import Feedback
-from hexbot.errors import HexbotError, ServoTimeout
+from fake_hardware import FakeClock, FakeHardware
+from hexbot.errors import HexbotError
+from hexbot.hardware import JointFeedback, JointRead
 from hexbot.robot import load_robot
 from hexbot.runtime import Runtime, RuntimeConfig, TickRecord
+from hexbot.safety import SafetyFilter
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
 from hexbot.telemetry.summary import FROM_TICKS, summarize, tick_figures
 from hexbot.telemetry.writer import TelemetryLog, open_run_log
 
 ROBOT = load_robot()
-CAL = Calibration.from_robot(ROBOT)
+LIMITS = SafetyFilter.for_robot(ROBOT, 0.02)
+STAND = np.tile([0.0, 0.3, -1.6], 6)
 REST = np.tile([0.0, 0.6, -2.2], 6)
 
 
-class Clock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def now(self):
-        return self.t
-
-    def sleep_until(self, deadline):
-        self.t = max(self.t, deadline) + 0.0003
-
-    def spend(self, seconds):
-        self.t += seconds
+def new_clock():
+    return FakeClock(start=1000.0, wake_latency=0.0003)
 
 
-class Bus:
-    """Servos that reach their goals at once and report Feedback as the driver does; servo 7
+class Hardware(FakeHardware):
+    """Joints that reach their goals at once and report figures that differ servo by servo; servo 7
     goes silent from `silent_from` (clock time), servo 9 reports overload from `overload_from`."""
 
     def __init__(self, clock, silent_from=None, overload_from=None):
-        self.clock = clock
-        self.position = dict(zip(ROBOT.servo_ids, CAL.to_servo(np.tile([0.0, 0.3, -1.6], 6))))
-        self.silent_from, self.overload_from = silent_from, overload_from
-        self.stats = None
+        super().__init__(ROBOT, clock, STAND, cost=0.0014)
+        if silent_from is not None:
+            self.fail(7, "silent", at=silent_from)
+        if overload_from is not None:
+            self.fail(9, "overload", at=overload_from)
 
-    def write_goals(self, ids, angles):
-        self.clock.spend(0.0008)
-        self.position.update(zip(ids, angles))
-
-    def read_feedback(self, servo_id, retries=None):
-        self.clock.spend(0.0001)
-        if servo_id == 7 and self.silent_from is not None and self.clock.t >= self.silent_from:
-            raise ServoTimeout(7, "servo 7 did not answer")
-        overload = servo_id == 9 and self.overload_from is not None and self.clock.t >= self.overload_from
-        return Feedback(servo_id, self.position[servo_id], 0.1 * servo_id, -0.05, 12.0 - 0.01 * servo_id,
-                        35.0 + servo_id % 4, ("overload",) if overload else ())
-
-    def set_torque(self, ids, enabled):
-        pass
-
-    def write_register(self, servo_id, name, value):
-        pass
-
-    def read_register(self, servo_id, name):
-        return 0
-
-    def disable_torque_all(self):
-        pass
+    def feedback(self, servo_id, position, flags):
+        return JointFeedback(position, 0.1 * servo_id, -0.05, 12.0 - 0.01 * servo_id, 35.0 + servo_id % 4, flags)
 
 
 class Sway:
     joint_names = ROBOT.joint_names
+    period = 1.0
     params = None
 
     def angles(self, t):
-        return np.clip(np.tile([0.0, 0.3, -1.6], 6) + 0.1 * np.sin(2 * np.pi * t), CAL.lower, CAL.upper)
+        return np.clip(STAND + 0.1 * np.sin(2 * np.pi * t), LIMITS.lower, LIMITS.upper)
 
 
 def logged_run(path, duration=2.0, **faults):
-    """A run on the in-process bus with its log; returns (report dict, log)."""
-    clock = Clock()
+    """A run on the in-process hardware with its log; returns (report dict, log)."""
+    clock = new_clock()
     log = open_run_log(path, ROBOT, "sway", Sway(), rate_hz=50.0, duration_s=duration, backend="test", port="none")
-    runtime = Runtime(ROBOT, Sway(), Bus(clock, **faults), RuntimeConfig(), clock=clock, rest_pose=REST,
+    runtime = Runtime(ROBOT, Sway(), Hardware(clock, **faults), RuntimeConfig(), clock=clock, rest_pose=REST,
                       on_tick=log.put)
     report = runtime.run(duration, gait_name="sway").to_dict()
     report.update(backend="test", port="none", robot=ROBOT.source)
@@ -133,16 +106,16 @@ def test_channels_decode_with_the_ros2_decoder_of_mcap_ros2_support(tmp_path):
     assert first.header.stamp.sec * 10**9 + first.header.stamp.nanosec == message.log_time
     # The joints read on a tick, in joint angles: the servo sits at its goal, so they equal the commands.
     for (_, command), (_, state) in zip(commands[5:10], states[5:10]):
-        assert len(state.name) == RuntimeConfig().reads_per_tick and not state.effort
+        assert len(state.name) == 6 and not state.effort  # the hardware's round-robin share
         for name, position in zip(state.name, state.position):
             assert position == pytest.approx(command.position[ROBOT.joint_names.index(name)])
 
 
 def test_a_log_cut_anywhere_reads_back_as_truncated_up_to_its_last_flush(tmp_path):
-    clock = Clock()
+    clock = new_clock()
     path = tmp_path / "cut.mcap"
     log = open_run_log(path, ROBOT, "sway", Sway(), rate_hz=50.0)
-    runtime = Runtime(ROBOT, Sway(), Bus(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
+    runtime = Runtime(ROBOT, Sway(), Hardware(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
     runtime.run(1.0)
     log.close()
     whole = path.read_bytes()
@@ -192,9 +165,9 @@ def test_put_never_waits_on_a_stalled_writer_and_counts_what_it_drops(tmp_path):
 
 
 def test_a_run_that_dies_alone_leaves_a_closed_log_without_a_report(tmp_path):
-    clock = Clock()
+    clock = new_clock()
     log = open_run_log(tmp_path / "orphan.mcap", ROBOT, "sway", Sway(), rate_hz=50.0)
-    runtime = Runtime(ROBOT, Sway(), Bus(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
+    runtime = Runtime(ROBOT, Sway(), Hardware(clock), RuntimeConfig(), clock=clock, rest_pose=REST, on_tick=log.put)
     runtime.run(0.5)
     import os
 
@@ -215,16 +188,14 @@ def test_tick_records_become_messages_with_honest_units(tmp_path):
 
     convert = TickMessages(ROBOT, TimeBase(epoch_ns=10**18, monotonic=0.0))
     joint = ROBOT.joints[4]
-    feedback = Feedback(joint.servo_id, joint.direction * 0.5 + joint.offset, 2.0, -0.25, 11.9, 41.0, ("overload",))
-    from hexbot.runtime import ServoRead
-
+    feedback = JointFeedback(0.5, 2.0, -0.25, 11.9, 41.0, ("overload",))
     tick = TickRecord("gait", 7, 0.14, 0.14, 0.0002, 1, np.zeros(18), True, 0.003,
-                      (ServoRead(joint.servo_id, feedback), ServoRead(ROBOT.joints[5].servo_id, None, "silent")))
+                      (JointRead(joint.servo_id, feedback), JointRead(ROBOT.joints[5].servo_id, None, "silent")))
     out = {channel.topic: (message, ns) for channel, message, ns, _ in convert(tick)}
     state, ns = out["/joint_states"]
     assert ns == 10**18 + 140_200_000  # the wake-up: deadline + jitter
     assert state["name"] == [joint.name] and state["position"] == [pytest.approx(0.5)]
-    assert state["velocity"] == [pytest.approx(2.0 * joint.direction)] and state["effort"] == []
+    assert state["velocity"] == [pytest.approx(2.0)] and state["effort"] == []
     health, _ = out["/servo_health"]
     assert list(health["result"]) == [0, 1] and list(health["error"]) == [1 << 5, 0]
     assert health["load"][0] == -0.25 and np.isnan(health["voltage"][1])

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hexbot.calibration import Calibration
+from hexbot.hardware.joint_map import JointMap
 from hexbot.errors import HexbotError
 from hexbot.kinematics import body_fk
 from hexbot.robot import Robot
@@ -158,9 +158,9 @@ def calibrated_joint_angles(robot: Robot) -> Callable[[Mapping[int, float]], np.
     The fake robot is built exactly as its description says, so its physical joints are the
     calibration's joint angles; a fake robot mounted otherwise needs another mapping here.
     """
-    calibration = Calibration.from_robot(robot)
+    joint_map = JointMap.from_robot(robot)
     ids = robot.servo_ids
-    return lambda servo_angles: calibration.to_joint(np.array([servo_angles[i] for i in ids]))
+    return lambda servo_angles: joint_map.to_joint(np.array([servo_angles[i] for i in ids]))
 
 
 class TrajectoryRecorder:

@@ -1,6 +1,6 @@
 """Gaits: what turns time into joint angles. This is the one place gaits are named.
 
-A gait is anything with `joint_names` and `angles(t)`; the runtime steps it at a fixed rate and
+A gait is anything with `joint_names`, `period` and `angles(t)`; the runtime steps it at a fixed rate and
 never needs to know which gait it runs. Gaits with heavy dependencies (the TorchScript CPG) are
 imported inside make_gait, so running the IK gait never imports torch.
 """
@@ -25,6 +25,7 @@ class Gait(Protocol):
     """Joint angles as a function of time, in the robot's canonical joint order."""
 
     joint_names: tuple[str, ...]
+    period: float  # s, one gait cycle; what moves with the gait (the fake IMU's sway) takes it from here
 
     def angles(self, t: float) -> np.ndarray:
         """Joint angles (18,), radians, in the order of joint_names, at time t (s)."""

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hexbot.calibration import Calibration
 from hexbot.errors import HexbotError
 from hexbot.gaits.tripod import TripodGait, TripodParams
 from hexbot.robot import Robot
@@ -119,8 +118,7 @@ def record_ik(robot: Robot, gait: TripodParams = TripodParams(), recording: Reco
 
 def _commanded_angles(robot: Robot, gait: TripodGait, dt: float, points: int) -> np.ndarray:
     """The joint angles the runtime would send at each sample, safety filter included."""
-    cal = Calibration.from_robot(robot)
-    safety = SafetyFilter(cal.lower, cal.upper, robot.max_joint_speed, dt)
+    safety = SafetyFilter.for_robot(robot, dt)
     safety.reset(gait.angles(0.0))
     return np.array([safety(gait.angles(k * dt)) for k in range(points)])
 

@@ -1,7 +1,7 @@
 """Joint angles <-> servo angles, from the per-joint calibration in the robot description.
 
 servo angle (rad from the servo's centre) = direction * joint angle + offset, joint by joint in
-canonical order. The driver turns servo angles into ticks; gaits never see either.
+canonical order. The driver turns servo angles into ticks; gaits and the runtime see neither.
 """
 
 from __future__ import annotations
@@ -14,23 +14,19 @@ from hexbot.robot import Robot
 
 
 @dataclass(frozen=True)
-class Calibration:
-    """Vectorized per-joint calibration, arrays in canonical joint order."""
+class JointMap:
+    """The robot file's directions and offsets as arrays in canonical joint order."""
 
     servo_ids: tuple[int, ...]
     direction: np.ndarray
     offset: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
 
     @classmethod
-    def from_robot(cls, robot: Robot) -> "Calibration":
+    def from_robot(cls, robot: Robot) -> JointMap:
         return cls(
             servo_ids=robot.servo_ids,
             direction=np.array([j.direction for j in robot.joints], dtype=float),
             offset=np.array([j.offset for j in robot.joints]),
-            lower=np.array([j.lower for j in robot.joints]),
-            upper=np.array([j.upper for j in robot.joints]),
         )
 
     def to_servo(self, joint_angles: np.ndarray) -> np.ndarray:

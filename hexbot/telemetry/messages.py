@@ -70,13 +70,12 @@ class TickMessages:
             "header": header, "name": self.joint_names, "position": tick.command.tolist(),
             "velocity": [], "effort": []}, ns, tick.index))
         answered = [r for r in tick.reads if r.feedback is not None]
-        joints = [self.joint_of[r.servo_id] for r in answered]
         # Effort stays empty: an AX-12A reports its drive level (Present Load), not a torque; the
         # load is in /servo_health as the fraction it is.
         out.append((schemas.JOINT_STATES, {
-            "header": header, "name": [j.name for j in joints],
-            "position": [(r.feedback.position - j.offset) * j.direction for r, j in zip(answered, joints)],
-            "velocity": [r.feedback.speed * j.direction for r, j in zip(answered, joints)],
+            "header": header, "name": [self.joint_of[r.servo_id].name for r in answered],
+            "position": [r.feedback.position for r in answered],
+            "velocity": [r.feedback.speed for r in answered],
             "effort": []}, ns, tick.index))
         fb = [r.feedback for r in tick.reads]
         out.append((schemas.SERVO_HEALTH_CHANNEL, {
@@ -84,7 +83,7 @@ class TickMessages:
             "id": bytes(r.servo_id for r in tick.reads),
             "name": [self.joint_of[r.servo_id].name for r in tick.reads],
             "result": bytes(schemas.RESULT_CODES[r.failure] for r in tick.reads),
-            "error": bytes(encode_errors(f.errors) if f is not None else 0 for f in fb),
+            "error": bytes(encode_errors(f.flags) if f is not None else 0 for f in fb),
             "voltage": [f.voltage if f is not None else NAN for f in fb],
             "temperature": [f.temperature if f is not None else NAN for f in fb],
             "load": [f.load if f is not None else NAN for f in fb]}, ns, tick.index))

@@ -120,11 +120,11 @@ uint8[] result         # 0 answered, 1 silent (no reply), 2 corrupt reply
 uint8[] error          # status error bits: 0 input voltage, 1 angle limit, 2 overheating, 3 range, 4 checksum, 5 overload, 6 instruction
 float64[] voltage      # V (NaN without a reply)
 float64[] temperature  # degrees C (NaN without a reply)
-float64[] load         # Present Load, signed fraction of the maximum torque, -1..1: the drive level, not a measured torque
+float64[] load         # Present Load, signed fraction of the maximum torque, -1..1, positive toward increasing joint angle: the drive level, not a measured torque
 """ + _HEADER
 
 RESULT_CODES = {None: 0, "silent": 1, "corrupt": 2}
-"""ServoHealth.result: how a read ended (runtime.ServoRead.failure)."""
+"""ServoHealth.result: how a read ended (hardware.JointRead.failure)."""
 RESULT_NAMES = {code: name for name, code in RESULT_CODES.items()}
 
 

@@ -10,7 +10,8 @@ has none, and its IMU indicators are computed from the logged samples of the wal
 
 from __future__ import annotations
 
-from hexbot.drivers.ax12 import ALARMS, decode_errors
+from hexbot.drivers.ax12 import decode_errors
+from hexbot.hardware import ALARMS
 from hexbot.runtime import FaultRecord, percentiles_ms
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import RunLog

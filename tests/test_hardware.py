@@ -1,0 +1,172 @@
+"""The hardware boundary on AX-12A servos: Ax12Joints over the real driver and the servo emulator.
+
+What the runtime is promised (hexbot.hardware.Hardware) is checked here in joint terms: the
+calibration applied both ways, the round-robin reads, named alarms, torque on holding the pose,
+torque off confirmed in rounds. The runtime's own rules are in test_runtime.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hexbot.drivers import ax12
+from hexbot.drivers.dynamixel import Ax12Bus
+from hexbot.errors import BusError, HexbotError, ServoTimeout
+from hexbot.fakes.plant import KinematicPlant
+from hexbot.fakes.servo_emulator import ServoEmulator
+from hexbot.hardware import ALARMS
+from hexbot.hardware.ax12_joints import TORQUE_OFF_ROUNDS, Ax12Joints
+from hexbot.hardware.joint_map import JointMap
+from hexbot.robot import load_robot
+
+ROBOT = load_robot()
+IDS = list(ROBOT.servo_ids)
+MAP = JointMap.from_robot(ROBOT)
+PATIENT = 0.05  # s: a loaded test machine can stall the emulator's thread for milliseconds
+STAND = np.tile([0.1, 0.3, -1.6], 6)  # joint angles, rad: every servo off its centre, mirrored ones too
+
+
+@pytest.fixture
+def emulator():
+    servo_angles = dict(zip(IDS, MAP.to_servo(STAND)))
+    with ServoEmulator(IDS, plant=KinematicPlant(IDS, servo_angles)) as emulator:
+        yield emulator
+
+
+@pytest.fixture
+def bus(emulator):
+    with Ax12Bus(emulator.device, timeout=PATIENT, names=ROBOT.servo_names, echo=False) as bus:
+        yield bus
+
+
+def joint(name: str) -> int:
+    return ROBOT.joint_names.index(name)
+
+
+def test_the_present_pose_is_in_joint_angles(bus):
+    pose = Ax12Joints(ROBOT, bus).read_pose()
+    np.testing.assert_allclose(pose, STAND, atol=ax12.RAD_PER_TICK)
+
+
+def test_a_servo_that_does_not_answer_is_named_and_nothing_is_enabled(bus, emulator):
+    emulator.faults.silent.add(7)
+    with pytest.raises(HexbotError, match=r"cannot start: servo 7 \(rear_left.coxa\) did not answer"):
+        Ax12Joints(ROBOT, bus).read_pose()
+    assert {emulator.read_register(i, "torque_enable") for i in IDS} == {0}
+
+
+def test_torque_comes_on_holding_the_given_pose_at_the_capped_speed(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus)
+    joints.set_speed_cap(ROBOT.max_joint_speed)
+    hold = STAND + 0.05
+    joints.enable_torque(hold)
+    for i, servo_id in enumerate(IDS):
+        assert emulator.read_register(servo_id, "torque_enable") == 1
+        assert emulator.read_register(servo_id, "moving_speed") == ax12.speed_to_units(ROBOT.max_joint_speed)
+        assert emulator.read_register(servo_id, "goal_position") == ax12.angle_to_ticks(MAP.to_servo(hold)[i])
+
+
+def test_a_cycle_sends_every_goal_and_reads_a_round_robin_share_in_joint_terms(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus, reads_per_tick=6)
+    goals = STAND - 0.02
+    reads = [joints.cycle(goals) for _ in range(4)]
+    for i, servo_id in enumerate(IDS):
+        assert emulator.read_register(servo_id, "goal_position") == ax12.angle_to_ticks(MAP.to_servo(goals)[i])
+    order = [r.servo_id for tick in reads for r in tick]
+    assert order == IDS + IDS[:6]  # each servo every third tick, in the robot's order
+    for read in reads[0] + reads[1] + reads[2]:
+        assert read.failure is None and read.alarms == ()
+        i = IDS.index(read.servo_id)
+        # Torque is off, so the joints stay where they stood: the reads give the standing pose,
+        # in joint angles, through the mirrored servos too.
+        assert read.feedback.position == pytest.approx(STAND[i], abs=ax12.RAD_PER_TICK)
+        assert read.feedback.voltage > 6 and read.feedback.temperature > 0
+
+
+def test_failed_reads_and_alarms_are_named_not_raised(bus, emulator):
+    emulator.faults.silent.add(IDS[0])
+    emulator.faults.corrupt.add(IDS[1])
+    emulator.faults.errors[IDS[2]] = {"overheating"}
+    reads = Ax12Joints(ROBOT, bus, reads_per_tick=3).cycle(STAND)
+    assert [(r.servo_id, r.feedback, r.failure) for r in reads[:2]] == [(IDS[0], None, "silent"),
+                                                                        (IDS[1], None, "corrupt")]
+    assert reads[2].failure is None and reads[2].alarms == ("overheating",)
+
+
+def test_feedback_speed_and_load_turn_with_the_joint_not_the_servo(bus):
+    class Moving:
+        """A bus whose servos all report the same motion in servo terms."""
+
+        def __init__(self, bus):
+            self.bus = bus
+
+        def read_feedback(self, servo_id, retries=None):
+            from dataclasses import replace
+
+            return replace(self.bus.read_feedback(servo_id, retries), speed=0.5, load=0.25)
+
+        def __getattr__(self, name):
+            return getattr(self.bus, name)
+
+    reads = Ax12Joints(ROBOT, Moving(bus), reads_per_tick=18).cycle(STAND)
+    for read in reads:
+        direction = ROBOT.joint_for_servo(read.servo_id).direction
+        assert (read.feedback.speed, read.feedback.load) == (0.5 * direction, 0.25 * direction)
+    assert {ROBOT.joint_for_servo(r.servo_id).direction for r in reads} == {1, -1}  # both kinds seen
+
+
+def test_torque_off_is_confirmed_by_every_servo(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus)
+    joints.enable_torque(STAND)
+    assert joints.disable_torque() == []
+    assert {emulator.read_register(i, "torque_enable") for i in IDS} == {0}
+
+
+def test_a_silent_servo_cannot_confirm_torque_off(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus)
+    joints.enable_torque(STAND)
+    emulator.faults.silent.add(7)
+    assert joints.disable_torque() == [7]
+
+
+class Counting:
+    """A bus that counts torque-off broadcasts and can lose read-back answers or the port."""
+
+    def __init__(self, bus, lost_answers=None, port_gone=False):
+        self.bus = bus
+        self.lost = dict(lost_answers or {})
+        self.port_gone = port_gone
+        self.broadcasts = 0
+
+    def disable_torque_all(self):
+        if self.port_gone:
+            raise BusError("/dev/ttyUSB0: lost the serial port (Input/output error); check the USB cable")
+        self.broadcasts += 1
+        self.bus.disable_torque_all()
+
+    def read_register(self, servo_id, name):
+        if self.lost.get(servo_id):
+            self.lost[servo_id] -= 1
+            raise ServoTimeout(servo_id, "no answer")
+        return self.bus.read_register(servo_id, name)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+def test_torque_off_is_asked_again_of_a_servo_whose_answer_was_lost(bus):
+    counting = Counting(bus, lost_answers={7: TORQUE_OFF_ROUNDS - 1})
+    joints = Ax12Joints(ROBOT, counting)
+    joints.enable_torque(STAND)
+    assert joints.disable_torque() == []
+    assert counting.broadcasts == TORQUE_OFF_ROUNDS  # one a round: the last read-back of servo 7 confirmed it
+
+
+def test_a_lost_bus_leaves_every_servo_unconfirmed_without_raising(bus):
+    joints = Ax12Joints(ROBOT, Counting(bus, port_gone=True))
+    assert joints.disable_torque() == IDS
+
+
+def test_the_boundary_names_the_alarms_the_driver_reports():
+    assert ALARMS == ax12.ALARMS
