@@ -152,6 +152,22 @@ class RunReport:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def summary_line(self, end_known: bool = True) -> str:
+        """The line `hexbot run` prints, and `hexbot report` prints again from the run's log.
+
+        A log cut short holds the ticks but not the run's end: with `end_known` False the CPU
+        time and torque off, which only the end tells, are said to be missing instead.
+        """
+        j, b = self.tick_jitter_ms, self.bus_cycle_ms
+        faults = f", {sum(f.count for f in self.faults)} faults" if self.faults else ""
+        line = (f"{self.ended}: {self.ticks} ticks at {self.rate_hz:g} Hz, {self.missed_deadlines} missed deadlines, "
+                f"jitter p99 {j['p99']:.3f} ms, bus p99 {b['p99']:.3f} ms{faults}")
+        if not end_known:
+            return f"{line}; CPU time and torque off: not in the log"
+        torque = "torque off" if self.torque_off else (
+            f"TORQUE NOT CONFIRMED OFF on servos {self.torque_unconfirmed}: switch the servo power off")
+        return f"{line}, CPU {100 * self.cpu_s / max(self.wall_s, 1e-9):.0f}%; {torque}"
+
 
 def percentiles_ms(samples: Sequence[float]) -> dict[str, float]:
     """p50, p99 and max of durations in seconds, in milliseconds."""

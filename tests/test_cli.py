@@ -38,6 +38,21 @@ def test_help_lists_the_commands():
         assert command in result.stdout
 
 
+def test_the_whole_command_line_is_built_without_a_heavy_import():
+    # `hexbot --help` must answer at once on the robot's small computer.
+    code = ("import sys; from hexbot.cli import build_parser; build_parser(); "
+            "print([m for m in ('numpy', 'torch', 'cv2', 'serial', 'dynamixel_sdk', 'mcap') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "[]", out.stderr
+
+
+def test_run_offers_every_backend_the_assembly_knows():
+    from hexbot.assembly import BACKENDS
+    from hexbot.cli.run import BACKEND_NAMES
+
+    assert set(BACKEND_NAMES) == set(BACKENDS)
+
+
 def test_ik_run_on_the_fake_robot_walks_and_ends_with_torque_off(tmp_path):
     report_path = tmp_path / "r.json"
     # Run in-process in a child so we can also see which modules the run imported.
@@ -187,6 +202,9 @@ def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
     (["run", "--duration", "-3"], "must be positive"),
     (["run", "--fault", "melt:3"], "melt:3"),
     (["run", "--report", "/hexbot-no-such-dir/r.json"], "no such directory"),
+    (["run", "--port", "/dev/ttyUSB0"], "need --backend hardware"),  # the default backend is the fake one
+    (["run", "--backend", "hardware", "--port", "/dev/ttyUSB0", "--video", "walk.mp4"], "films the fake robot"),
+    (["run", "--backend", "hardware", "--port", "/dev/ttyUSB0", "--fault", "silent:7"], "--backend fake only"),
     (["scan", "--port", "/dev/hexbot-no-such-port"], "/dev/hexbot-no-such-port"),
     (["dance"], "invalid choice"),
 ])

@@ -19,7 +19,7 @@ from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point
 from hexbot.gaits.cpg_eval import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
 from hexbot.gaits.cpg_train import (PhaseConfig, Progress, TrainConfig, _restart, _share_unit, _window_rmse,
-                                    calibrate_frequency, cmd_train, fit, fit_readout, initial_coupling, leg_copies,
+                                    calibrate_frequency, fit, fit_readout, initial_coupling, leg_copies,
                                     measured_period, tie_leg_copies, train_unit, window_states)
 from hexbot.gaits.ik_dataset import record_ik
 from hexbot.robot import load_robot
@@ -197,6 +197,8 @@ def test_measured_period_of_a_unit_scaled_to_the_gait_frequency():
 
 
 def test_cmd_train_refuses_a_missing_dataset_and_a_bad_out_directory(tmp_path):
+    from hexbot.cli.train import cmd_train
+
     def args(**kw):
         base = dict(dataset=tmp_path / "missing.npz", out=tmp_path / "m.pt", seed=0, figures=None, quiet=True)
         return argparse.Namespace(**{**base, **kw})

@@ -13,7 +13,6 @@ import math
 import os
 import select
 import struct
-import sys
 import time
 
 import pytest
@@ -248,23 +247,8 @@ def test_sway_produces_the_documented_variances():
 
 # --- command line -------------------------------------------------------------------------------
 
-# What `hexbot emulate imu` will run once hexbot.cli wires it: add_arguments, serve, and the CLI's
-# way with a HexbotError (one line on stderr, exit code 2).
-SERVE = """
-import argparse, sys
-from hexbot.errors import HexbotError
-from hexbot.fakes import imu_emulator
-parser = argparse.ArgumentParser()
-imu_emulator.add_arguments(parser)
-try:
-    sys.exit(imu_emulator.serve(parser.parse_args(sys.argv[1:])))
-except HexbotError as e:
-    sys.exit(f"hexbot: {e}")
-"""
-
-
 def test_serve_prints_the_device_first_and_exits_0_on_sigterm():
-    with EmulatorProcess("imu", ["--baudrate", "921600", "--fault", "flip:0.01"], command=[sys.executable, "-c", SERVE]) as child:
+    with EmulatorProcess("imu", ["--baudrate", "921600", "--fault", "flip:0.01"]) as child:
         assert child.device.startswith("/dev/") and os.path.exists(child.device)
         wire = Wire(child.device, 921_600)
         assert wire.until(Mid.MTDATA2) is not None
@@ -282,22 +266,11 @@ def test_bad_options_are_one_line_errors():
 
 
 def test_a_child_that_fails_to_start_is_reported_with_its_stderr():
-    with pytest.raises(HexbotError, match="exited with code 1 before giving its device path: hexbot: bad IMU fault"):
-        with EmulatorProcess("imu", ["--fault", "nope"], command=[sys.executable, "-c", SERVE]):
+    with pytest.raises(HexbotError, match="exited with code 2 before giving its device path: hexbot: bad IMU fault"):
+        with EmulatorProcess("imu", ["--fault", "nope"]):
             pass
 
 
-def _cli_has_emulate_imu() -> bool:
-    from hexbot.cli import build_parser
-
-    try:
-        build_parser().parse_args(["emulate", "imu"])
-    except SystemExit:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _cli_has_emulate_imu(), reason="hexbot emulate imu is not wired into hexbot.cli yet")
 def test_hexbot_emulate_imu_through_the_real_command():
     with EmulatorProcess("imu", ["--idle"]) as child:
         wire = Wire(child.device)

@@ -75,7 +75,7 @@ def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
 
 
 def test_a_run_that_never_walks_films_nothing_and_says_so(tmp_path):
-    video = RunVideo.prepare("fake", tmp_path / "walk.mp4", None)
+    video = RunVideo.prepare(tmp_path / "walk.mp4", None)
     video("stop")  # a run stopped during its start ramp: the stop phase came, the walk never did
     assert video.render() == [f"no video: the run stopped before it walked (body trajectory in {video.trajectory_path})"]
     assert not (tmp_path / "walk.mp4").exists()

@@ -7,7 +7,6 @@ the end-to-end runs, in test_telemetry_cli.py, use the real driver and the emula
 
 from __future__ import annotations
 
-import threading
 
 import numpy as np
 import pytest

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
 
 import numpy as np
@@ -16,7 +15,7 @@ from hexbot.errors import HexbotError
 from hexbot.drivers.camera import ImageFolderSource
 from hexbot.fakes.synthetic_camera import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera,
                                            TagOnRobot, Waypoints, read_truth)
-from hexbot.camera_cli import add_track_arguments
+from hexbot.cli.camera import add_track_arguments
 from hexbot.tracking import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
                              VelocityWindow, find_gaps, pose_candidates, refine_corners, track, window_velocities)
 
@@ -340,16 +339,6 @@ def test_track_command_errors_are_one_line(video, tmp_path, case, expected):
     with pytest.raises(HexbotError) as e:
         _run_track(["--source", str(source), "--camera", str(camera), "--tag-id", tag, "--tag-size", "0.08"])
     assert expected in str(e.value) and "\n" not in str(e.value)
-
-
-def test_the_command_module_imports_neither_opencv_nor_numpy():
-    # hexbot/cli.py builds its parser from hexbot.camera_cli: `hexbot run` must not pay for cv2.
-    code = ("import sys, argparse; from hexbot import camera_cli; "
-            "camera_cli.add_track_arguments(argparse.ArgumentParser()); "
-            "camera_cli.add_calibrate_camera_arguments(argparse.ArgumentParser()); "
-            "print([m for m in ('cv2', 'numpy') if m in sys.modules])")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.stdout.strip() == "[]", out.stderr
 
 
 def test_plot_without_matplotlib_is_a_one_line_error(video, monkeypatch):

@@ -353,22 +353,17 @@ def test_recorder_measures_the_sway_of_the_emulated_body():
 
 
 def test_hexbot_imu_prints_the_device_and_a_stream_summary(capsys):
-    import argparse
     import json
 
-    from hexbot.imu_cli import add_imu_arguments, cmd_imu
+    from hexbot.cli import main
 
-    parser = argparse.ArgumentParser()
-    add_imu_arguments(parser)
     with ImuEmulator(baudrate=FAST) as emulator:
-        args = parser.parse_args(["--port", emulator.device, "--baudrate", str(FAST), "--rate", "400",
-                                  "--duration", "0.3", "--json"])
-        assert cmd_imu(args) == 0
+        assert main(["imu", "--port", emulator.device, "--baudrate", str(FAST), "--rate", "400",
+                     "--duration", "0.3", "--json"]) == 0
         result = json.loads(capsys.readouterr().out)
         assert result["product_code"] == PRODUCT_CODE and result["device_id"] == f"{DEVICE_ID:08X}"
         assert result["stream"]["dropped_samples"] == 0 and result["stream"]["samples"] > 10
         assert result["stream"]["sample_rate_hz"] == pytest.approx(400)
-        text_args = parser.parse_args(["--port", emulator.device, "--baudrate", str(FAST), "--duration", "0.2"])
-        assert cmd_imu(text_args) == 0
+        assert main(["imu", "--port", emulator.device, "--baudrate", str(FAST), "--duration", "0.2"]) == 0
         text = capsys.readouterr().out
     assert text.startswith(f"{PRODUCT_CODE} (device id {DEVICE_ID:08X}") and "dropped" in text

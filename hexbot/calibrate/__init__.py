@@ -2,6 +2,6 @@
 the robot file (robot_file.py), checking the robot against it (check.py), the servos' EEPROM
 settings and IDs (eeprom.py), and the unattended form of the session (answers.py).
 
-The `hexbot calibrate` and `hexbot servo` commands are in hexbot/calibrate_cli.py; nothing in
-this package prompts.
+The `hexbot calibrate` and `hexbot servo` commands are in hexbot/cli/calibrate.py and
+hexbot/cli/servo.py; nothing in this package prompts.
 """

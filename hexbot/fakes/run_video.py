@@ -78,13 +78,10 @@ class RunVideo:
     walk_end: float | None = None
 
     @classmethod
-    def prepare(cls, backend: str, path: Path | None, camera: Path | None) -> RunVideo:
+    def prepare(cls, path: Path | None, camera: Path | None) -> RunVideo:
         """Check the options before anything moves; one-line HexbotErrors for what a user can fix."""
         if path is None:
             raise HexbotError("--camera applies to --video only")
-        if backend != "fake":
-            raise HexbotError("--video films the fake robot: it needs --backend fake "
-                              "(film a real robot with a camera and 'hexbot track')")
         if path.suffix.lower() not in CODECS:
             raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
         if not path.parent.is_dir():

@@ -38,7 +38,6 @@ frequency and nothing else (see CPGNetwork.scale_time).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import sys
 import time
@@ -54,8 +53,7 @@ from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import (PERIOD, STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, UnitParams,
                               euler_step, frequency_penalty, max_coupling, merge_legs, oscillation_period, random_init,
                               refit_readout)
-from hexbot.gaits.cpg_eval import (JOINTS_PER_LEG, LEGS, Evaluation, FreeRun, PeriodicTarget, evaluate, free_run,
-                                   write_figures)
+from hexbot.gaits.cpg_eval import JOINTS_PER_LEG, LEGS, Evaluation, FreeRun, PeriodicTarget, evaluate, free_run
 from hexbot.gaits.ik_dataset import IkDataset
 
 RMSPROP_ALPHA = 0.99
@@ -776,7 +774,7 @@ def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
     return result
 
 
-# --- export and the command ----------------------------------------------------------------------
+# --- export ----------------------------------------------------------------------------------
 
 
 DIGEST_STEPS = 2000
@@ -810,35 +808,3 @@ def output_digest(model, steps: int) -> str:
         state, angles = model(state)
         digest.update(angles.detach().contiguous().numpy().tobytes())
     return digest.hexdigest()
-
-
-def cmd_train(args) -> int:
-    """`hexbot train`: train phases (a)-(c), write the model, its report and, if asked, the figures."""
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        raise HexbotError(f"--out {out}: no such directory {out.parent}")
-    if args.figures is not None and not Path(args.figures).is_dir():
-        raise HexbotError(f"--figures {args.figures}: no such directory")
-    dataset = IkDataset.load(args.dataset)
-    config = TrainConfig()
-    body, report = train(dataset, args.seed, config, progress=not getattr(args, "quiet", False))
-    export_model(body, dataset, report, out, config)
-    out.with_suffix(".json").write_text(json.dumps(report.to_dict(), indent=1) + "\n")
-    if args.figures is not None:
-        run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1])
-        write_figures(run, PeriodicTarget.from_signals(dataset.signals), dataset.joint_names, args.figures,
-                      window=(config.warmup_periods, config.warmup_periods + 2))
-    print(summary(report, out))
-    return 0
-
-
-def summary(report: TrainingReport, out: Path) -> str:
-    """A few lines: per-phase figures, and every target missed."""
-    lines = [f"{out}: trained in {report.seconds:.0f} s (seed {report.seed})"]
-    for phase in report.phases:
-        lines.append(f"  {phase.name:<5} {phase.seconds:6.1f} s  window rmse {phase.window_rmse_start:.4f} -> "
-                     f"{phase.window_rmse_end:.4f}  free-run rmse {phase.evaluation['rmse']:.4f}")
-    missed = [name for name, t in report.targets.items() if not t["met"]]
-    lines.append("  all targets met" if not missed else "  targets missed: " + ", ".join(
-        f"{name} {report.targets[name]['value']:.4g} > {report.targets[name]['limit']:g}" for name in missed))
-    return "\n".join(lines)

@@ -1,9 +1,4 @@
-"""`hexbot imu`: what the IMU is, and a summary of its stream.
-
-Wired into hexbot.cli with `add_imu_arguments(sub.add_parser("imu", ...))` and
-`set_defaults(handler=cmd_imu)`. Heavy imports (pyserial, numpy) happen inside cmd_imu, like the
-other commands, so `hexbot --help` stays quick.
-"""
+"""`hexbot imu`: what the IMU is, and a summary of its stream."""
 
 from __future__ import annotations
 
@@ -11,16 +6,19 @@ import argparse
 import json
 import time
 
+from hexbot.cli.options import EXIT_OK, add_port, non_negative_float
 
-def add_imu_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of `hexbot imu`."""
-    parser.add_argument("--port", required=True, help="serial port of the MTi, e.g. /dev/ttyUSB1")
-    parser.add_argument("--baudrate", type=int, default=115_200, help="line speed (default: 115200)")
+
+def register(commands) -> None:
+    parser = commands.add_parser("imu", help="what the XSens MTi on a port is, and a summary of its stream")
+    add_port(parser, "the MTi", "/dev/ttyUSB1")
+    parser.add_argument("--baudrate", type=int, default=115_200, help="line speed (default: 115200, the MTi-30's)")
     parser.add_argument("--rate", type=float, default=100.0,
                         help="samples per second, a divisor of 400 that the baud rate carries (default: 100)")
-    parser.add_argument("--duration", type=_non_negative, default=2.0,
+    parser.add_argument("--duration", type=non_negative_float, default=2.0,
                         help="seconds of stream to summarise; 0 prints the device info only (default: 2)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of text")
+    parser.set_defaults(handler=cmd_imu)
 
 
 def cmd_imu(args: argparse.Namespace) -> int:
@@ -44,7 +42,7 @@ def cmd_imu(args: argparse.Namespace) -> int:
             result["link"] = {"corrupt_frames": stats.parser["bad_checksum"] + stats.parser["bad_length"]
                               + stats.parser["bad_content"], "device_errors": stats.device_errors}
     print(json.dumps(result, indent=2) if args.json else _text(result))
-    return 0
+    return EXIT_OK
 
 
 def _text(result: dict) -> str:
@@ -64,13 +62,3 @@ def _text(result: dict) -> str:
 
 def _num(value) -> str:
     return "-" if value is None else f"{value:.3g}"
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {text}")
-    return value

@@ -1,13 +1,14 @@
 """The log commands: `hexbot report FILE.mcap` and `hexbot plot FILE.mcap`.
 
-Light at import time (argparse only), like hexbot.camera_cli: mcap and matplotlib are imported
-when a command runs, so `hexbot --help` stays fast.
+mcap and matplotlib are imported when a command runs, so `hexbot --help` stays fast.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+from hexbot.cli.options import EXIT_OK
 
 REPORT_HELP = "summarize a run log (.mcap): the run report's figures, recomputed from the log"
 REPORT_DESCRIPTION = (
@@ -22,6 +23,11 @@ PLOT_DESCRIPTION = (
     "the tracked path and speed (logs of 'hexbot track --log'), and the loop's tick jitter.")
 
 
+def register(commands) -> None:
+    add_report_arguments(commands.add_parser("report", help=REPORT_HELP, description=REPORT_DESCRIPTION))
+    add_plot_arguments(commands.add_parser("plot", help=PLOT_HELP, description=PLOT_DESCRIPTION))
+
+
 def add_report_arguments(parser) -> None:
     parser.add_argument("log", type=Path, metavar="FILE.mcap", help="run log from 'hexbot run --log'")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON (the run report's layout)")
@@ -30,7 +36,6 @@ def add_report_arguments(parser) -> None:
 
 def cmd_report(args) -> int:
     """`hexbot report`: the run's summary from its log."""
-    from hexbot.cli import _summary_line
     from hexbot.runtime import FaultRecord, RunReport
     from hexbot.telemetry.reader import read_log
     from hexbot.telemetry.summary import SUMMARY_TOPICS, disagreements, summarize
@@ -41,13 +46,11 @@ def cmd_report(args) -> int:
     summary = summarize(log)
     if args.json:
         print(json.dumps(summary, indent=2))
-        return 0
+        return EXIT_OK
     fields = {k: v for k, v in summary.items() if k in RunReport.__dataclass_fields__ and v is not None}
     fields["faults"] = [FaultRecord(**f) for f in summary["faults"]]
-    line = _summary_line(RunReport(**fields))
-    if log.report is None:  # how the run ended, its CPU time and torque off are told at its end only
-        line = line.split(", CPU")[0] + "; CPU time and torque off: not in the log"
-    print(line)
+    # How the run ended, its CPU time and torque off are told at its end only.
+    print(RunReport(**fields).summary_line(end_known=log.report is not None))
     _print_contents(log)
     run = log.run
     gait = run.get("gait_params") or (f"model {run.get('model')} sha256 {run.get('model_sha256')}"
@@ -67,7 +70,7 @@ def cmd_report(args) -> int:
         print(f"warning: the run dropped {written['dropped']} records its log's writer fell too far behind to take")
     for line in disagreements(log):
         print(f"warning: {line}")
-    return 0
+    return EXIT_OK
 
 
 def _print_contents(log) -> None:
@@ -88,11 +91,11 @@ def _report_track(log, as_json: bool) -> int:
     summary = {k: v for k, v in log.report.items() if k != "log"}
     if as_json:
         print(json.dumps(summary, indent=2))
-        return 0
+        return EXIT_OK
     fields = {**summary, "gaps": [Gap(g["start"], g["end"], g["frames"]) for g in summary["gaps"]]}
     print("\n".join(TrialSummary(**fields).lines()))
     _print_contents(log)
-    return 0
+    return EXIT_OK
 
 
 def add_plot_arguments(parser) -> None:
@@ -116,4 +119,4 @@ def cmd_plot(args) -> int:
     log = read_log(args.log)
     for path in plot_log(log, args.out, window=args.window):
         print(path)
-    return 0
+    return EXIT_OK

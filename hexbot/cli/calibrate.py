@@ -1,15 +1,7 @@
-"""The servo calibration commands: `hexbot calibrate` and `hexbot servo setup|set-id`.
+"""`hexbot calibrate`: the servos' zero offsets, directions and ranges, or `--check` of the robot.
 
-Light at import (argparse only), so hexbot/cli.py can build its parser from it; the work is in
-hexbot.calibrate, imported when a command runs. Every prompt of a calibration lives here, in
-`_Prompter`; the library asks its questions through hexbot.calibrate.session.Operator.
-
-Wiring, in hexbot/cli.py's build_parser:
-
-    from hexbot import calibrate_cli
-    calibrate_cli.add_calibrate_parser(sub)
-    calibrate_cli.add_servo_parser(sub)
-
+The work is in hexbot.calibrate, imported when the command runs. Every prompt of a calibration
+lives here, in `Prompter`; the library asks its questions through hexbot.calibrate.session.Operator.
 Exit codes: 0 done, 1 `--check` found a mismatch, 2 bad input or a refused step (one line).
 """
 
@@ -19,7 +11,9 @@ import select
 import sys
 from pathlib import Path
 
-EXIT_MISMATCH = 1
+from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_servo_bus, check_parent, open_servo_bus
+
+EXIT_MISMATCH = EXIT_FAULT
 
 CALIBRATE_DESCRIPTION = (
     "Calibrate the servos: with torque off and the robot in the reference pose (docs/calibration.md), read "
@@ -30,12 +24,10 @@ CALIBRATE_DESCRIPTION = (
     "with the file instead and writes nothing.")
 
 
-def add_calibrate_parser(sub) -> None:
-    """`hexbot calibrate` on the CLI's subparsers."""
-    p = sub.add_parser("calibrate", help="calibrate the servos (offsets, directions, ranges), or --check the robot",
-                       description=CALIBRATE_DESCRIPTION)
-    p.add_argument("--port", required=True, help="serial port of the servo bus, e.g. /dev/ttyUSB0")
-    p.add_argument("--robot", type=Path, help="robot description to start from (default: the shipped phantomx.toml)")
+def register(commands) -> None:
+    p = commands.add_parser("calibrate", help="calibrate the servos (offsets, directions, ranges), or --check the "
+                            "robot", description=CALIBRATE_DESCRIPTION)
+    add_servo_bus(p, robot_purpose=" to start from")
     p.add_argument("--out", type=Path, help="where to write the calibration (default: --robot, in place; needed "
                    "without --robot: the shipped description is never rewritten)")
     p.add_argument("--check", action="store_true", help="compare the robot with the file: IDs, model, EEPROM, "
@@ -55,35 +47,6 @@ def add_calibrate_parser(sub) -> None:
     p.set_defaults(handler=cmd_calibrate)
 
 
-def add_servo_parser(sub) -> None:
-    """`hexbot servo setup|set-id` on the CLI's subparsers."""
-    servo = sub.add_parser("servo", help="servo EEPROM: setup writes what the runtime expects, set-id renumbers")
-    actions = servo.add_subparsers(dest="action", required=True, parser_class=type(servo))
-    setup = actions.add_parser("setup", help="write return delay 0, angle limits from the file and status return "
-                               "level 2 into every servo's EEPROM, after confirmation",
-                               description="Read every servo's EEPROM, list the registers that differ from what "
-                               "the runtime expects, and write them only after you agree (or with --yes).")
-    setup.add_argument("--port", required=True, help="serial port of the servo bus")
-    setup.add_argument("--robot", type=Path, help="robot description (default: the shipped phantomx.toml)")
-    setup.add_argument("--yes", action="store_true", help="write without asking")
-    setup.set_defaults(handler=cmd_servo_setup)
-    set_id = actions.add_parser("set-id", help="give a servo a new ID (a replacement servo arrives with ID 1)",
-                                description="Write NEW into the ID register of the servo answering to OLD. "
-                                "Refuses if no servo answers to OLD or if one already answers to NEW. Connect "
-                                "only that servo: a new one has ID 1, like the front-left coxa.")
-    set_id.add_argument("--port", required=True, help="serial port of the servo bus")
-    set_id.add_argument("--baudrate", type=int, default=1_000_000, help="bus speed (default: 1000000)")
-    set_id.add_argument("old", type=int, help="the servo's ID now")
-    set_id.add_argument("new", type=int, help="the ID to give it")
-    set_id.set_defaults(handler=cmd_servo_set_id)
-
-
-def _open_bus(port: str, robot):
-    from hexbot.drivers.dynamixel import Ax12Bus
-
-    return Ax12Bus(port, robot.baudrate, names=robot.servo_names)
-
-
 def cmd_calibrate(args) -> int:
     from hexbot.calibrate.answers import Answers, ScriptedOperator, load_answers
     from hexbot.calibrate.check import check_robot
@@ -94,44 +57,43 @@ def cmd_calibrate(args) -> int:
 
     robot = load_robot(args.robot)  # a broken file is refused before the bus is touched
     if args.check:
-        with _open_bus(args.port, robot) as bus:
+        with open_servo_bus(args, robot) as bus:
             report = check_robot(bus, robot, reference=args.reference)
         print("\n".join(report.lines()))
-        return 0 if report.ok else EXIT_MISMATCH
+        return EXIT_OK if report.ok else EXIT_MISMATCH
     if args.reference:
         raise HexbotError("--reference goes with --check")
     out = args.out or args.robot
     if out is None:
         raise HexbotError("--out FILE is needed: the shipped description is never rewritten "
                           "(or pass --robot YOURS.toml to calibrate it in place)")
-    if not out.parent.is_dir():
-        raise HexbotError(f"--out {out}: no such directory {out.parent}")
+    check_parent("--out", out)
     scripted = args.answers is not None or args.yes
     if scripted:
         answers = load_answers(args.answers, robot) if args.answers else Answers()
         answers = _with_flags(answers, args)
         operator, plan = ScriptedOperator(answers), answers.plan()
     else:
-        operator = _Prompter()
+        operator = Prompter()
         plan = Plan(args.directions or operator.choose("directions: keep the file's, find them by hand "
                                                        "(torque off) or by motion (low torque)?",
                                                        ("keep", "hand", "motion")),
                     args.ranges or operator.choose("ranges: keep the file's, or record each joint by hand?",
                                                    ("keep", "hand")))
-    with _open_bus(args.port, robot) as bus:
+    with open_servo_bus(args, robot) as bus:
         joints = calibrate(bus, robot, plan, operator)
     table = changes(robot, joints)
     print("\n".join(change.row() for change in table))
     changed = sum(change.changed for change in table)
     if not changed:
         print("nothing changed; the file is left as it is")
-        return 0
+        return EXIT_OK
     if not operator.consent("write", f"write {changed} changed joints to {out}?"):
         raise CalibrationAborted(f"not written; {out} is unchanged")
     write_calibration(args.robot or default_robot_path(), joints, out)
     print(f"wrote {out}; now run 'hexbot servo setup --port {args.port} --robot {out}' so the servos' "
           "angle limits follow, then 'hexbot calibrate --check --port ... --robot ...'")
-    return 0
+    return EXIT_OK
 
 
 def _with_flags(answers, args):
@@ -148,7 +110,7 @@ def _with_flags(answers, args):
     return answers
 
 
-class _Prompter:
+class Prompter:
     """The calibration's questions, put to the person at the keyboard."""
 
     def yes(self, question: str) -> bool:
@@ -195,34 +157,3 @@ class _Prompter:
 
     def note(self, message: str) -> None:
         print(message, flush=True)
-
-
-def cmd_servo_setup(args) -> int:
-    from hexbot.calibrate.eeprom import apply_setup, plan_setup
-    from hexbot.calibrate.session import CalibrationAborted
-    from hexbot.robot import load_robot
-
-    robot = load_robot(args.robot)
-    with _open_bus(args.port, robot) as bus:
-        writes = plan_setup(bus, robot)
-        if not writes:
-            print(f"all {len(robot.joints)} servos already have the EEPROM settings the runtime expects")
-            return 0
-        print("\n".join(write.row() for write in writes))
-        question = f"write these {len(writes)} EEPROM registers on {len({w.joint.servo_id for w in writes})} servos?"
-        if not (args.yes or _Prompter().yes(question)):
-            raise CalibrationAborted("nothing written")
-        apply_setup(bus, writes)
-    print(f"wrote {len(writes)} EEPROM registers")
-    return 0
-
-
-def cmd_servo_set_id(args) -> int:
-    from hexbot.calibrate.eeprom import set_id
-    from hexbot.drivers.dynamixel import Ax12Bus
-
-    with Ax12Bus(args.port, args.baudrate) as bus:
-        set_id(bus, args.old, args.new)
-    print(f"servo {args.old} now answers to ID {args.new}; run 'hexbot servo setup' to give it the robot's "
-          "EEPROM settings")
-    return 0

@@ -1,18 +1,7 @@
-"""The camera commands: `hexbot track` and `hexbot calibrate-camera`.
+"""The camera commands: `hexbot track` (the robot's speed from an AprilTag) and `hexbot calibrate-camera`.
 
-This module stays light (argparse only at import time) so that hexbot/cli.py can build its
-parser from it without importing OpenCV or numpy: `hexbot run` and `hexbot --help` must not pay
-for them. The work is in hexbot.tracking and hexbot.camera_calibration, imported by the
-commands when they run.
-
-Wiring, in hexbot/cli.py's build_parser:
-
-    from hexbot import camera_cli
-    camera_cli.add_track_arguments(sub.add_parser("track", help=..., description=...))
-    camera_cli.add_calibrate_camera_arguments(sub.add_parser("calibrate-camera", help=...))
-
-Each add_* sets `handler` (cmd_track, cmd_calibrate_camera); every error a user can fix is a
-one-line HexbotError, which cli.main prints.
+OpenCV and numpy are imported by the commands when they run: `hexbot run` and `hexbot --help`
+must not pay for them.
 """
 
 from __future__ import annotations
@@ -21,6 +10,8 @@ import json
 import math
 import sys
 from pathlib import Path
+
+from hexbot.cli.options import EXIT_OK, check_parent
 
 TRACK_HELP = "measure the robot's speed and path with a camera and an AprilTag on its back"
 TRACK_DESCRIPTION = (
@@ -37,8 +28,14 @@ CALIBRATE_DESCRIPTION = (
     "at many angles and distances, into the corners of the image too.")
 
 
+def register(commands) -> None:
+    add_track_arguments(commands.add_parser("track", help=TRACK_HELP, description=TRACK_DESCRIPTION))
+    add_calibrate_camera_arguments(commands.add_parser("calibrate-camera", help=CALIBRATE_HELP,
+                                                       description=CALIBRATE_DESCRIPTION))
+
+
 def add_track_arguments(parser) -> None:
-    """Add the options of `hexbot track` to an argparse (sub)parser, and its handler."""
+    """The options of `hexbot track`, and its handler."""
     parser.add_argument("--source", required=True, help="camera index (0), a video file or a folder of images")
     parser.add_argument("--camera", type=Path, required=True,
                         help="camera calibration (ROS camera_info YAML from 'hexbot calibrate-camera')")
@@ -68,8 +65,7 @@ def cmd_track(args) -> int:
     from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
 
     for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
-        if path is not None and not path.parent.is_dir():
-            raise HexbotError(f"{option} {path}: no such directory {path.parent}")
+        check_parent(option, path)
     if not args.window > 0:
         raise HexbotError(f"--window {args.window}: must be positive")
     calibration = load_calibration(args.camera)
@@ -91,7 +87,7 @@ def cmd_track(args) -> int:
         print(json.dumps(result.summary.to_dict(), indent=2))
     else:
         print("\n".join(result.summary.lines()))
-    return 0
+    return EXIT_OK
 
 
 def _print_progress(p) -> None:
@@ -102,7 +98,7 @@ def _print_progress(p) -> None:
 
 
 def add_calibrate_camera_arguments(parser) -> None:
-    """Add the options of `hexbot calibrate-camera` to an argparse (sub)parser, and its handler."""
+    """The options of `hexbot calibrate-camera`, and its handler."""
     parser.add_argument("--source", required=True, help="camera index (0), a video file or a folder of images")
     parser.add_argument("--out", type=Path, required=True, help="calibration file to write (ROS camera_info YAML)")
     parser.add_argument("--squares", default="7x5", help="board squares, columns x rows (default: 7x5)")
@@ -125,11 +121,9 @@ def cmd_calibrate_camera(args) -> int:
     """`hexbot calibrate-camera`: find the board in the source, calibrate, write the file, print the error."""
     from hexbot.camera_calibration import calibrate_from_frames, calibrate_live
     from hexbot.drivers.camera import open_source
-    from hexbot.errors import HexbotError
 
     spec = _board_spec(args)
-    if not args.out.parent.is_dir():
-        raise HexbotError(f"--out {args.out}: no such directory {args.out.parent}")
+    check_parent("--out", args.out)
     with open_source(args.source, fps=args.fps) as source:
         if source.is_live:
             print(f"show the {spec.squares_x}x{spec.squares_y} board at different angles and distances; "
@@ -143,7 +137,7 @@ def cmd_calibrate_camera(args) -> int:
     result.calibration.save(args.out)
     print(result.summary_line())
     print(f"wrote {args.out}")
-    return 0
+    return EXIT_OK
 
 
 def _board_spec(args):

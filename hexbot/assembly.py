@@ -1,0 +1,293 @@
+"""Putting a run together: the one place where a robot, a gait, a backend, the IMU, the stability
+recorder, the run log and the fake robot's video become one run.
+
+A backend is where the run's devices are: `hardware` (the robot's serial ports) or `fake` (the
+emulators on pseudo-terminals, in child processes). Either way the run talks to them through the
+same drivers, so a backend only says which ports to open, what moves the IMU, and what it adds
+around the run (the fake robot's video). A new backend is one more class in BACKENDS; nothing
+else here changes.
+
+    spec = RunSpec(gait="ik", backend="fake", duration=10)
+    outcome = run(spec)          # torque is off when this returns or raises
+    print(outcome.report.summary_line())
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import ClassVar, Protocol
+
+from hexbot.errors import HexbotError
+from hexbot.gaits import Gait, make_gait
+from hexbot.robot import Robot, load_robot
+from hexbot.runtime import RunReport
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """A run as the user asked for it: the options of `hexbot run`, checked by run()."""
+
+    gait: str = "ik"
+    model: Path | None = None  # --gait cpg: the TorchScript file (None: the shipped model)
+    backend: str = "fake"
+    port: str | None = None  # the servo bus (hardware)
+    robot: Path | None = None  # the robot file (None: the shipped one)
+    baudrate: int | None = None  # the servo bus speed (None: the robot file's)
+    duration: float = 10.0  # s of walking, ramps not included
+    rate: float = 50.0  # Hz
+    log: Path | None = None  # an MCAP run log
+    imu_port: str | None = None  # the MTi (hardware; the fake backend always emulates one)
+    imu_baudrate: int = 115_200
+    imu_rate: int = 100  # Hz
+    # The fake robot's own knobs (see `hexbot emulate servos --help`).
+    faults: tuple[str, ...] = ()
+    wire_time: bool = False
+    mounting: str | None = None
+    video: Path | None = None  # film the fake run into this file afterwards
+    camera: Path | None = None  # the video's camera intrinsics
+
+
+@dataclass(frozen=True)
+class Ports:
+    """Where a backend's devices answer, once it has started them."""
+
+    servos: str
+    imu: str | None = None  # None: the run has no IMU
+    imu_body: str | None = None  # what moves an emulated IMU, told beside its figures (None: a real IMU)
+
+
+class Backend(Protocol):
+    """Where a run's devices are. Built from the spec before anything starts (a bad option is a
+    one-line HexbotError then); start() brings the devices up for the duration of `stack`."""
+
+    name: ClassVar[str]
+
+    def start(self, stack: ExitStack) -> Ports: ...
+
+    def on_phase(self, phase: str) -> None:
+        """Told "gait" and "stop" as those phases begin, between two ticks: it must return at once."""
+        ...
+
+    def after_run(self) -> list[str]:
+        """Lines for the user once the run is over (e.g. the video it filmed)."""
+        ...
+
+
+class HardwareBackend:
+    """The robot: its servo bus on --port, its MTi on --imu-port if given."""
+
+    name = "hardware"
+
+    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
+        if not spec.port:
+            raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
+        if spec.faults or spec.wire_time or spec.mounting:
+            raise HexbotError("--fault, --wire-time and --mounting apply to --backend fake only")
+        if spec.video or spec.camera:
+            raise HexbotError("--video films the fake robot: it needs --backend fake "
+                              "(film a real robot with a camera and 'hexbot track')")
+        self.spec = spec
+
+    def start(self, stack: ExitStack) -> Ports:
+        return Ports(self.spec.port, self.spec.imu_port)
+
+    def on_phase(self, phase: str) -> None:
+        pass
+
+    def after_run(self) -> list[str]:
+        return []
+
+
+FAKE_IMU_BODY = "emulated: a scripted sway once a gait cycle, the same for every gait, not the gait's own motion"
+"""What moves the fake backend's IMU; the report says so beside the stability figures."""
+
+
+class FakeBackend:
+    """The built-in fake robot: a servo emulator and an MTi emulator in child processes, each on a
+    pseudo-terminal (hexbot.fakes). Their processes end with the run, however it ends."""
+
+    name = "fake"
+
+    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
+        if spec.port or spec.imu_port:
+            raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
+        from hexbot.fakes.servo_emulator import parse_fault
+
+        for fault in spec.faults:
+            parse_fault(fault)  # a bad spec is told here, in one line, before anything starts
+        self.spec = spec
+        self.gait = gait
+        self.video = None
+        if spec.video or spec.camera:
+            from hexbot.fakes.run_video import RunVideo
+
+            self.video = RunVideo.prepare(spec.video, spec.camera)
+
+    def start(self, stack: ExitStack) -> Ports:
+        from hexbot.fakes.process import EmulatorProcess
+
+        spec = self.spec
+        servo_args = [f"--fault={fault}" for fault in spec.faults]
+        if spec.wire_time:
+            servo_args.append("--wire-time")
+        if spec.robot:
+            servo_args += ["--robot", str(spec.robot)]
+        if self.video:
+            servo_args += ["--trajectory", str(self.video.trajectory_path)]
+        if spec.mounting:
+            servo_args.append(f"--mounting={spec.mounting}")
+        servos = stack.enter_context(EmulatorProcess("servos", servo_args))
+        # The emulated body sways once a gait cycle (FAKE_IMU_BODY), so its variances are not noise alone.
+        imu_args = ["--baudrate", str(spec.imu_baudrate), "--rate", str(spec.imu_rate),
+                    "--sway", f"{1.0 / self.gait.period:.4f}"]
+        imu = stack.enter_context(EmulatorProcess("imu", imu_args))
+        return Ports(servos.device, imu.device, FAKE_IMU_BODY)
+
+    def on_phase(self, phase: str) -> None:
+        if self.video:
+            self.video(phase)
+
+    def after_run(self) -> list[str]:
+        # After the run: the emulator has written the whole trajectory by now.
+        return self.video.render() if self.video else []
+
+
+BACKENDS: dict[str, Callable[[RunSpec, Robot, Gait], Backend]] = {
+    backend.name: backend for backend in (FakeBackend, HardwareBackend)
+}
+
+
+@dataclass
+class RunOutcome:
+    """What a run did: its report, the JSON summary (`--report`), and what to tell the user."""
+
+    report: RunReport
+    summary: dict
+    lines: list[str] = field(default_factory=list)  # e.g. the video filmed after the run
+    warnings: list[str] = field(default_factory=list)  # e.g. a log that could not keep up
+
+
+def run(spec: RunSpec, warn: Callable[[str], None] = lambda message: print(f"hexbot: warning: {message}",
+                                                                            file=sys.stderr)) -> RunOutcome:
+    """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.
+
+    Every option a user can get wrong is refused before anything starts (one-line HexbotError);
+    torque is off when this returns or raises. `warn` hears what the user should know at once
+    (a slow USB adapter).
+    """
+    from hexbot.drivers.dynamixel import Ax12Bus
+    from hexbot.hardware.ax12_joints import Ax12Joints
+    from hexbot.runtime import Runtime, RuntimeConfig, stop_on_signals
+
+    robot = load_robot(spec.robot)
+    if spec.model and spec.gait != "cpg":
+        raise HexbotError("--model applies to --gait cpg only")
+    gait = make_gait(spec.gait, robot, **({"model": spec.model} if spec.model else {}))
+    if spec.backend not in BACKENDS:
+        raise HexbotError(f"unknown backend {spec.backend!r}; choose one of: {', '.join(BACKENDS)}")
+    backend = BACKENDS[spec.backend](spec, robot, gait)
+
+    with ExitStack() as stack:
+        ports = backend.start(stack)
+        bus = stack.enter_context(Ax12Bus(ports.servos, spec.baudrate or robot.baudrate, names=robot.servo_names))
+        slow = slow_adapter_warning(bus)
+        if slow:
+            warn(slow)
+        imu = _open_imu(ports.imu, spec, stack) if ports.imu else None
+        stability = StabilityOverWalk(imu, ports.imu_body) if imu else None
+        log = _open_log(spec, robot, gait, ports.servos, imu, stack) if spec.log else None
+        listeners = [listener for listener in (stability, backend.on_phase) if listener is not None]
+
+        def on_phase(phase: str) -> None:
+            for listener in listeners:
+                listener(phase)
+
+        runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate),
+                          on_phase=on_phase, on_tick=log.put if log else None)
+        with stop_on_signals(runtime):
+            report = runtime.run(spec.duration, gait_name=spec.gait)
+        if stability:
+            stability.finish()
+
+    summary = report.to_dict()
+    summary.update(backend=spec.backend, port=ports.servos, robot=robot.source, bus=asdict(bus.stats))
+    if stability:
+        summary["imu"] = stability.summary()
+    outcome = RunOutcome(report, summary)
+    if log:
+        log.close(summary)
+        if log.stats.error or log.stats.dropped:
+            outcome.warnings.append(f"the log {spec.log} is incomplete: "
+                                    f"{log.stats.error or f'{log.stats.dropped} records dropped'}")
+    outcome.lines = backend.after_run()
+    return outcome
+
+
+def slow_adapter_warning(bus) -> str | None:
+    """What to tell a user whose USB serial adapter holds every reply for more than 1 ms, or None."""
+    latency = bus.latency_timer_ms
+    if latency is None or latency <= 1:
+        return None
+    return (f"the USB serial latency timer of {bus.port} is {latency} ms; set it to 1 ms for a fast bus "
+            "(tools/install_udev_rule.sh, docs/hardware.md)")
+
+
+def _open_imu(port: str, spec: RunSpec, stack: ExitStack):
+    """The MTi on `port`, measuring at the spec's rate."""
+    from hexbot.drivers.xsens import XsensMTi
+
+    # No main queue: the run's consumers (stability, the log) subscribe, and an unread main queue
+    # would report thousands of overflowing samples that no one lost.
+    imu = stack.enter_context(XsensMTi(port, spec.imu_baudrate, queue_size=None))
+    imu.connect(rate_hz=spec.imu_rate)
+    return imu
+
+
+def _open_log(spec: RunSpec, robot: Robot, gait: Gait, port: str, imu, stack: ExitStack):
+    """The run's MCAP log (hexbot.telemetry); run() closes it with the run's summary."""
+    from hexbot.telemetry.writer import open_run_log
+
+    log = open_run_log(spec.log, robot, spec.gait, gait, spec.model, rate_hz=spec.rate,
+                       duration_s=spec.duration, backend=spec.backend, port=port)
+    # A run ended by an exception still leaves a closed, indexed log (without a run report).
+    stack.push(lambda exc_type, *_: log.close() if exc_type else None)
+    if imu:
+        log.follow_imu(imu)
+    return log
+
+
+class StabilityOverWalk:
+    """Records the IMU over the gait phase only: the ramps would blur the paper's indicators.
+
+    Called by the runtime between two ticks, so it only starts and halts the recording there;
+    the indicators are computed in finish(), after the run.
+    """
+
+    def __init__(self, imu, body: str | None = None):
+        from hexbot.stability import StabilityRecorder
+
+        self.imu = imu
+        self.recorder = StabilityRecorder(imu)
+        self.body = body  # what moves an emulated IMU, told beside its figures (None: a real IMU)
+        self.result = None
+
+    def __call__(self, phase: str) -> None:
+        if phase == "gait":
+            self.recorder.start()
+        elif self.recorder.running:
+            self.recorder.halt()
+
+    def finish(self) -> None:
+        if self.recorder.running:
+            self.result = self.recorder.stop()
+
+    def summary(self) -> dict | None:
+        """The report's `imu` section; None when the run stopped before it walked."""
+        if self.result is None:
+            return None
+        body = {"body": self.body} if self.body else {}
+        return {**self.result.to_dict(), **body, "device": self.imu.info.to_dict(), "link": self.imu.stats.to_dict()}
