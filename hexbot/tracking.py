@@ -3,7 +3,8 @@
 The pipeline, one frame at a time (`TagTracker.process`), then once per trial (`track` does both):
 
 1. Detection: AprilTag 36h11 with cv2.aruco and cornerSubPix over a window relative to the tag's
-   size (REFERENCE.md: default parameters leave ~0.8 px corner errors), then straight lines
+   size (OpenCV's default parameters refine no corner and leave ~0.8 px corner errors on
+   synthetic 1280x720 frames of the benchmark's walk), then straight lines
    fitted to the four outer edges (`refine_corners`): ~0.03 px on the benchmark frames, where
    cornerSubPix alone leaves ~0.25 px and a bias that shrinks the tag. The search runs in a
    region of interest around where the tag is predicted to be, and falls back to the full frame
@@ -110,8 +111,10 @@ def detector_parameters() -> cv2.aruco.DetectorParameters:
     """ArUco detector parameters for AprilTag 36h11: reliable in small windows, sub-pixel corners.
 
     CORNER_REFINE_SUBPIX with a window of half a tag cell (relative, so it scales with the tag)
-    rather than the default fixed 5 px: on an 80 mm tag at 1.4 m the default leaves the corner
-    where the thresholded contour put it, ~0.8 px off (REFERENCE.md). CORNER_REFINE_APRILTAG
+    rather than the default fixed 5 px. Measured on synthetic 1280x720 frames of an 80 mm tag
+    at 1.4 m (the benchmark's walk), RMS corner error: 0.76 px with OpenCV's default parameters,
+    which refine no corner and leave it where the thresholded contour put it; 0.33 px with
+    CORNER_REFINE_SUBPIX in its default 5 px window; 0.26 px in half a cell. CORNER_REFINE_APRILTAG
     is no more accurate here and about 100x slower. The edge fit of `refine_corners` then
     removes the bias cornerSubPix has on blurred L-shaped corners.
     """
