@@ -387,7 +387,7 @@ def _solve(views: list[BoardView], board, image_size) -> tuple[tuple[float, np.n
 
 def calibrate_from_frames(frames: Iterable, spec: CharucoBoardSpec, every: int = 1,
                           camera_name: str = "camera") -> CalibrationResult:
-    """Calibrate from a stream of hexbot.drivers.camera.Frame (or plain images), using every `every`-th.
+    """Calibrate from a stream of hexbot.vision.sources.Frame (or plain images), using every `every`-th.
 
     Consecutive video frames are nearly the same view; taking one in a few keeps the solve fast
     without losing information.

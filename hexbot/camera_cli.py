@@ -63,7 +63,7 @@ def add_track_arguments(parser) -> None:
 def cmd_track(args) -> int:
     """`hexbot track`: follow the tag in the source, print the summary, write the CSV and the plot."""
     from hexbot.camera_calibration import load_calibration
-    from hexbot.drivers.camera import open_source
+    from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
     from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
 
@@ -124,7 +124,7 @@ def add_calibrate_camera_arguments(parser) -> None:
 def cmd_calibrate_camera(args) -> int:
     """`hexbot calibrate-camera`: find the board in the source, calibrate, write the file, print the error."""
     from hexbot.camera_calibration import calibrate_from_frames, calibrate_live
-    from hexbot.drivers.camera import open_source
+    from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
 
     spec = _board_spec(args)

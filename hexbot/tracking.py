@@ -46,7 +46,7 @@ import cv2
 import numpy as np
 
 from hexbot.camera_calibration import CameraCalibration, undistort_points
-from hexbot.drivers.camera import Frame, to_gray
+from hexbot.vision.sources import Frame, to_gray
 from hexbot.errors import HexbotError
 
 TAG_FAMILY = cv2.aruco.DICT_APRILTAG_36h11

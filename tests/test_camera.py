@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hexbot.drivers.camera import (CameraError, DropCounter, ImageFolderSource, VideoFileSource, open_source,
+from hexbot.vision.sources import (CameraError, DropCounter, ImageFolderSource, VideoFileSource, open_source,
                                    to_gray, write_timestamps)
 from hexbot.errors import HexbotError
 

@@ -13,7 +13,7 @@ import pytest
 
 from hexbot.camera_calibration import CameraCalibration
 from hexbot.errors import HexbotError
-from hexbot.drivers.camera import ImageFolderSource
+from hexbot.vision.sources import ImageFolderSource
 from hexbot.fakes.synthetic_camera import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera,
                                            TagOnRobot, Waypoints, read_truth)
 from hexbot.camera_cli import add_track_arguments

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 
 from hexbot.camera_calibration import CameraCalibration, CharucoBoardSpec
-from hexbot.drivers.camera import Frame
+from hexbot.vision.sources import Frame
 
 SUPERSAMPLE = 4  # sub-pixels per pixel side when warping planar objects
 FLOOR_LEVEL, PLATE_LEVEL, PAPER_LEVEL, INK_LEVEL = 120.0, 55.0, 225.0, 30.0  # grey levels (0..255)
@@ -344,7 +344,7 @@ def _finish(ideal: np.ndarray, lens: _Lens, imaging: Imaging, rng: np.random.Gen
 class SyntheticCamera:
     """Renders what a fixed camera sees of a robot carrying an AprilTag, frame by frame.
 
-    It is a frame source like hexbot.drivers.camera's (iterate it for `Frame`s, `stats`,
+    It is a frame source like those of hexbot.vision.sources (iterate it for `Frame`s, `stats`,
     `is_live` False), so the tracker takes it directly; `truth` holds the ground truth of every
     frame it gave. `write_video` and `write_images` record it with the truth in a CSV beside.
     """
@@ -363,7 +363,7 @@ class SyntheticCamera:
         self.hidden = list(hidden)  # (from, to) times when something stands between camera and robot
         self.name = "synthetic camera"
         self.truth: list[GroundTruth] = []
-        from hexbot.drivers.camera import SourceStats
+        from hexbot.vision.sources import SourceStats
 
         self.stats = SourceStats()
         self._robot_texture = tag_texture(tag.tag_id, tag.size, tag.plate_size, PLATE_LEVEL)
@@ -464,7 +464,7 @@ class SyntheticCamera:
 
     def write_images(self, folder: Path | str) -> Path:
         """Record all frames as PNGs with a timestamps.csv into `folder`, the truth into truth.csv."""
-        from hexbot.drivers.camera import write_timestamps
+        from hexbot.vision.sources import write_timestamps
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
