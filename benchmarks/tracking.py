@@ -43,7 +43,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hexbot.camera_calibration import CameraCalibration
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.sources import VideoFileSource
 from hexbot.fakes.synthetic_camera import Imaging, StraightLine, SyntheticCamera, TagOnRobot
 from hexbot.tracking import (Roi, TagDetection, TagDetector, TagTracker, TrackerConfig, build_rows,

@@ -2,7 +2,7 @@
 
 This module stays light (argparse only at import time) so that hexbot/cli.py can build its
 parser from it without importing OpenCV or numpy: `hexbot run` and `hexbot --help` must not pay
-for them. The work is in hexbot.tracking and hexbot.camera_calibration, imported by the
+for them. The work is in hexbot.tracking and hexbot.vision.intrinsics, imported by the
 commands when they run.
 
 Wiring, in hexbot/cli.py's build_parser:
@@ -62,7 +62,7 @@ def add_track_arguments(parser) -> None:
 
 def cmd_track(args) -> int:
     """`hexbot track`: follow the tag in the source, print the summary, write the CSV and the plot."""
-    from hexbot.camera_calibration import load_calibration
+    from hexbot.vision.intrinsics import load_calibration
     from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
     from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
@@ -123,7 +123,7 @@ def add_calibrate_camera_arguments(parser) -> None:
 
 def cmd_calibrate_camera(args) -> int:
     """`hexbot calibrate-camera`: find the board in the source, calibrate, write the file, print the error."""
-    from hexbot.camera_calibration import calibrate_from_frames, calibrate_live
+    from hexbot.vision.intrinsics import calibrate_from_frames, calibrate_live
     from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
 
@@ -147,7 +147,7 @@ def cmd_calibrate_camera(args) -> int:
 
 
 def _board_spec(args):
-    from hexbot.camera_calibration import CharucoBoardSpec
+    from hexbot.vision.intrinsics import CharucoBoardSpec
     from hexbot.errors import HexbotError
 
     try:

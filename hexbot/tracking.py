@@ -45,7 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hexbot.camera_calibration import CameraCalibration, undistort_points
+from hexbot.vision.intrinsics import CameraCalibration, undistort_points
 from hexbot.vision.sources import Frame, to_gray
 from hexbot.errors import HexbotError
 

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from hexbot.camera_calibration import CameraCalibration
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.fakes.body import read_trajectory
 from hexbot.fakes.run_video import RunVideo
 from hexbot.fakes.synthetic_camera import read_truth

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from hexbot.camera_calibration import CameraCalibration
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.errors import HexbotError
 from hexbot.vision.sources import ImageFolderSource
 from hexbot.fakes.synthetic_camera import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera,

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 from hexbot.errors import HexbotError
 
 if TYPE_CHECKING:
-    from hexbot.camera_calibration import CameraCalibration
+    from hexbot.vision.intrinsics import CameraCalibration
 
 TAG_ID, TAG_SIZE = 0, 0.08  # the tag's id and black-square side, m
 TAG_ABOVE_BODY = 0.03  # m from the body origin (the coxa axes' plane) up to the tag on the top plate
@@ -89,7 +89,7 @@ class RunVideo:
             raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
         if not path.parent.is_dir():
             raise HexbotError(f"--video {path}: no such directory {path.parent}")
-        from hexbot.camera_calibration import CameraCalibration, load_calibration  # OpenCV: before the run
+        from hexbot.vision.intrinsics import CameraCalibration, load_calibration  # OpenCV: before the run
 
         if camera is not None:
             return cls(path, load_calibration(camera), camera, False)
