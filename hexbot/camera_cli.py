@@ -2,7 +2,7 @@
 
 This module stays light (argparse only at import time) so that hexbot/cli.py can build its
 parser from it without importing OpenCV or numpy: `hexbot run` and `hexbot --help` must not pay
-for them. The work is in hexbot.tracking and hexbot.vision.intrinsics, imported by the
+for them. The work is in hexbot.tracking and hexbot.vision, imported by the
 commands when they run.
 
 Wiring, in hexbot/cli.py's build_parser:
@@ -123,7 +123,7 @@ def add_calibrate_camera_arguments(parser) -> None:
 
 def cmd_calibrate_camera(args) -> int:
     """`hexbot calibrate-camera`: find the board in the source, calibrate, write the file, print the error."""
-    from hexbot.vision.intrinsics import calibrate_from_frames, calibrate_live
+    from hexbot.vision.charuco import calibrate_from_frames, calibrate_live
     from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
 
@@ -147,7 +147,7 @@ def cmd_calibrate_camera(args) -> int:
 
 
 def _board_spec(args):
-    from hexbot.vision.intrinsics import CharucoBoardSpec
+    from hexbot.vision.charuco import CharucoBoardSpec
     from hexbot.errors import HexbotError
 
     try:

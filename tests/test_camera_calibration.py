@@ -8,8 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hexbot.vision.intrinsics import (CalibrationFailed, CalibrationFileError, CameraCalibration, CharucoBoardSpec,
-                                      Undistorter, calibrate_from_frames, load_calibration, undistort_points)
+from hexbot.vision.charuco import CalibrationFailed, CharucoBoardSpec, calibrate_from_frames
+from hexbot.vision.intrinsics import (CalibrationFileError, CameraCalibration, Undistorter, load_calibration,
+                                      undistort_points)
 from hexbot.camera_cli import add_calibrate_camera_arguments
 from hexbot.fakes.synthetic_camera import board_poses, board_texture, render_board
 

@@ -36,7 +36,8 @@ from typing import Protocol
 import cv2
 import numpy as np
 
-from hexbot.vision.intrinsics import CameraCalibration, CharucoBoardSpec
+from hexbot.vision.charuco import CharucoBoardSpec
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.sources import Frame
 
 SUPERSAMPLE = 4  # sub-pixels per pixel side when warping planar objects
