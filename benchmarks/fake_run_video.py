@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hexbot.fakes.synthetic_camera import read_truth
+from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
 from hexbot.tracking import window_velocities
 

@@ -45,7 +45,7 @@ import numpy as np
 
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.sources import VideoFileSource
-from hexbot.fakes.synthetic_camera import Imaging, StraightLine, SyntheticCamera, TagOnRobot
+from hexbot.vision.synthetic import Imaging, StraightLine, SyntheticCamera, TagOnRobot
 from hexbot.tracking import (Roi, TagDetection, TagDetector, TagTracker, TrackerConfig, build_rows,
                              summarize)
 

@@ -12,7 +12,7 @@ from hexbot.vision.charuco import CalibrationFailed, CharucoBoardSpec, calibrate
 from hexbot.vision.intrinsics import (CalibrationFileError, CameraCalibration, Undistorter, load_calibration,
                                       undistort_points)
 from hexbot.camera_cli import add_calibrate_camera_arguments
-from hexbot.fakes.synthetic_camera import board_poses, board_texture, render_board
+from hexbot.vision.synthetic import board_poses, board_texture, render_board
 
 TRUE = CameraCalibration(640, 480, [[610.0, 0, 323.5], [0, 612.0, 236.0], [0, 0, 1]], [-0.12, 0.05, 0.0, 0.0, 0.0],
                          "true")

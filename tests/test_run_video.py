@@ -13,7 +13,7 @@ import pytest
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.fakes.body import read_trajectory
 from hexbot.fakes.run_video import RunVideo
-from hexbot.fakes.synthetic_camera import read_truth
+from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
 from hexbot.tracking import window_velocities
 

@@ -239,7 +239,7 @@ def test_a_tracked_trial_logs_poses_and_velocities_that_report_and_plot_read(tmp
 
     from hexbot.vision.intrinsics import CameraCalibration
     from hexbot.cli import main
-    from hexbot.fakes.synthetic_camera import StraightLine, SyntheticCamera, TagOnRobot
+    from hexbot.vision.synthetic import StraightLine, SyntheticCamera, TagOnRobot
     from hexbot.tracking import TrackerConfig, track
     from hexbot.telemetry.writer import write_track_log
 

@@ -14,8 +14,8 @@ import pytest
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.errors import HexbotError
 from hexbot.vision.sources import ImageFolderSource
-from hexbot.fakes.synthetic_camera import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera,
-                                           TagOnRobot, Waypoints, read_truth)
+from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera, TagOnRobot,
+                                     Waypoints, read_truth)
 from hexbot.camera_cli import add_track_arguments
 from hexbot.tracking import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
                              VelocityWindow, find_gaps, pose_candidates, refine_corners, track, window_velocities)

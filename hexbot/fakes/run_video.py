@@ -3,7 +3,7 @@
 `hexbot run --backend fake --video FILE` asks the servo emulator to record the body's trajectory
 (hexbot.fakes.body: kinematic odometry of the legs, sampled in the emulator's process) and
 notes when the walk began and ended. After the run, never during it, `RunVideo.render` films
-that walk with hexbot.fakes.synthetic_camera: an 80 mm AprilTag 36h11 (id 0) on the robot's top
+that walk with hexbot.vision.synthetic: an 80 mm AprilTag 36h11 (id 0) on the robot's top
 plate, `TAG_ABOVE_BODY` above the body origin, so its height follows the body's; a fixed camera
 to the right of the start looking along the walk, the synthetic camera's blur and noise. Beside
 the video it writes the truth of every frame (FILE.truth.csv, SyntheticCamera's layout), the
@@ -44,7 +44,7 @@ def camera_mount():
     the tag is foreshortened (on a 4 s fake walk, 0.02 % speed error from here, 0.16 % from 1.3 m
     up and 1.2 m aside).
     """
-    from hexbot.fakes.synthetic_camera import CameraMount
+    from hexbot.vision.synthetic import CameraMount
 
     return CameraMount(position=(0.85, -0.9, 1.6), look_at=(0.85, 0.0, 0.1))
 
@@ -56,7 +56,7 @@ class WalkPoses:
         self.trajectory, self.start, self.tag_above_body = trajectory, start, tag_above_body
 
     def pose_at(self, t: float):
-        from hexbot.fakes.synthetic_camera import BodyPose
+        from hexbot.vision.synthetic import BodyPose
 
         x, y, z, yaw = self.trajectory.at(self.start + t)
         return BodyPose(x, y, yaw, z + self.tag_above_body)
@@ -113,7 +113,7 @@ class RunVideo:
         import numpy as np
 
         from hexbot.fakes.body import read_trajectory
-        from hexbot.fakes.synthetic_camera import Imaging, SyntheticCamera, TagOnRobot
+        from hexbot.vision.synthetic import Imaging, SyntheticCamera, TagOnRobot
 
         poses = WalkPoses(read_trajectory(self.trajectory_path), self.walk_start)
         duration = self.walk_end - self.walk_start

@@ -4,7 +4,12 @@ What it renders: a grey floor seen by a pinhole camera (the intrinsics of a Came
 lens distortion included), with the robot's back as a dark square plate carrying the tag on a
 white border, at the tag's height above the floor; optionally static tags lying on the floor
 (reference tags for the tracker's floor mode). Motion blur is the average of several renders
-over the exposure time, defocus a Gaussian, sensor noise Gaussian in grey levels.
+over the exposure time, defocus a Gaussian, sensor noise Gaussian in grey levels. It renders
+ChArUco board views too, to test and benchmark the calibration.
+
+It is part of the vision code, not of the fake robot: it renders through the same camera model
+(hexbot.vision.intrinsics) and is a frame source like those of hexbot.vision.sources, and the
+tests, benchmarks/tracking.py and the fake run's video (hexbot.fakes.run_video) all use it.
 
 Why it is built like this:
 
