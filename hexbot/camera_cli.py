@@ -2,8 +2,7 @@
 
 This module stays light (argparse only at import time) so that hexbot/cli.py can build its
 parser from it without importing OpenCV or numpy: `hexbot run` and `hexbot --help` must not pay
-for them. The work is in hexbot.tracking and hexbot.vision, imported by the
-commands when they run.
+for them. The work is in hexbot.vision, imported by the commands when they run.
 
 Wiring, in hexbot/cli.py's build_parser:
 
@@ -65,7 +64,7 @@ def cmd_track(args) -> int:
     from hexbot.vision.intrinsics import load_calibration
     from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
-    from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
+    from hexbot.vision.tracker import TrackerConfig, VelocityWindow, plot_track, track
 
     for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
         if path is not None and not path.parent.is_dir():

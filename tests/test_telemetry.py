@@ -240,7 +240,7 @@ def test_a_tracked_trial_logs_poses_and_velocities_that_report_and_plot_read(tmp
     from hexbot.vision.intrinsics import CameraCalibration
     from hexbot.cli import main
     from hexbot.vision.synthetic import StraightLine, SyntheticCamera, TagOnRobot
-    from hexbot.tracking import TrackerConfig, track
+    from hexbot.vision.tracker import TrackerConfig, track
     from hexbot.telemetry.writer import write_track_log
 
     calibration = CameraCalibration.ideal(640, 480, 1000.0, "test")

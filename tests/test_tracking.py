@@ -17,7 +17,7 @@ from hexbot.vision.sources import ImageFolderSource
 from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera, TagOnRobot,
                                      Waypoints, read_truth)
 from hexbot.camera_cli import add_track_arguments
-from hexbot.tracking import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
+from hexbot.vision.tracker import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
                              VelocityWindow, find_gaps, pose_candidates, refine_corners, track, window_velocities)
 
 # 640x480 keeps the tests fast; with f = 1000 px the 80 mm tag at ~1.4 m spans ~57 px, as on the

@@ -390,7 +390,7 @@ def write_track_log(path: str | Path, result, config, **run) -> LogStats:
     Written when the trial is over, because the velocities come from windows centred on each
     frame and floor mode places the tag only once the floor is known.
     """
-    from hexbot.tracking import TrackRow
+    from hexbot.vision.tracker import TrackRow
 
     metadata = {key: json.dumps(value) for key, value in {
         "kind": "track", "command": sys.argv, "hexbot_version": hexbot.__version__, "tag_id": config.tag_id,
