@@ -46,8 +46,8 @@ import numpy as np
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.sources import VideoFileSource
 from hexbot.vision.synthetic import Imaging, StraightLine, SyntheticCamera, TagOnRobot
-from hexbot.vision.tracker import (Roi, TagDetection, TagDetector, TagTracker, TrackerConfig, build_rows,
-                             summarize)
+from hexbot.vision.detection import Roi, TagDetection, TagDetector
+from hexbot.vision.tracker import TagTracker, TrackerConfig, build_rows, summarize
 
 SPEED, TAG_ID, TAG_SIZE, TAG_HEIGHT = 0.15, 7, 0.08, 0.12
 

@@ -17,8 +17,9 @@ from hexbot.vision.sources import ImageFolderSource
 from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera, TagOnRobot,
                                      Waypoints, read_truth)
 from hexbot.camera_cli import add_track_arguments
-from hexbot.vision.tracker import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
-                             VelocityWindow, find_gaps, pose_candidates, refine_corners, track, window_velocities)
+from hexbot.vision.detection import TagDetector, refine_corners
+from hexbot.vision.tracker import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TrackerConfig,
+                                   VelocityWindow, find_gaps, pose_candidates, track, window_velocities)
 
 # 640x480 keeps the tests fast; with f = 1000 px the 80 mm tag at ~1.4 m spans ~57 px, as on the
 # benchmark's 1280x720 camera. The view is ~0.9 m wide where the robot walks.
