@@ -31,7 +31,7 @@ import numpy as np
 
 from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
-from hexbot.vision.tracker import window_velocities
+from hexbot.vision.velocity import window_velocities
 
 
 def main() -> None:

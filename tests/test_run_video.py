@@ -15,7 +15,7 @@ from hexbot.fakes.body import read_trajectory
 from hexbot.fakes.run_video import RunVideo
 from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
-from hexbot.vision.tracker import window_velocities
+from hexbot.vision.velocity import window_velocities
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
 
