@@ -47,7 +47,8 @@ from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.sources import VideoFileSource
 from hexbot.vision.synthetic import Imaging, StraightLine, SyntheticCamera, TagOnRobot
 from hexbot.vision.detection import Roi, TagDetection, TagDetector
-from hexbot.vision.tracker import TagTracker, TrackerConfig, build_rows, summarize
+from hexbot.vision.tracker import TagTracker, TrackerConfig
+from hexbot.vision.trial import build_rows, summarize
 
 SPEED, TAG_ID, TAG_SIZE, TAG_HEIGHT = 0.15, 7, 0.08, 0.12
 

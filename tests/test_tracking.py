@@ -19,7 +19,8 @@ from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLin
 from hexbot.camera_cli import add_track_arguments
 from hexbot.vision.detection import TagDetector, refine_corners
 from hexbot.vision.pose import AmbiguityResolver, PoseCandidate, pose_candidates
-from hexbot.vision.tracker import CSV_FIELDS, Observation, TrackerConfig, find_gaps, track
+from hexbot.vision.tracker import Observation, TrackerConfig, track
+from hexbot.vision.trial import CSV_FIELDS, find_gaps
 from hexbot.vision.velocity import VelocityWindow, window_velocities
 
 # 640x480 keeps the tests fast; with f = 1000 px the 80 mm tag at ~1.4 m spans ~57 px, as on the

@@ -81,7 +81,7 @@ def _print_contents(log) -> None:
 def _report_track(log, as_json: bool) -> int:
     """A `hexbot track --log` file: the trial's summary, as `hexbot track` printed it."""
     from hexbot.errors import HexbotError
-    from hexbot.vision.tracker import Gap, TrialSummary
+    from hexbot.vision.trial import Gap, TrialSummary
 
     if log.report is None:
         raise HexbotError(f"{log.path}: a track log without its summary (the trial did not finish writing it)")

@@ -133,7 +133,7 @@ class ImuMessages:
 
 
 class TrackMessages:
-    """`hexbot track` rows (tracking.TrackRow) as /tracking/pose and /tracking/velocity.
+    """`hexbot track` rows (hexbot.vision.trial.TrackRow) as /tracking/pose and /tracking/velocity.
 
     Row times are the frames' capture times, from the source's start: they go on the log's time
     base as offsets from the moment the log opened.

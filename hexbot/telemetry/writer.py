@@ -385,12 +385,12 @@ def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **ru
 
 
 def write_track_log(path: str | Path, result, config, **run) -> LogStats:
-    """A `hexbot track` trial (tracking.TrackResult) as a log: /tracking/pose and /tracking/velocity.
+    """A `hexbot track` trial (hexbot.vision.trial.TrackResult) as a log: /tracking/pose and /tracking/velocity.
 
     Written when the trial is over, because the velocities come from windows centred on each
     frame and floor mode places the tag only once the floor is known.
     """
-    from hexbot.vision.tracker import TrackRow
+    from hexbot.vision.trial import TrackRow
 
     metadata = {key: json.dumps(value) for key, value in {
         "kind": "track", "command": sys.argv, "hexbot_version": hexbot.__version__, "tag_id": config.tag_id,
