@@ -64,7 +64,8 @@ def cmd_track(args) -> int:
     from hexbot.vision.intrinsics import load_calibration
     from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
-    from hexbot.vision.tracker import TrackerConfig, plot_track, track
+    from hexbot.vision.plot import plot_track
+    from hexbot.vision.tracker import TrackerConfig, track
     from hexbot.vision.velocity import VelocityWindow
 
     for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
