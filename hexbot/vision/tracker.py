@@ -1,35 +1,21 @@
-"""Track an AprilTag on the robot and measure how fast and how straight it walked.
+"""The tracker: one AprilTag on the robot followed frame by frame, and a whole trial run through it.
 
 The pipeline, one frame at a time (`TagTracker.process`), then once per trial (`track` does both):
 
-1. Detection: AprilTag 36h11 with cv2.aruco and cornerSubPix over a window relative to the tag's
-   size (OpenCV's default parameters refine no corner and leave ~0.8 px corner errors on
-   synthetic 1280x720 frames of the benchmark's walk), then straight lines
-   fitted to the four outer edges (`refine_corners`): ~0.03 px on the benchmark frames, where
-   cornerSubPix alone leaves ~0.25 px and a bias that shrinks the tag. The search runs in a
-   region of interest around where the tag is predicted to be, and falls back to the full frame
-   when the tag is not found there.
-2. Where the tag is:
-   - floor mode (`tag_height` given): the robot walks on a floor and its tag stays at a known
-     height, so the tag-centre ray is intersected with the plane at that height. A ray's
-     direction is known to a fraction of a pixel, while PnP depth rests on the tag's apparent
-     size (~57 px on the benchmark) and is several times noisier; the plane is estimated once,
-     from the first frames, so its error is a fixed scale, not noise.
-   - PnP mode: the tag's 3D position from solvePnP, expressed in the same floor frame.
-   Both use solvePnP with SOLVEPNP_IPPE_SQUARE, which returns the two poses a small square
-   cannot tell apart (the tag tilted one way or the mirror way). A frame is kept only when the
-   ambiguity is settled: one pose fits clearly better, or only one agrees with the previous pose
-   (or with the floor's normal); otherwise it is rejected as ambiguous, not guessed.
-3. Velocity: least squares slope of x(t), y(t) over a sliding window of capture timestamps.
-   Differencing consecutive positions multiplies the position noise by ~40 at 30 Hz; a 0.5 s
-   window fit brings it down by ~sqrt(12 / n^3). The window never spans a gap in detection:
-   across a gap there is no velocity, only the gap, reported.
-4. Summary per trial: mean speed and its standard deviation, heading, distance, lateral drift,
-   detection rate and every gap.
+1. Detection (hexbot.vision.detection): the tag and its refined corners, searched in a window
+   around where the tag is predicted to be, in the full frame when it is not found there.
+2. Where the tag is, in the floor frame (hexbot.vision.floor), once the floor is known:
+   - floor mode (`tag_height` given): the tag-centre ray intersected with the plane at the
+     tag's height;
+   - PnP mode: the tag's position from its pose (hexbot.vision.pose), a frame whose two
+     poses nothing settles between rejected as ambiguous.
+   The floor is found from the first `floor_frames` frames of the tag (or of a reference tag
+   lying on the floor); the frames seen before it was known are located then.
+3. After the trial: velocities over windows of capture time (hexbot.vision.velocity), the rows,
+   their gaps and the summary (hexbot.vision.trial).
 
-Frames: camera frame as OpenCV's (x right, y down, z forward). Floor frame: origin on the floor
-under the tag (or the reference tag) when the floor was found, x the direction the tag's top
-edge faced then (the robot's front, if the tag is mounted that way), y to its left, z up.
+Frames: camera frame as OpenCV's (x right, y down, z forward); the floor frame is described in
+hexbot.vision.floor.
 
 The command `hexbot track` is in hexbot.camera_cli.
 """
