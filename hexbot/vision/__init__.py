@@ -9,7 +9,7 @@ The data path of `hexbot track`:
 - charuco: calibrating the intrinsics from a ChArUco board (`hexbot calibrate-camera`)
 - detection: AprilTag 36h11 detection and corner refinement, in the whole frame or a window
 - pose: the tag's two IPPE poses and what settles between them
-- floor: the floor plane found from a flat tag, and the floor frame positions are given in
+- floor: the floor plane found from a flat tag, and the floor frame that positions are given in
 - tracker: the tag followed frame by frame, and `track`, a whole trial
 - velocity: velocities from least-squares fits over windows of capture time
 - trial: per-frame rows and their CSV, gaps, the trial summary

@@ -1,4 +1,4 @@
-"""The floor: its plane in the camera frame, found from a flat tag, and the floor frame positions are given in.
+"""The floor: its plane in the camera frame, found from a flat tag, and the floor frame that positions are given in.
 
 Floor mode (the tracker's `tag_height` given): the robot walks on a floor and its tag stays at a
 known height, so the tag-centre ray is intersected with the plane at that height. A ray's
