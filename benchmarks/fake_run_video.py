@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hexbot.fakes.synthetic_camera import read_truth
+from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
-from hexbot.tracking import window_velocities
+from hexbot.vision.velocity import window_velocities
 
 
 def main() -> None:

@@ -8,10 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
-from hexbot.camera_calibration import (CalibrationFailed, CalibrationFileError, CameraCalibration, CharucoBoardSpec,
-                                       Undistorter, calibrate_from_frames, load_calibration, undistort_points)
+from hexbot.vision.charuco import CalibrationFailed, CharucoBoardSpec, calibrate_from_frames
+from hexbot.vision.intrinsics import (CalibrationFileError, CameraCalibration, Undistorter, load_calibration,
+                                      undistort_points)
 from hexbot.cli.camera import add_calibrate_camera_arguments
-from hexbot.fakes.synthetic_camera import board_poses, board_texture, render_board
+from hexbot.vision.synthetic import board_poses, board_texture, render_board
 
 TRUE = CameraCalibration(640, 480, [[610.0, 0, 323.5], [0, 612.0, 236.0], [0, 0, 1]], [-0.12, 0.05, 0.0, 0.0, 0.0],
                          "true")

@@ -10,12 +10,12 @@ import sys
 import numpy as np
 import pytest
 
-from hexbot.camera_calibration import CameraCalibration
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.fakes.body import read_trajectory
 from hexbot.fakes.run_video import RunVideo
-from hexbot.fakes.synthetic_camera import read_truth
+from hexbot.vision.synthetic import read_truth
 from hexbot.gaits.tripod import TripodParams
-from hexbot.tracking import window_velocities
+from hexbot.vision.velocity import window_velocities
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
 

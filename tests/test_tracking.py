@@ -10,14 +10,17 @@ import sys
 import numpy as np
 import pytest
 
-from hexbot.camera_calibration import CameraCalibration
+from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.errors import HexbotError
-from hexbot.drivers.camera import ImageFolderSource
-from hexbot.fakes.synthetic_camera import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera,
-                                           TagOnRobot, Waypoints, read_truth)
+from hexbot.vision.sources import ImageFolderSource
+from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera, TagOnRobot,
+                                     Waypoints, read_truth)
 from hexbot.cli.camera import add_track_arguments
-from hexbot.tracking import (CSV_FIELDS, AmbiguityResolver, Observation, PoseCandidate, TagDetector, TrackerConfig,
-                             VelocityWindow, find_gaps, pose_candidates, refine_corners, track, window_velocities)
+from hexbot.vision.detection import TagDetector, refine_corners
+from hexbot.vision.pose import AmbiguityResolver, PoseCandidate, pose_candidates
+from hexbot.vision.tracker import Observation, TrackerConfig, track
+from hexbot.vision.trial import CSV_FIELDS, find_gaps
+from hexbot.vision.velocity import VelocityWindow, window_velocities
 
 # 640x480 keeps the tests fast; with f = 1000 px the 80 mm tag at ~1.4 m spans ~57 px, as on the
 # benchmark's 1280x720 camera. The view is ~0.9 m wide where the robot walks.

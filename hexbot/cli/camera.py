@@ -59,10 +59,12 @@ def add_track_arguments(parser) -> None:
 
 def cmd_track(args) -> int:
     """`hexbot track`: follow the tag in the source, print the summary, write the CSV and the plot."""
-    from hexbot.camera_calibration import load_calibration
-    from hexbot.drivers.camera import open_source
+    from hexbot.vision.intrinsics import load_calibration
+    from hexbot.vision.sources import open_source
     from hexbot.errors import HexbotError
-    from hexbot.tracking import TrackerConfig, VelocityWindow, plot_track, track
+    from hexbot.vision.plot import plot_track
+    from hexbot.vision.tracker import TrackerConfig, track
+    from hexbot.vision.velocity import VelocityWindow
 
     for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
         check_parent(option, path)
@@ -119,8 +121,8 @@ def add_calibrate_camera_arguments(parser) -> None:
 
 def cmd_calibrate_camera(args) -> int:
     """`hexbot calibrate-camera`: find the board in the source, calibrate, write the file, print the error."""
-    from hexbot.camera_calibration import calibrate_from_frames, calibrate_live
-    from hexbot.drivers.camera import open_source
+    from hexbot.vision.charuco import calibrate_from_frames, calibrate_live
+    from hexbot.vision.sources import open_source
 
     spec = _board_spec(args)
     check_parent("--out", args.out)
@@ -141,7 +143,7 @@ def cmd_calibrate_camera(args) -> int:
 
 
 def _board_spec(args):
-    from hexbot.camera_calibration import CharucoBoardSpec
+    from hexbot.vision.charuco import CharucoBoardSpec
     from hexbot.errors import HexbotError
 
     try:
