@@ -18,6 +18,7 @@ import time
 
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import Mid, XbusParser
+from hexbot.imu.sample import euler_to_quat
 
 FRAMES = 1000
 FAULTS = ("flip", "truncate", "length")
@@ -27,7 +28,7 @@ def mti_frames(count: int, rng: random.Random) -> list[bytes]:
     """MTData2 frames as the MTi-30 sends them to hexbot, with varying readings."""
     frames = []
     for k in range(count):
-        q = xbus.euler_to_quat(rng.gauss(0, 0.05), rng.gauss(0, 0.05), rng.uniform(-math.pi, math.pi))
+        q = euler_to_quat(rng.gauss(0, 0.05), rng.gauss(0, 0.05), rng.uniform(-math.pi, math.pi))
         data = b"".join((
             xbus.encode_output("packet_counter", k & 0xFFFF),
             xbus.encode_output("sample_time_fine", 25 * k),

@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from hexbot.drivers.xbus import COUNTER_MODULUS, ImuSample
+from hexbot.imu.sample import COUNTER_MODULUS, ImuSample
 
 
 @dataclass(frozen=True)

@@ -37,8 +37,9 @@ from hexbot.fakes.imu_emulator import (
     parse_fault,
     reading_from_motion,
 )
+from hexbot.imu.sample import STANDARD_GRAVITY, euler_to_quat, quat_to_euler
 
-G = xbus.STANDARD_GRAVITY
+G = STANDARD_GRAVITY
 GO_TO_CONFIG = bytes.fromhex("FAFF3000D1")
 GO_TO_MEASUREMENT = bytes.fromhex("FAFF1000F1")
 REQ_DID = bytes.fromhex("FAFF000001")
@@ -219,7 +220,7 @@ def test_standing_body_reads_gravity_and_level():
 
 
 def test_a_tilted_body_feels_gravity_in_its_own_frame():
-    rolled = xbus.euler_to_quat(math.pi / 2, 0, 0)  # on its left side... rolled right by 90 deg
+    rolled = euler_to_quat(math.pi / 2, 0, 0)  # on its left side... rolled right by 90 deg
     reading = reading_from_motion(rolled, (0, 0, 0), (0, 0, 0))
     assert reading.acceleration == pytest.approx((0, G, 0), abs=1e-9)
 
@@ -229,7 +230,7 @@ def test_sway_produces_the_documented_variances():
     body = StandingBody(sway=sway, noise=Noise(0, 0, 0))
     times = [i / 600 for i in range(600 * 2)]  # three whole cycles
     readings = [body.reading(t) for t in times]
-    roll = [xbus.quat_to_euler(r.orientation)[0] for r in readings]
+    roll = [quat_to_euler(r.orientation)[0] for r in readings]
     acc_z = [r.free_acceleration[2] for r in readings]
 
     def var(x):
@@ -241,8 +242,8 @@ def test_sway_produces_the_documented_variances():
     assert var(acc_z) == pytest.approx(expected["acc_z_var"], rel=1e-3)
     # The body rate of turn is the derivative of the attitude.
     dt = 1e-5
-    roll_rate = (xbus.quat_to_euler(body.reading(0.3 + dt).orientation)[0]
-                 - xbus.quat_to_euler(body.reading(0.3).orientation)[0]) / dt
+    roll_rate = (quat_to_euler(body.reading(0.3 + dt).orientation)[0]
+                 - quat_to_euler(body.reading(0.3).orientation)[0]) / dt
     assert body.reading(0.3).rate_of_turn[0] == pytest.approx(roll_rate, rel=1e-3)
 
 

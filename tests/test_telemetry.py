@@ -172,7 +172,7 @@ def test_put_never_waits_on_a_stalled_writer_and_counts_what_it_drops(tmp_path):
     import signal
     import time
 
-    from hexbot.drivers.xbus import ImuSample
+    from hexbot.imu.sample import ImuSample
 
     log = TelemetryLog(tmp_path / "stall.mcap", {}, pending_limit=10_000)
     os.kill(log._process.pid, signal.SIGSTOP)  # the writer stalls: the pipe fills, then the buffer

@@ -1,5 +1,5 @@
 """The Xbus codec: frames, the resynchronising parser, MTData2 in every precision and frame,
-and the timeline that unwraps SampleTimeFine and counts PacketCounter gaps.
+and the timeline (hexbot.imu.sample) that unwraps SampleTimeFine and counts PacketCounter gaps.
 
 Pure logic, no port. Hand-made bytes pin the wire format, so a bug shared by the encoder and the
 decoder cannot hide; hypothesis checks the parser against any chunking and any garbage.
@@ -16,12 +16,9 @@ from hypothesis import strategies as st
 
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import (
-    DAY_TICKS,
     Frame,
-    ImuSample,
     Mid,
     Precision,
-    SampleTimeline,
     Scan,
     XbusFormatError,
     XbusParser,
@@ -32,6 +29,16 @@ from hexbot.drivers.xbus import (
     encode_values,
     frame_at,
     to_sample,
+)
+from hexbot.imu.sample import (
+    DAY_TICKS,
+    STANDARD_GRAVITY,
+    ImuSample,
+    SampleTimeline,
+    euler_to_quat,
+    quat_conjugate,
+    quat_rotate,
+    quat_to_euler,
 )
 
 GO_TO_CONFIG = bytes.fromhex("FAFF3000D1")  # from the sum rule: FF + 30 + 00 + D1 = 0x200
@@ -246,7 +253,7 @@ def test_ned_device_level_and_facing_north():
     s = sample_in("NED", quaternion=(1, 0, 0, 0), acceleration=(0, 0, -G), free_acceleration=(1, 2, 3),
                   euler_angles=(0, 0, 0), rate_of_turn=(0.1, 0.2, 0.3))
     assert s.device_frame == "NED"
-    roll, pitch, yaw = xbus.quat_to_euler(s.quaternion)
+    roll, pitch, yaw = quat_to_euler(s.quaternion)
     assert (roll, pitch, math.degrees(yaw)) == pytest.approx((0, 0, 90))  # facing north = yaw 90 in ENU
     assert s.euler == pytest.approx((0, 0, math.pi / 2))
     assert s.acceleration == pytest.approx((0, 0, G))  # body z up feels gravity as +g
@@ -256,7 +263,7 @@ def test_ned_device_level_and_facing_north():
 
 def test_nwu_device_vectors():
     s = sample_in("NWU", quaternion=(1, 0, 0, 0), acceleration=(0, 0, G), free_acceleration=(1, 2, 3))
-    assert math.degrees(xbus.quat_to_euler(s.quaternion)[2]) == pytest.approx(90)
+    assert math.degrees(quat_to_euler(s.quaternion)[2]) == pytest.approx(90)
     assert s.acceleration == pytest.approx((0, 0, G))
     assert s.free_acceleration == pytest.approx((-2, 1, 3))  # north 1, west 2 -> east -2
 
@@ -270,8 +277,8 @@ def test_frame_conversion_keeps_orientation_and_vectors_consistent(q, v, frame):
     n = math.sqrt(sum(c * c for c in q))
     q = tuple(c / n for c in q)
     # The device's rotated vector, converted to ENU = the converted vector rotated by the converted q.
-    direct = xbus.local_to_enu(xbus.quat_rotate(q, v), frame)
-    converted = xbus.quat_rotate(xbus.orientation_to_enu(q, frame), xbus.sensor_to_body(v, frame))
+    direct = xbus.local_to_enu(quat_rotate(q, v), frame)
+    converted = quat_rotate(xbus.orientation_to_enu(q, frame), xbus.sensor_to_body(v, frame))
     assert converted == pytest.approx(direct, abs=1e-9)
     back = xbus.orientation_from_enu(xbus.orientation_to_enu(q, frame), frame)
     # q and -q are the same rotation; which one comes back is a matter of rounding near w = 0.
@@ -279,8 +286,8 @@ def test_frame_conversion_keeps_orientation_and_vectors_consistent(q, v, frame):
 
 
 def test_vertical_acceleration_from_acceleration_and_orientation():
-    tilted = xbus.euler_to_quat(0.3, 0.0, 0.0)
-    body = xbus.quat_rotate(xbus.quat_conjugate(tilted), (0, 0, xbus.STANDARD_GRAVITY + 0.5))
+    tilted = euler_to_quat(0.3, 0.0, 0.0)
+    body = quat_rotate(quat_conjugate(tilted), (0, 0, STANDARD_GRAVITY + 0.5))
     s = ImuSample(quaternion=tilted, acceleration=body)
     assert s.vertical_acceleration() == pytest.approx(0.5)
 

@@ -16,14 +16,14 @@ import tty
 
 import pytest
 
-from hexbot.drivers import xbus
-from hexbot.drivers.xbus import DAY_TICKS, ImuSample, Mid
+from hexbot.drivers.xbus import Mid
 from hexbot.drivers.xsens import DeviceError, XsensMTi, check_rate, max_rate, sample_bytes
 from hexbot.errors import BusError, HexbotError
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, Faults, ImuEmulator, Noise, StandingBody, Sway
+from hexbot.imu.sample import DAY_TICKS, STANDARD_GRAVITY, ImuSample, euler_to_quat, quat_to_euler
 from hexbot.stability import StabilityRecorder, stability
 
-G = xbus.STANDARD_GRAVITY
+G = STANDARD_GRAVITY
 FAST = 921_600
 
 
@@ -82,7 +82,7 @@ def test_every_precision_and_frame_reaches_hexbot_in_enu(precision, frame):
     for sample in samples:
         assert sample.device_frame == frame
         assert sample.acceleration == pytest.approx((0, 0, G), abs=0.1)
-        roll, pitch, yaw = xbus.quat_to_euler(sample.quaternion)
+        roll, pitch, yaw = quat_to_euler(sample.quaternion)
         assert (roll, pitch, math.degrees(yaw)) == pytest.approx((0, 0, 30), abs=0.1)
     assert_clean_stream(samples, 200)
 
@@ -299,7 +299,7 @@ def test_configuring_while_measuring_is_refused(emulator):
 
 
 def timed(i: int, t: float, roll: float = 0.0, acc_z: float = 0.0) -> ImuSample:
-    return ImuSample(packet_counter=i, time=t, quaternion=xbus.euler_to_quat(roll, 0.0, 0.0),
+    return ImuSample(packet_counter=i, time=t, quaternion=euler_to_quat(roll, 0.0, 0.0),
                      free_acceleration=(0.0, 0.0, acc_z))
 
 

@@ -39,10 +39,8 @@ from hexbot.drivers.xbus import (
     OUTPUT_IDS,
     FRAME_BITS,
     Frame,
-    ImuSample,
     Mid,
     Precision,
-    SampleTimeline,
     XbusFormatError,
     XbusParser,
     data_id,
@@ -51,6 +49,7 @@ from hexbot.drivers.xbus import (
     to_sample,
 )
 from hexbot.errors import BusError, HexbotError
+from hexbot.imu.sample import ImuSample, SampleTimeline
 
 DEFAULT_BAUDRATE = 115_200  # the MTi-30's factory setting
 MAX_RATE_HZ = 400

@@ -46,10 +46,19 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 from hexbot.drivers import xbus
-from hexbot.drivers.xbus import DAY_TICKS, STANDARD_GRAVITY, TICKS_PER_SECOND, Mid
+from hexbot.drivers.xbus import Mid
 from hexbot.errors import HexbotError
 from hexbot.fakes.process import wait_for_stop
 from hexbot.fakes.pty import PtyServer
+from hexbot.imu.sample import (
+    DAY_TICKS,
+    STANDARD_GRAVITY,
+    TICKS_PER_SECOND,
+    euler_to_quat,
+    quat_conjugate,
+    quat_rotate,
+    quat_to_euler,
+)
 
 # Facts of the emulated device (illustrative values of an MTi-30, not of a particular unit).
 DEVICE_ID = 0x03301234
@@ -97,7 +106,7 @@ def reading_from_motion(orientation, acceleration_enu, rate_of_turn) -> ImuReadi
     """The reading of an ideal IMU given its motion: the specific force it feels is its
     acceleration plus the upward push that holds it against gravity, seen in the body frame."""
     specific_force = (acceleration_enu[0], acceleration_enu[1], acceleration_enu[2] + STANDARD_GRAVITY)
-    body = xbus.quat_rotate(xbus.quat_conjugate(orientation), specific_force)
+    body = quat_rotate(quat_conjugate(orientation), specific_force)
     return ImuReading(tuple(orientation), body, tuple(acceleration_enu), tuple(rate_of_turn))
 
 
@@ -151,7 +160,7 @@ class StandingBody:
         n = self.noise
         roll += self._rng.gauss(0.0, n.orientation)
         pitch += self._rng.gauss(0.0, n.orientation)
-        q = xbus.euler_to_quat(roll, pitch, self.yaw)
+        q = euler_to_quat(roll, pitch, self.yaw)
         # Body rates of a Z-Y-X rotation whose yaw stays put.
         omega = (roll_rate, pitch_rate * math.cos(roll), -pitch_rate * math.sin(roll))
         ideal = reading_from_motion(q, (0.0, 0.0, heave_acc), omega)
@@ -537,7 +546,7 @@ def _encode(identifier: int, reading: ImuReading, counter: int, ticks: int) -> b
     q = xbus.orientation_from_enu(reading.orientation, frame)
     value = {
         "quaternion": lambda: q,
-        "euler_angles": lambda: tuple(math.degrees(a) for a in xbus.quat_to_euler(q)),
+        "euler_angles": lambda: tuple(math.degrees(a) for a in quat_to_euler(q)),
         "rate_of_turn": lambda: xbus.body_to_sensor(reading.rate_of_turn, frame),
         "acceleration": lambda: xbus.body_to_sensor(reading.acceleration, frame),
         "free_acceleration": lambda: xbus.enu_to_local(reading.free_acceleration, frame),

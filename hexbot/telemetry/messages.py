@@ -92,7 +92,7 @@ class TickMessages:
 
 
 class ImuMessages:
-    """IMU samples (drivers.xbus.ImuSample) as /imu and /imu/free_acceleration.
+    """IMU samples (hexbot.imu.sample.ImuSample) as /imu and /imu/free_acceleration.
 
     Stamps come from the device clock (SampleTimeFine), put on the log's time base by the offset
     seen at the first sample; the MCAP sequence number is the device's PacketCounter, so lost

@@ -80,7 +80,7 @@ class TelemetryLog:
             self.path.open("wb").close()  # a path that cannot be written is told now, in one line
         except OSError as e:
             raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
-        from hexbot.drivers.xbus import ImuSample
+        from hexbot.imu.sample import ImuSample
 
         factories = {ImuSample: messages.ImuMessages, **(converters or {})}
         # Its own session: a Ctrl-C at the terminal goes to the run, which closes the log itself.

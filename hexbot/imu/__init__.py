@@ -1,0 +1,2 @@
+"""The IMU's domain: what a sample means (sample.py). No wire format, no ports: the drivers,
+the emulator and the telemetry build on this package, never the other way round."""
