@@ -22,7 +22,7 @@ import numpy as np
 from hexbot.drivers.xsens import XsensMTi
 from hexbot.errors import HexbotError
 from hexbot.fakes.process import EmulatorProcess
-from hexbot.stability import stability
+from hexbot.imu.stability import stability
 
 SERVE = """
 import argparse, sys

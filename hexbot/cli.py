@@ -302,7 +302,7 @@ class _StabilityOverWalk:
     """
 
     def __init__(self, imu, body: str | None = None):
-        from hexbot.stability import StabilityRecorder
+        from hexbot.imu.stability import StabilityRecorder
 
         self.recorder = StabilityRecorder(imu)
         self.body = body  # what moves an emulated IMU, told beside its figures (None: a real IMU)

@@ -26,7 +26,7 @@ def add_imu_arguments(parser: argparse.ArgumentParser) -> None:
 def cmd_imu(args: argparse.Namespace) -> int:
     """Connect, stream for --duration seconds, print the device info and the stream's figures."""
     from hexbot.drivers.xsens import XsensMTi
-    from hexbot.stability import StabilityRecorder
+    from hexbot.imu.stability import StabilityRecorder
 
     with XsensMTi(args.port, args.baudrate) as imu:
         imu.go_to_config()

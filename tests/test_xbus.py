@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import struct
+import subprocess
+import sys
 
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -321,3 +323,12 @@ def test_duplicates_and_restarts():
     assert timeline.time_resets == 1
     times = [s.time for s in out if s is not None]
     assert times == sorted(times) and len(set(times)) == len(times)
+
+
+def test_the_imu_domain_is_a_layer_below_the_drivers():
+    # hexbot.imu is what the codec decodes into and what telemetry and the stability figures
+    # read: importing it must pull in no driver, no wire codec and no serial port.
+    probe = ("import sys, hexbot.imu.sample, hexbot.imu.stability; "
+             "print(sorted(m for m in sys.modules if m.startswith('hexbot.drivers') or m == 'serial'))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -21,7 +21,7 @@ from hexbot.drivers.xsens import DeviceError, XsensMTi, check_rate, max_rate, sa
 from hexbot.errors import BusError, HexbotError
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, Faults, ImuEmulator, Noise, StandingBody, Sway
 from hexbot.imu.sample import DAY_TICKS, STANDARD_GRAVITY, ImuSample, euler_to_quat, quat_to_euler
-from hexbot.stability import StabilityRecorder, stability
+from hexbot.imu.stability import StabilityRecorder, stability
 
 G = STANDARD_GRAVITY
 FAST = 921_600

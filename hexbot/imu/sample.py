@@ -2,7 +2,7 @@
 
 The domain layer under everything that handles IMU data: the Xbus codec (hexbot.drivers.xbus)
 decodes into `ImuSample`, and the driver, the emulator, the telemetry log and the stability
-indicators (hexbot.stability) all read it. It knows nothing of frames, ports or devices'
+indicators (hexbot.imu.stability) all read it. It knows nothing of frames, ports or devices'
 output settings, and imports nothing from hexbot.drivers, so any of those can build on it.
 
 Conventions: SI units; earth-fixed vectors in ENU (x east, y north, z up); body vectors with

@@ -102,7 +102,7 @@ def disagreements(log: RunLog) -> list[str]:
 def imu_figures(log: RunLog) -> dict | None:
     """The paper's stability indicators over the logged walk (the gait phase's ticks)."""
     from hexbot.imu.sample import ImuSample
-    from hexbot.stability import stability
+    from hexbot.imu.stability import stability
 
     gait = [m.log_time for m in log.topic(schemas.LOOP_TICKS) if m.msg.phase == "gait"]
     samples = log.topic(schemas.IMU_DATA)
