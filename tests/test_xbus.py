@@ -168,23 +168,26 @@ garbage_strategy = st.binary(max_size=40) | st.lists(st.sampled_from([0xFA, 0xFF
                                                      max_size=40).map(bytes)
 
 
-def _no_frame_starts_inside(garbage: bytes, rest: bytes) -> bool:
-    """Whether no candidate starting inside `garbage` passes as a frame (which would be right)."""
-    stream = garbage + rest
-    return all(frame_at(stream, i)[0] is not Scan.OK for i in range(len(garbage)) if stream[i] == 0xFA)
+def _no_frame_starts_inside(stream: bytes, spans) -> bool:
+    """Whether no candidate starting inside the (start, end) spans of `stream` passes as a frame
+    (which would be right)."""
+    return all(frame_at(stream, i)[0] is not Scan.OK for a, b in spans for i in range(a, b) if stream[i] == 0xFA)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(frames=frames_strategy, data=st.data())
 def test_any_valid_frames_with_any_garbage_between_decode_to_exactly_those_frames(frames, data):
     encoded = [f.encode() for f in frames]
-    pieces = []
+    pieces, spans, position = [], [], 0
     for i, raw in enumerate(encoded):
         garbage = data.draw(garbage_strategy, label=f"garbage before frame {i}")
-        # Garbage that itself contains a valid frame would rightly be decoded: not this property.
-        assume(_no_frame_starts_inside(garbage, b"".join(encoded[i:])))
+        spans.append((position, position + len(garbage)))
+        position += len(garbage) + len(raw)
         pieces += [garbage, raw]
     stream = b"".join(pieces)
+    # Garbage that itself starts a valid frame would rightly be decoded: not this property. It is
+    # checked on the whole stream, since such a frame may run on over later garbage.
+    assume(_no_frame_starts_inside(stream, spans))
     sizes = data.draw(st.lists(st.integers(1, 64), max_size=60), label="chunk sizes")
     assert feed_in_chunks(stream, sizes) == frames
 
