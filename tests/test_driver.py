@@ -475,7 +475,7 @@ def test_a_port_without_permission_suggests_the_dialout_group(monkeypatch):
     def refused(**settings):
         raise serial.SerialException(errno.EACCES, "could not open port /dev/ttyUSB0: [Errno 13] Permission denied")
 
-    monkeypatch.setattr(dynamixel.serial, "Serial", refused)
+    monkeypatch.setattr(serial, "Serial", refused)
     with pytest.raises(BusError, match="permission denied; add yourself to the dialout group") as error:
         Ax12Bus("/dev/ttyUSB0").open()
     one_line(error.value)

@@ -24,7 +24,6 @@ dynamixel-sdk does the packet framing, but as shipped it has pitfalls that matte
 
 from __future__ import annotations
 
-import errno
 import math
 import numbers
 import os
@@ -37,17 +36,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
-import serial
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL, PacketHandler, PortHandler
 from dynamixel_sdk.protocol1_packet_handler import PKT_LENGTH, PKT_PARAMETER0
 
 from hexbot.drivers import ax12
+from hexbot.drivers.serial_port import LOST_PORT_ERRORS, lost_port, open_exclusive
 from hexbot.errors import BusError, HexbotError, ServoCorrupt, ServoError, ServoTimeout
-
-try:
-    from termios import error as TermiosError
-except ImportError:  # not POSIX: pyserial does not use termios there
-    TermiosError = OSError
 
 USB_SERIAL_DEVICES = Path("/sys/bus/usb-serial/devices")
 """Where Linux lists USB-serial adapters; each has a latency_timer file (ms)."""
@@ -126,8 +120,9 @@ class Ax12Port(PortHandler):
 
     def setupPort(self, cflag_baud):
         # Exclusive: two programs sharing the bus would read each other's replies and fight
-        # over the servos. The lock makes the second one fail at open instead.
-        self.ser = serial.Serial(port=self.port_name, baudrate=self.baudrate, timeout=0, exclusive=True)
+        # over the servos. The lock makes the second one fail at open instead, with a one-line
+        # BusError (the SDK's openPort lets it through).
+        self.ser = open_exclusive(self.port_name, self.baudrate)
         self.is_open = True
         self._fd = self.ser.fileno()
         self.tx_time_per_byte = 10_000.0 / self.baudrate  # ms a byte: 10 bits a byte (8N1)
@@ -251,11 +246,7 @@ class Ax12Bus:
         if self._port is not None:
             return
         port = Ax12Port(self.port, self.baudrate, self.timeout, self.spin)
-        try:
-            opened = port.openPort()
-        except OSError as e:
-            raise _open_error(self.port, e) from None
-        if not opened:
+        if not port.openPort():
             raise BusError(
                 f"{self.port}: dynamixel-sdk cannot set {self.baudrate} baud; use 1000000, the AX-12A default"
             )
@@ -508,12 +499,9 @@ class Ax12Bus:
             port.reply_timeout_ms = reply_timeout_ms  # under the lock: another thread's retry may wait longer
             try:
                 return call(port)
-            except (OSError, TermiosError) as e:
-                # pyserial flushes with termios.tcflush, whose error is no OSError: an adapter
-                # unplugged mid-run shows up there first, as (EIO, 'Input/output error').
-                reason = e if isinstance(e, OSError) or not e.args else e.args[-1]
+            except LOST_PORT_ERRORS as e:  # the adapter unplugged mid-run: termios.error included
                 self._port_lost = True
-                raise BusError(f"{self.port}: lost the serial port ({reason}); check the USB cable") from None
+                raise lost_port(self.port, e) from None
             finally:
                 # The SDK sets is_using when it sends and clears it only on its own paths; after
                 # an exception here (a KeyboardInterrupt included) every later call would fail
@@ -581,17 +569,3 @@ def _register(name: str) -> ax12.Register:
         return ax12.REGISTERS[name]
     except KeyError:
         raise HexbotError(f"no register {name!r} on an AX-12A; known: {', '.join(ax12.REGISTERS)}") from None
-
-
-def _open_error(port: str, error: OSError) -> BusError:
-    """A one-line BusError saying why `port` would not open and what to do."""
-    if error.errno == errno.ENOENT:
-        return BusError(f"{port}: no such serial port; check the cable and the name (ls /dev/serial/by-id)")
-    if error.errno == errno.EACCES:
-        return BusError(
-            f"{port}: permission denied; add yourself to the dialout group "
-            "(sudo usermod -aG dialout $USER) and log in again"
-        )
-    if error.errno in (errno.EAGAIN, errno.EBUSY):
-        return BusError(f"{port}: the port is in use by another program; close it and retry")
-    return BusError(f"{port}: cannot open the serial port: {error}")

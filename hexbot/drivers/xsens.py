@@ -2,7 +2,9 @@
 
 `XsensMTi` opens the port exclusively (like the servo bus: two programs reading one IMU would
 each lose half its frames), brings the device to config mode, reads what it is, sets the outputs
-hexbot needs, and streams samples into bounded queues from a background thread.
+hexbot needs, and streams samples into bounded queues from a background thread. Opening the port
+and telling a lost one are hexbot.drivers.serial_port's, shared with the servo bus so both fail
+with the same messages.
 
 It guards against the trouble REFERENCE.md lists for existing drivers:
 
@@ -22,7 +24,6 @@ Every error is a one-line BusError or DeviceError naming the port. POSIX only (s
 
 from __future__ import annotations
 
-import errno
 import os
 import select
 import struct
@@ -33,6 +34,7 @@ from dataclasses import asdict, dataclass, field
 
 import serial
 
+from hexbot.drivers.serial_port import LOST_PORT_ERRORS, lost_port, open_exclusive
 from hexbot.drivers.xbus import (
     BID_MASTER,
     OUTPUTS,
@@ -302,10 +304,7 @@ class XsensMTi:
         """Open the port exclusively at the baud rate and drop whatever was waiting in it."""
         if self._serial is not None:
             return
-        try:
-            self._serial = serial.Serial(self.port, self.baudrate, timeout=0, exclusive=True)
-        except (OSError, serial.SerialException) as e:
-            raise _open_error(self.port, e) from None
+        self._serial = open_exclusive(self.port, self.baudrate)
         self._fd = self._serial.fileno()
         self._serial.reset_input_buffer()  # bytes from before we opened would only confuse the start
 
@@ -564,8 +563,8 @@ class XsensMTi:
     def _write(self, mid: int, data: bytes = b"") -> None:
         try:
             self._serial.write(encode_frame(mid, data, BID_MASTER))
-        except (OSError, serial.SerialException) as e:
-            raise BusError(f"{self.port}: lost the serial port ({e}); check the USB cable") from None
+        except LOST_PORT_ERRORS as e:
+            raise lost_port(self.port, e) from None
 
     def _read_bytes(self, wait: float) -> bytes:
         try:
@@ -575,10 +574,10 @@ class XsensMTi:
             data = os.read(self._fd, 4096)
         except BlockingIOError:
             return b""
-        except (OSError, ValueError) as e:
-            raise BusError(f"{self.port}: lost the serial port ({e}); check the USB cable") from None
+        except (*LOST_PORT_ERRORS, ValueError) as e:
+            raise lost_port(self.port, e) from None
         if not data:  # readable yet empty: the device hung up (unplugged adapter, closed pty)
-            raise BusError(f"{self.port}: lost the serial port (hang-up); check the USB cable")
+            raise lost_port(self.port, "hang-up")
         self._bytes_received += len(data)
         return data
 
@@ -625,16 +624,3 @@ def _firmware_text(data: bytes) -> str:
 
 def _pairs(pairs) -> str:
     return ", ".join(f"{i:04X}@{f}" for i, f in pairs) or "nothing"
-
-
-def _open_error(port: str, error: Exception) -> BusError:
-    """A one-line BusError saying why `port` would not open and what to do."""
-    code = getattr(error, "errno", None)
-    if code == errno.ENOENT:
-        return BusError(f"{port}: no such serial port; check the cable and the name (ls /dev/serial/by-id)")
-    if code == errno.EACCES:
-        return BusError(f"{port}: permission denied; add yourself to the dialout group "
-                        "(sudo usermod -aG dialout $USER) and log in again")
-    if code in (errno.EAGAIN, errno.EBUSY) or "lock" in str(error).lower():
-        return BusError(f"{port}: the port is in use by another program; close it and retry")
-    return BusError(f"{port}: cannot open the serial port: {error}")
