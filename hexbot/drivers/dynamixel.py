@@ -5,11 +5,14 @@ load as a signed fraction of max torque, volts, degrees Celsius) and AX-12A unit
 all the AX-12A facts (control table, instruction codes, error bits, unit conversions) come from
 `hexbot.drivers.ax12`.
 
-dynamixel-sdk does the packet framing, but as shipped it has pitfalls that matter on a robot
-(see REFERENCE.md). This module guards each of them:
+dynamixel-sdk does the packet framing, but as shipped it has pitfalls that matter on a robot,
+each read in the dynamixel-sdk 4.1.0 source (port_handler.py, protocol1_packet_handler.py,
+group_sync_write.py) and listed in docs/facts.md (dynamixel-sdk pitfalls). This module guards
+each of them:
 
-- its reply timeout is 34 ms whatever the bus needs: `Ax12Port` times replies from this bus's
-  own timeout, on the monotonic clock;
+- its reply timeout is 34 ms whatever the bus needs (PortHandler.setPacketTimeout adds twice
+  LATENCY_TIMER = 16 ms, plus 2 ms, to the wire time) and runs on the wall clock: `Ax12Port`
+  times replies from this bus's own timeout, on the monotonic clock;
 - it leaves `port.is_using` set after an exception, so every later call fails "port in use":
   every transaction runs under our lock and clears the flag in a `finally`;
 - it takes a status packet without data for a reply (and `read2ByteTxRx` raises IndexError):

@@ -7,11 +7,14 @@ Frame: `FA BID MID LEN [EXTLEN_hi EXTLEN_lo] DATA CS`, all numbers big-endian. B
 the MTi. LEN 0xFF announces a 2-byte extended length. The checksum makes the sum of every byte
 from BID to CS zero modulo 256.
 
-The parser's one rule that matters (see REFERENCE.md, "known trouble"): when a candidate frame
-fails (bad checksum, impossible length, MTData2 content that does not tile), only its preamble
-byte is thrown away and the scan resumes at the next 0xFA after it. A corrupted length byte can
-make a candidate swallow the frames behind it; rescanning from the byte after the bad preamble
-finds those frames again, where skipping the claimed length would lose them.
+The parser's one rule that matters: when a candidate frame fails (bad checksum, impossible
+length, MTData2 content that does not tile), only its preamble byte is thrown away and the scan
+resumes at the next 0xFA after it. A corrupted length byte can make a candidate swallow the
+frames behind it; rescanning from the byte after the bad preamble finds those frames again,
+where skipping the claimed length would lose them, as existing drivers do (the ROS driver
+ethz-asl/ethzasl_xsens_driver, nodes/mtdevice.py, read_msg: on a bad checksum it drops the
+whole claimed length, "discarding data and waiting for next message"; docs/facts.md,
+MTi-30 / Xbus).
 
 MTData2 (MID 0x36) carries packets `[data id u16][size u8][data]`. The low nibble of a data id
 gives the precision (bits 0-1) and the coordinate frame (bits 2-3); `decode_mtdata2` reports
@@ -21,11 +24,12 @@ x forward, y left, z up, orientation as the quaternion that takes body vectors t
 convention, `ImuSample` and the quaternion math are the IMU's domain (hexbot.imu.sample), which
 knows nothing of Xbus; what stays here is how the device's frame settings map onto it.
 
-Frame conventions assumed here (REFERENCE.md is silent; this is our reading of the MTi
-documentation and of users' reports of NED data, to be checked on a real device): with ENU or
-NWU selected the sensor frame is x forward, y left, z up; with NED it is x forward, y right,
-z down, so that a level device reads zero roll and pitch in every convention. Acceleration and
-RateOfTurn are sensor-frame vectors, FreeAcceleration is earth-fixed.
+Frame conventions assumed here (no public source we know states them outright; this is our
+reading of the MTi documentation and of users' reports of NED data, to be checked on a real
+device): with ENU or NWU selected the sensor frame is x forward, y left, z up; with NED it is
+x forward, y right, z down, so that a level device reads zero roll and pitch in every
+convention. Acceleration and RateOfTurn are sensor-frame vectors, FreeAcceleration is
+earth-fixed.
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ MAX_DATA_LENGTH = 8192 - 7  # the MT low-level protocol's limit for an extended 
 
 
 class Mid:
-    """Message identifiers (REFERENCE.md). A reply's MID is the request's MID + 1."""
+    """Message identifiers, as in the Xsens MT Low-Level Communication Protocol Documentation.
+    A reply's MID is the request's MID + 1."""
 
     REQ_DID = 0x00
     DEVICE_ID = 0x01

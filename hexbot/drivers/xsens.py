@@ -6,14 +6,16 @@ hexbot needs, and streams samples into bounded queues from a background thread. 
 and telling a lost one are hexbot.drivers.serial_port's, shared with the servo bus so both fail
 with the same messages.
 
-It guards against the trouble REFERENCE.md lists for existing drivers:
+It guards against trouble users of existing drivers report (docs/facts.md, MTi-30 / Xbus):
 
-- GoToConfig is often not acknowledged while the device streams: it is resent every
+- GoToConfig is often not acknowledged while the device streams ("Ack (0x31) expected, MID 0x36
+  received instead", github.com/ethz-asl/ethzasl_xsens_driver/issues/102 and
+  github.com/xsens/xsens_mti_ros_node/issues/30, both on MTi-30s): it is resent every
   `retry_interval` (100 ms), the reply searched for among the streamed frames; after half the
   attempts without an answer, while frames keep coming, the device is Reset and its WakeUp
   answered with WakeUpAck, which also leaves it in config mode.
 - a corrupted length byte must not cost the frames behind it: the parser rescans from the byte
-  after a bad preamble;
+  after a bad preamble (hexbot.drivers.xbus says which driver skips the claimed length);
 - samples are stamped with the device's own clock (SampleTimeFine, unwrapped) and losses counted
   from PacketCounter, never from the time of arrival.
 
