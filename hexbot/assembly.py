@@ -268,7 +268,7 @@ class StabilityOverWalk:
     """
 
     def __init__(self, imu, body: str | None = None):
-        from hexbot.stability import StabilityRecorder
+        from hexbot.imu.stability import StabilityRecorder
 
         self.imu = imu
         self.recorder = StabilityRecorder(imu)

@@ -1,5 +1,5 @@
 """The Xbus codec: frames, the resynchronising parser, MTData2 in every precision and frame,
-and the timeline that unwraps SampleTimeFine and counts PacketCounter gaps.
+and the timeline (hexbot.imu.sample) that unwraps SampleTimeFine and counts PacketCounter gaps.
 
 Pure logic, no port. Hand-made bytes pin the wire format, so a bug shared by the encoder and the
 decoder cannot hide; hypothesis checks the parser against any chunking and any garbage.
@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 import struct
+import subprocess
+import sys
 
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -16,12 +18,9 @@ from hypothesis import strategies as st
 
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import (
-    DAY_TICKS,
     Frame,
-    ImuSample,
     Mid,
     Precision,
-    SampleTimeline,
     Scan,
     XbusFormatError,
     XbusParser,
@@ -32,6 +31,16 @@ from hexbot.drivers.xbus import (
     encode_values,
     frame_at,
     to_sample,
+)
+from hexbot.imu.sample import (
+    DAY_TICKS,
+    STANDARD_GRAVITY,
+    ImuSample,
+    SampleTimeline,
+    euler_to_quat,
+    quat_conjugate,
+    quat_rotate,
+    quat_to_euler,
 )
 
 GO_TO_CONFIG = bytes.fromhex("FAFF3000D1")  # from the sum rule: FF + 30 + 00 + D1 = 0x200
@@ -159,23 +168,26 @@ garbage_strategy = st.binary(max_size=40) | st.lists(st.sampled_from([0xFA, 0xFF
                                                      max_size=40).map(bytes)
 
 
-def _no_frame_starts_inside(garbage: bytes, rest: bytes) -> bool:
-    """Whether no candidate starting inside `garbage` passes as a frame (which would be right)."""
-    stream = garbage + rest
-    return all(frame_at(stream, i)[0] is not Scan.OK for i in range(len(garbage)) if stream[i] == 0xFA)
+def _no_frame_starts_inside(stream: bytes, spans) -> bool:
+    """Whether no candidate starting inside the (start, end) spans of `stream` passes as a frame
+    (which would be right)."""
+    return all(frame_at(stream, i)[0] is not Scan.OK for a, b in spans for i in range(a, b) if stream[i] == 0xFA)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(frames=frames_strategy, data=st.data())
 def test_any_valid_frames_with_any_garbage_between_decode_to_exactly_those_frames(frames, data):
     encoded = [f.encode() for f in frames]
-    pieces = []
+    pieces, spans, position = [], [], 0
     for i, raw in enumerate(encoded):
         garbage = data.draw(garbage_strategy, label=f"garbage before frame {i}")
-        # Garbage that itself contains a valid frame would rightly be decoded: not this property.
-        assume(_no_frame_starts_inside(garbage, b"".join(encoded[i:])))
+        spans.append((position, position + len(garbage)))
+        position += len(garbage) + len(raw)
         pieces += [garbage, raw]
     stream = b"".join(pieces)
+    # Garbage that itself starts a valid frame would rightly be decoded: not this property. It is
+    # checked on the whole stream, since such a frame may run on over later garbage.
+    assume(_no_frame_starts_inside(stream, spans))
     sizes = data.draw(st.lists(st.integers(1, 64), max_size=60), label="chunk sizes")
     assert feed_in_chunks(stream, sizes) == frames
 
@@ -246,7 +258,7 @@ def test_ned_device_level_and_facing_north():
     s = sample_in("NED", quaternion=(1, 0, 0, 0), acceleration=(0, 0, -G), free_acceleration=(1, 2, 3),
                   euler_angles=(0, 0, 0), rate_of_turn=(0.1, 0.2, 0.3))
     assert s.device_frame == "NED"
-    roll, pitch, yaw = xbus.quat_to_euler(s.quaternion)
+    roll, pitch, yaw = quat_to_euler(s.quaternion)
     assert (roll, pitch, math.degrees(yaw)) == pytest.approx((0, 0, 90))  # facing north = yaw 90 in ENU
     assert s.euler == pytest.approx((0, 0, math.pi / 2))
     assert s.acceleration == pytest.approx((0, 0, G))  # body z up feels gravity as +g
@@ -256,7 +268,7 @@ def test_ned_device_level_and_facing_north():
 
 def test_nwu_device_vectors():
     s = sample_in("NWU", quaternion=(1, 0, 0, 0), acceleration=(0, 0, G), free_acceleration=(1, 2, 3))
-    assert math.degrees(xbus.quat_to_euler(s.quaternion)[2]) == pytest.approx(90)
+    assert math.degrees(quat_to_euler(s.quaternion)[2]) == pytest.approx(90)
     assert s.acceleration == pytest.approx((0, 0, G))
     assert s.free_acceleration == pytest.approx((-2, 1, 3))  # north 1, west 2 -> east -2
 
@@ -270,8 +282,8 @@ def test_frame_conversion_keeps_orientation_and_vectors_consistent(q, v, frame):
     n = math.sqrt(sum(c * c for c in q))
     q = tuple(c / n for c in q)
     # The device's rotated vector, converted to ENU = the converted vector rotated by the converted q.
-    direct = xbus.local_to_enu(xbus.quat_rotate(q, v), frame)
-    converted = xbus.quat_rotate(xbus.orientation_to_enu(q, frame), xbus.sensor_to_body(v, frame))
+    direct = xbus.local_to_enu(quat_rotate(q, v), frame)
+    converted = quat_rotate(xbus.orientation_to_enu(q, frame), xbus.sensor_to_body(v, frame))
     assert converted == pytest.approx(direct, abs=1e-9)
     back = xbus.orientation_from_enu(xbus.orientation_to_enu(q, frame), frame)
     # q and -q are the same rotation; which one comes back is a matter of rounding near w = 0.
@@ -279,8 +291,8 @@ def test_frame_conversion_keeps_orientation_and_vectors_consistent(q, v, frame):
 
 
 def test_vertical_acceleration_from_acceleration_and_orientation():
-    tilted = xbus.euler_to_quat(0.3, 0.0, 0.0)
-    body = xbus.quat_rotate(xbus.quat_conjugate(tilted), (0, 0, xbus.STANDARD_GRAVITY + 0.5))
+    tilted = euler_to_quat(0.3, 0.0, 0.0)
+    body = quat_rotate(quat_conjugate(tilted), (0, 0, STANDARD_GRAVITY + 0.5))
     s = ImuSample(quaternion=tilted, acceleration=body)
     assert s.vertical_acceleration() == pytest.approx(0.5)
 
@@ -314,3 +326,12 @@ def test_duplicates_and_restarts():
     assert timeline.time_resets == 1
     times = [s.time for s in out if s is not None]
     assert times == sorted(times) and len(set(times)) == len(times)
+
+
+def test_the_imu_domain_is_a_layer_below_the_drivers():
+    # hexbot.imu is what the codec decodes into and what telemetry and the stability figures
+    # read: importing it must pull in no driver, no wire codec and no serial port.
+    probe = ("import sys, hexbot.imu.sample, hexbot.imu.stability; "
+             "print(sorted(m for m in sys.modules if m.startswith('hexbot.drivers') or m == 'serial'))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

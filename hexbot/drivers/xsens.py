@@ -2,16 +2,20 @@
 
 `XsensMTi` opens the port exclusively (like the servo bus: two programs reading one IMU would
 each lose half its frames), brings the device to config mode, reads what it is, sets the outputs
-hexbot needs, and streams samples into bounded queues from a background thread.
+hexbot needs, and streams samples into bounded queues from a background thread. Opening the port
+and telling a lost one are hexbot.drivers.serial_port's, shared with the servo bus so both fail
+with the same messages.
 
-It guards against the trouble REFERENCE.md lists for existing drivers:
+It guards against trouble users of existing drivers report (docs/facts.md, MTi-30 / Xbus):
 
-- GoToConfig is often not acknowledged while the device streams: it is resent every
+- GoToConfig is often not acknowledged while the device streams ("Ack (0x31) expected, MID 0x36
+  received instead", github.com/ethz-asl/ethzasl_xsens_driver/issues/102 and
+  github.com/xsens/xsens_mti_ros_node/issues/30, both on MTi-30s): it is resent every
   `retry_interval` (100 ms), the reply searched for among the streamed frames; after half the
   attempts without an answer, while frames keep coming, the device is Reset and its WakeUp
   answered with WakeUpAck, which also leaves it in config mode.
 - a corrupted length byte must not cost the frames behind it: the parser rescans from the byte
-  after a bad preamble;
+  after a bad preamble (hexbot.drivers.xbus says which driver skips the claimed length);
 - samples are stamped with the device's own clock (SampleTimeFine, unwrapped) and losses counted
   from PacketCounter, never from the time of arrival.
 
@@ -22,7 +26,6 @@ Every error is a one-line BusError or DeviceError naming the port. POSIX only (s
 
 from __future__ import annotations
 
-import errno
 import os
 import select
 import struct
@@ -33,16 +36,15 @@ from dataclasses import asdict, dataclass, field
 
 import serial
 
+from hexbot.drivers.serial_port import LOST_PORT_ERRORS, lost_port, open_exclusive
 from hexbot.drivers.xbus import (
     BID_MASTER,
     OUTPUTS,
     OUTPUT_IDS,
     FRAME_BITS,
     Frame,
-    ImuSample,
     Mid,
     Precision,
-    SampleTimeline,
     XbusFormatError,
     XbusParser,
     data_id,
@@ -51,6 +53,7 @@ from hexbot.drivers.xbus import (
     to_sample,
 )
 from hexbot.errors import BusError, HexbotError
+from hexbot.imu.sample import ImuSample, SampleTimeline
 
 DEFAULT_BAUDRATE = 115_200  # the MTi-30's factory setting
 MAX_RATE_HZ = 400
@@ -303,10 +306,7 @@ class XsensMTi:
         """Open the port exclusively at the baud rate and drop whatever was waiting in it."""
         if self._serial is not None:
             return
-        try:
-            self._serial = serial.Serial(self.port, self.baudrate, timeout=0, exclusive=True)
-        except (OSError, serial.SerialException) as e:
-            raise _open_error(self.port, e) from None
+        self._serial = open_exclusive(self.port, self.baudrate)
         self._fd = self._serial.fileno()
         self._serial.reset_input_buffer()  # bytes from before we opened would only confuse the start
 
@@ -565,8 +565,8 @@ class XsensMTi:
     def _write(self, mid: int, data: bytes = b"") -> None:
         try:
             self._serial.write(encode_frame(mid, data, BID_MASTER))
-        except (OSError, serial.SerialException) as e:
-            raise BusError(f"{self.port}: lost the serial port ({e}); check the USB cable") from None
+        except LOST_PORT_ERRORS as e:
+            raise lost_port(self.port, e) from None
 
     def _read_bytes(self, wait: float) -> bytes:
         try:
@@ -576,10 +576,10 @@ class XsensMTi:
             data = os.read(self._fd, 4096)
         except BlockingIOError:
             return b""
-        except (OSError, ValueError) as e:
-            raise BusError(f"{self.port}: lost the serial port ({e}); check the USB cable") from None
+        except (*LOST_PORT_ERRORS, ValueError) as e:
+            raise lost_port(self.port, e) from None
         if not data:  # readable yet empty: the device hung up (unplugged adapter, closed pty)
-            raise BusError(f"{self.port}: lost the serial port (hang-up); check the USB cable")
+            raise lost_port(self.port, "hang-up")
         self._bytes_received += len(data)
         return data
 
@@ -626,16 +626,3 @@ def _firmware_text(data: bytes) -> str:
 
 def _pairs(pairs) -> str:
     return ", ".join(f"{i:04X}@{f}" for i, f in pairs) or "nothing"
-
-
-def _open_error(port: str, error: Exception) -> BusError:
-    """A one-line BusError saying why `port` would not open and what to do."""
-    code = getattr(error, "errno", None)
-    if code == errno.ENOENT:
-        return BusError(f"{port}: no such serial port; check the cable and the name (ls /dev/serial/by-id)")
-    if code == errno.EACCES:
-        return BusError(f"{port}: permission denied; add yourself to the dialout group "
-                        "(sudo usermod -aG dialout $USER) and log in again")
-    if code in (errno.EAGAIN, errno.EBUSY) or "lock" in str(error).lower():
-        return BusError(f"{port}: the port is in use by another program; close it and retry")
-    return BusError(f"{port}: cannot open the serial port: {error}")
