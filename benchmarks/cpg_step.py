@@ -33,7 +33,7 @@ MEDIAN_TARGET_US, P99_TARGET_US = 30.0, 150.0
 
 def trace_digest(model_path: str, steps: int) -> str:
     """SHA-256 of the angles of `steps` steps from initial_state() of the file, loaded here."""
-    from hexbot.gaits.cpg_train import output_digest
+    from hexbot.gaits.cpg_training.export import output_digest
 
     torch.set_num_threads(1)
     return output_digest(torch.jit.load(model_path, map_location="cpu"), steps)

@@ -343,7 +343,7 @@ def _summary_line(report) -> str:
 
 
 def cmd_train(args) -> int:
-    from hexbot.gaits.cpg_train import cmd_train as train  # torch: only for this command
+    from hexbot.gaits.cpg_training.command import cmd_train as train  # torch: only for this command
 
     return train(args)
 

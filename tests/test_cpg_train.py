@@ -18,9 +18,13 @@ from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
 from hexbot.gaits.cpg_eval import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
-from hexbot.gaits.cpg_train import (PhaseConfig, Progress, TrainConfig, _restart, _share_unit, _window_rmse,
-                                    calibrate_frequency, cmd_train, fit, fit_readout, initial_coupling, leg_copies,
-                                    measured_period, tie_leg_copies, train_unit, window_states)
+from hexbot.gaits.cpg_training.command import cmd_train
+from hexbot.gaits.cpg_training.loop import fit, restart, window_states
+from hexbot.gaits.cpg_training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
+                                             tie_leg_copies, train_unit)
+from hexbot.gaits.cpg_training.reports import Progress
+from hexbot.gaits.cpg_training.selection import calibrate_frequency, measured_period
+from hexbot.gaits.cpg_training.settings import PhaseConfig, TrainConfig
 from hexbot.gaits.ik_dataset import record_ik
 from hexbot.robot import load_robot
 
@@ -130,7 +134,7 @@ def test_phase_b_on_a_leg_reduces_its_error(target):
     calibrate_frequency(legs)
     fit_readout(legs, target, skip_periods=1.0)
     config = PhaseConfig(inits=1, iterations=40, lr=0.003, window_periods=1.0, settled_periods=2.0)
-    state, step = _restart(legs, config.skip_periods)
+    state, step = restart(legs, config.skip_periods)
     span = config.windows_per_restart * config.window_periods  # what the training windows cover
     before = _window_rmse(legs, target, state, step, window_periods=span)
     fit(legs, target, config, QUIET, "legs")
@@ -141,7 +145,7 @@ def test_phase_b_on_a_leg_reduces_its_error(target):
 def test_merge_and_least_squares_refit_do_not_increase_the_error(target):
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
     body = body_of(legs_of(unit, inits=2))
-    state, step = _restart(body, 3.0)
+    state, step = restart(body, 3.0)
     before = _window_rmse(body, target, state, step, window_periods=2.0)
     after = fit_readout(body, target, skip_periods=3.0, window_periods=2.0)
     assert (after <= before + 1e-6).all()
@@ -233,7 +237,8 @@ def test_the_shipped_model_does_what_its_training_report_claims(target):
 
 def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():
     from hexbot.gaits.cpg_eval import Evaluation, WindowFit
-    from hexbot.gaits.cpg_train import TARGETS, UNIT_LOCK, _best
+    from hexbot.gaits.cpg_training.selection import best
+    from hexbot.gaits.cpg_training.settings import TARGETS, UNIT_LOCK
 
     def body(rmse, spread):
         return Evaluation(periods=150.0, windows=(WindowFit(5, 10, rmse, 0.0), WindowFit(145, 150, rmse, 0.0)),
@@ -242,16 +247,17 @@ def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():
 
     free_unit, in_step, missed = body(0.02, 0.1), body(0.05, 0.0), body(0.09, 0.0)
     assert TARGETS["body"]["unit_period_spread"] == TARGETS["legs"]["unit_period_spread"] == UNIT_LOCK
-    assert _best([free_unit, in_step, missed], TARGETS["body"]) == 1
-    assert _best([missed, free_unit]) == 1  # without limits: the lowest RMSE
+    assert best([free_unit, in_step, missed], TARGETS["body"]) == 1
+    assert best([missed, free_unit]) == 1  # without limits: the lowest RMSE
     # a unit running free is a missed target like any other: 10 times its limit is further off
     # than an RMSE 1.1 times its own
-    assert _best([free_unit, missed], TARGETS["body"]) == 1
-    assert _best([free_unit, body(0.02, math.inf)], TARGETS["body"]) == 0  # a unit at rest is worst
+    assert best([free_unit, missed], TARGETS["body"]) == 1
+    assert best([free_unit, body(0.02, math.inf)], TARGETS["body"]) == 0  # a unit at rest is worst
 
 
 def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm():
-    from hexbot.gaits.cpg_train import PhaseReport, check_targets
+    from hexbot.gaits.cpg_training.pipeline import check_targets
+    from hexbot.gaits.cpg_training.reports import PhaseReport
 
     def phase(name, evaluation):
         return PhaseReport(name, 1.0, 1, 1, 0.1, 0.05, 0, evaluation)
@@ -267,7 +273,7 @@ def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm
 
 
 def test_a_leg_network_whose_own_coupling_leaves_no_room_is_not_merged(target):
-    from hexbot.gaits.cpg_train import coupling_room, initial_coupling, leg_copies, train_body
+    from hexbot.gaits.cpg_training.phases import coupling_room, initial_coupling, leg_copies, train_body
 
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
     legs = legs_of(unit, inits=3)
