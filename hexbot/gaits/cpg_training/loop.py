@@ -4,8 +4,8 @@
 steps with `_Window`, whose backward pass is the adjoint of those steps written out; `restart`
 gives the state a run restarts from.
 
-How a training window is made (the paper's lessons, and the issue's)
---------------------------------------------------------------------
+How a training window is made, and why
+--------------------------------------
 Every `windows_per_restart` windows the run restarts from the initial state (u_e = 0.1,
 u_f = -0.1, v = 0), the state the robot starts from, and its first `skip_periods` are run
 without gradient (the transient is not the cycle). Then windows of at most two periods follow

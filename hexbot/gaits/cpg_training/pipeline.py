@@ -53,7 +53,7 @@ class _single_thread:
 
 
 def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
-    """Each of the issue's targets: {"value", "limit", "met"}; the values are the measured ones."""
+    """Each target of TARGETS: {"value", "limit", "met"}; the values are the measured ones."""
     unit, legs, body = (p.evaluation for p in phases)
     values = {
         "unit.rmse": unit["rmse"],

@@ -80,8 +80,11 @@ TARGETS = {
              "tripod_phase_error": 0.05, "unit_period_spread": UNIT_LOCK},
     "pipeline_seconds": 15 * 60,
 }
-"""The issue's targets, and two of ours. tripod_phase_error (periods): "antiphase kept" means the
-second tripod lags the first by the target's half period within 5 % of a period.
+"""The limits a trained model is held to, the shipped one included: per phase, figures of its free
+run from the initial state (hexbot.gaits.cpg_eval.Evaluation), so that a model is judged on what
+the robot will get, and the pipeline's time, so that retraining stays a matter of minutes.
+tripod_phase_error (periods): "antiphase kept" means the second tripod lags the first by the
+target's half period within 5 % of a period.
 unit_period_spread: every unit of the leg network and of the body keeps the gait's rhythm
 (Evaluation.unit_period_spread), so the network is on a true limit cycle, the one the paper's
 perturbation test kicks it off and expects it back on; a unit running free of the others makes
