@@ -101,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     devices = emulate.add_subparsers(dest="device", required=True, parser_class=_Parser)
     servos = devices.add_parser("servos", help="18 AX-12A servos speaking Protocol 1.0 on a "
                                 "pseudo-terminal; prints its path first, serves until Ctrl-C")
-    from hexbot.fakes import servo_emulator  # light: pyserial-free, numpy-free
+    from hexbot.fakes.servos import command as servo_emulator  # light: pyserial-free, numpy-free
 
     servo_emulator.add_arguments(servos)
     servos.set_defaults(handler=lambda args: servo_emulator.serve(args))
@@ -252,7 +252,7 @@ def _open_log(args, robot, gait, port, imu, stack: ExitStack):
 
 def _start_emulator(args, stack: ExitStack, video=None) -> str:
     from hexbot.fakes.process import EmulatorProcess
-    from hexbot.fakes.servo_emulator import parse_fault
+    from hexbot.fakes.servos.faults import parse_fault
 
     for spec in args.fault:
         parse_fault(spec)  # a bad spec is told here, in one line, before anything starts

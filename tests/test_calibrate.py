@@ -26,7 +26,7 @@ from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.errors import HexbotError, RobotFileError, ServoTimeout
 from hexbot.fakes.mounting import Mounting, parse_mounting
 from hexbot.fakes.plant import KinematicPlant
-from hexbot.fakes.servo_emulator import ServoEmulator
+from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.robot import default_robot_path, load_robot
 
 ROBOT = load_robot()

@@ -23,7 +23,8 @@ from hexbot.drivers import ax12, dynamixel
 from hexbot.drivers.dynamixel import Ax12Bus, Ax12Port, Feedback, ServoInfo
 from hexbot.errors import BusError, HexbotError, ServoCorrupt, ServoError, ServoTimeout
 from hexbot.fakes.plant import KinematicPlant
-from hexbot.fakes.servo_emulator import Faults, ServoEmulator
+from hexbot.fakes.servos.faults import Faults
+from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.robot import load_robot
 
 ROBOT = load_robot()

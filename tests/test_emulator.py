@@ -22,14 +22,9 @@ from hexbot.drivers import ax12
 from hexbot.errors import HexbotError
 from hexbot.fakes.plant import KinematicPlant
 from hexbot.fakes.process import EmulatorProcess
-from hexbot.fakes.servo_emulator import (
-    FAULT_FORMS,
-    FaultKind,
-    ScheduledFault,
-    ServoEmulator,
-    parse_fault,
-    parse_ids,
-)
+from hexbot.fakes.servos.command import parse_ids
+from hexbot.fakes.servos.faults import FAULT_FORMS, FaultKind, ScheduledFault, parse_fault
+from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.robot import load_robot
 
 ROBOT_IDS = load_robot().servo_ids
