@@ -22,7 +22,7 @@ DIGEST_STEPS = 2000
 
 def export_model(body: CPGNetwork, dataset: IkDataset, report: TrainingReport, path: str | Path,
                  config: TrainConfig = TrainConfig()) -> None:
-    """Write the trained body as a hexbot CPG file, the report as its `training` metadata.
+    """Write the trained body as a hexbot CPG file, the report as its `training_report` metadata.
 
     The metadata also carries the fingerprint of the first DIGEST_STEPS angles this process
     computes, so any later process loading the file can check it reproduces them bit for bit.
