@@ -115,7 +115,7 @@ class FakeBackend:
     def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
         if spec.port or spec.imu_port:
             raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
-        from hexbot.fakes.servo_emulator import parse_fault
+        from hexbot.fakes.servos.faults import parse_fault
 
         for fault in spec.faults:
             parse_fault(fault)  # a bad spec is told here, in one line, before anything starts

@@ -14,7 +14,7 @@ from hexbot.drivers import ax12
 from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.errors import BusError, HexbotError, ServoTimeout
 from hexbot.fakes.plant import KinematicPlant
-from hexbot.fakes.servo_emulator import ServoEmulator
+from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.hardware import ALARMS
 from hexbot.hardware.ax12_joints import TORQUE_OFF_ROUNDS, Ax12Joints
 from hexbot.hardware.joint_map import JointMap

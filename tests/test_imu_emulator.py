@@ -8,7 +8,6 @@ baud rate allows).
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import select
@@ -31,8 +30,6 @@ from hexbot.fakes.imu_emulator import (
     Noise,
     StandingBody,
     Sway,
-    add_arguments,
-    emulator_from_args,
     parse_fault,
     reading_from_motion,
 )
@@ -257,13 +254,13 @@ def test_serve_prints_the_device_first_and_exits_0_on_sigterm():
     assert child.returncode == 0
 
 
-def test_bad_options_are_one_line_errors():
-    parser = argparse.ArgumentParser()
-    add_arguments(parser)
+def test_bad_options_are_one_line_errors(capsys):
+    from hexbot.cli import main
+
     for argv in (["--rate", "300"], ["--fault", "nope"], ["--sway", "-1"], ["--start-ticks", "-5"]):
-        with pytest.raises(HexbotError) as error:
-            emulator_from_args(parser.parse_args(argv))
-        assert "\n" not in str(error.value)
+        assert main(["emulate", "imu", *argv]) == 2  # refused before anything serves
+        error = capsys.readouterr().err
+        assert error.startswith("hexbot: ") and error.count("\n") == 1
 
 
 def test_a_child_that_fails_to_start_is_reported_with_its_stderr():

@@ -2,22 +2,193 @@
 
 Each prints its device path on the first line of stdout and serves until SIGINT or SIGTERM;
 `hexbot run --backend fake` starts them this way in child processes (hexbot.fakes.process).
-The emulators' option parsers are light (no numpy, no pyserial) so `hexbot --help` stays fast.
+Building these parsers imports the emulators' fault grammars only (no numpy, no pyserial), so
+`hexbot --help` stays fast.
 """
 
 from __future__ import annotations
 
+import argparse
+import signal
+import sys
+import time
+from contextlib import ExitStack
+
+from hexbot.cli.options import EXIT_OK, add_robot
+
 
 def register(commands) -> None:
-    from hexbot.fakes import imu_emulator, servo_emulator
+    from hexbot.imu.sample import DAY_TICKS
+    from hexbot.fakes import imu_emulator
+    from hexbot.fakes.mounting import MOUNTING_FORMS
+    from hexbot.fakes.servos.faults import FAULT_FORMS
 
     emulate = commands.add_parser("emulate", help="run an emulated device for other tools to talk to")
     devices = emulate.add_subparsers(dest="device", required=True, parser_class=type(emulate))
+
     servos = devices.add_parser("servos", help="18 AX-12A servos speaking Protocol 1.0 on a pseudo-terminal; "
                                 "prints its path first, serves until Ctrl-C")
-    servo_emulator.add_arguments(servos)
-    servos.set_defaults(handler=servo_emulator.serve)
+    servos.add_argument("--ids", help="servo ids to emulate, e.g. 1-18 or 1,2,5 (default: the robot's)")
+    add_robot(servos, ", for its servo ids")
+    servos.add_argument("--wire-time", action="store_true", help="delay every answer as a 1 Mbps bus would")
+    servos.add_argument("--fault", metavar="SPEC", action="append", default=[],
+                        help=f"inject a fault, repeatable: {FAULT_FORMS}")
+    servos.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
+    servos.add_argument("--trajectory", metavar="FILE.csv",
+                        help="record the body's trajectory on the floor, from the legs' odometry, to this CSV")
+    servos.add_argument("--mounting", metavar="SPEC",
+                        help="servos mounted off the shipped robot description (the fake robot's design): "
+                        f"horn offsets in ticks and mirrored servos, {MOUNTING_FORMS}; e.g. 3:+25,5:mirrored, "
+                        "or random:7 for offsets up to +-40 ticks on every servo and 3 mirrored (default: "
+                        "exactly as the file says)")
+    servos.add_argument("--pose", choices=("centre", "reference"), default="centre",
+                        help="where the limp joints start: every servo at its centre, or the robot in the "
+                        "calibration reference pose (docs/calibration.md); default: centre")
+    servos.set_defaults(handler=cmd_emulate_servos)
+
     imu = devices.add_parser("imu", help="an XSens MTi-30 speaking Xbus on a pseudo-terminal; prints its path "
                              "first, serves until Ctrl-C")
-    imu_emulator.add_arguments(imu)
-    imu.set_defaults(handler=imu_emulator.serve)
+    imu.add_argument("--baudrate", type=int, default=115_200,
+                     help="line speed the stream is paced at (default 115200, the MTi-30's)")
+    imu.add_argument("--rate", type=int, default=100,
+                     help=f"Hz of the stream stored at power-up, a divisor of {imu_emulator.MAX_RATE_HZ} (default 100)")
+    imu.add_argument("--idle", action="store_true",
+                     help="start in config mode instead of streaming the stored configuration")
+    imu.add_argument("--sway", type=float, metavar="HZ", default=0.0,
+                     help="sway the body with a gait of this frequency (default 0: stand still)")
+    imu.add_argument("--start-ticks", type=int, default=0, metavar="N",
+                     help=f"SampleTimeFine at the first sample (it wraps at {DAY_TICKS})")
+    imu.add_argument("--fault", metavar="SPEC", action="append", default=[],
+                     help=f"inject a fault, repeatable: {imu_emulator.FAULT_FORMS}")
+    imu.add_argument("--seed", type=int, default=0, help="seed for faults and noise (default 0)")
+    imu.set_defaults(handler=cmd_emulate_imu)
+
+
+def cmd_emulate_servos(args: argparse.Namespace) -> int:
+    from hexbot.errors import HexbotError
+    from hexbot.fakes.mounting import Mounting, parse_mounting
+    from hexbot.fakes.plant import KinematicPlant
+    from hexbot.fakes.servos.faults import parse_fault
+    from hexbot.fakes.servos.server import ServoEmulator
+    from hexbot.robot import load_robot
+
+    ids = parse_ids(args.ids) if args.ids else load_robot(args.robot).servo_ids
+    schedule = [parse_fault(spec) for spec in args.fault]
+    # The fake robot is built as the shipped description says, whatever file a run believes
+    # (--robot): a calibrated file must not move the joints of the robot it was measured on.
+    design = load_robot()
+    mounting = None
+    if set(ids) == set(design.servo_ids):
+        mounting = parse_mounting(args.mounting, design) if args.mounting else Mounting.build(design)
+    elif args.mounting or args.pose != "centre" or args.trajectory:
+        raise HexbotError(f"--mounting, --pose and --trajectory need the servos of {design.source} "
+                          f"(ids {sorted(design.servo_ids)})")
+    plant = KinematicPlant(ids, _initial_pose(args.pose, mounting) if mounting else None)
+    emulator = ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True,
+                             mounting=mounting)
+
+    def describe() -> list[str]:
+        timing = "wire time at 1 Mbps" if emulator.wire_time else "instant answers"
+        faults = f", faults {' '.join(args.fault)}" if args.fault else ""
+        servos = f"{len(emulator.ids)} AX-12A servos (ids {','.join(map(str, emulator.ids))})"
+        lines = [f"emulating {servos} on {emulator.device}, {timing}{faults}; Ctrl-C to stop"]
+        return lines + ([f"mounting: {mounting.describe()}"] if args.mounting else [])
+
+    def record(stack: ExitStack) -> None:
+        if args.trajectory:
+            stack.enter_context(_body_trajectory(emulator, design, args.trajectory))
+
+    return _serve(emulator, describe, record)
+
+
+def cmd_emulate_imu(args: argparse.Namespace) -> int:
+    from hexbot.errors import HexbotError
+    from hexbot.fakes.imu_emulator import MAX_RATE_HZ, PRODUCT_CODE, Faults, ImuEmulator, StandingBody, Sway
+    from hexbot.imu.sample import DAY_TICKS
+
+    faults = Faults.from_specs(args.fault)
+    if args.baudrate <= 0:
+        raise HexbotError(f"--baudrate must be positive, got {args.baudrate}")
+    if args.rate <= 0 or MAX_RATE_HZ % args.rate:
+        raise HexbotError(f"--rate must divide {MAX_RATE_HZ} Hz, got {args.rate}")
+    if not 0 <= args.start_ticks < DAY_TICKS:
+        raise HexbotError(f"--start-ticks must be within 0..{DAY_TICKS - 1}")
+    if args.sway < 0:
+        raise HexbotError(f"--sway must be a frequency >= 0 Hz, got {args.sway}")
+    plant = StandingBody(sway=Sway(frequency_hz=args.sway) if args.sway > 0 else None, seed=args.seed)
+    emulator = ImuEmulator(plant, args.baudrate, faults, measuring=not args.idle, rate=args.rate,
+                           start_ticks=args.start_ticks, seed=args.seed)
+
+    def describe() -> list[str]:
+        state = "in config mode" if args.idle else f"streaming {args.rate} Hz"
+        motion = f"swaying at {args.sway:g} Hz" if args.sway else "standing still"
+        faults_text = f", faults {' '.join(args.fault)}" if args.fault else ""
+        return [f"emulating an {PRODUCT_CODE} on {emulator.device} at {emulator.baudrate} baud, {state}, "
+                f"{motion}{faults_text}; Ctrl-C to stop"]
+
+    return _serve(emulator, describe)
+
+
+def _serve(emulator, describe, record=None) -> int:
+    """Serve `emulator` until SIGINT or SIGTERM (or the run that started it ends): its device path
+    first on stdout, what it emulates on stderr."""
+    from hexbot.fakes.process import wait_for_stop
+
+    stop_signals = {signal.SIGINT, signal.SIGTERM}
+    # Blocked before the serving thread starts (it inherits the mask) and waited for here: no
+    # handler races with the start-up, and either signal ends the loop cleanly.
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
+    try:
+        with ExitStack() as stack:
+            stack.enter_context(emulator)
+            if record:
+                record(stack)
+            print(emulator.device, flush=True)
+            for line in describe():
+                print(line, file=sys.stderr, flush=True)
+            wait_for_stop(stop_signals)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+    return EXIT_OK
+
+
+def parse_ids(text: str) -> tuple[int, ...]:
+    """'1-18', '1,2,5' or '1-6,13' -> servo ids; raises HexbotError on anything else."""
+    from hexbot.drivers.ax12 import MAX_ID
+    from hexbot.errors import HexbotError
+
+    ids: list[int] = []
+    for part in text.split(","):
+        first, is_range, last = part.strip().partition("-")
+        if not first.isdigit() or (is_range and not last.isdigit()):
+            raise HexbotError(f"bad servo ids {text!r}: use a list like 1-18 or 1,2,5")
+        low, high = int(first), int(last) if is_range else int(first)
+        if not low <= high <= MAX_ID:
+            raise HexbotError(f"bad servo ids {text!r}: ranges go low-high within 0..{MAX_ID}")
+        ids.extend(range(low, high + 1))
+    if len(set(ids)) != len(ids):
+        raise HexbotError(f"bad servo ids {text!r}: an id is listed twice")
+    return tuple(ids)
+
+
+def _body_trajectory(emulator, design, path: str):
+    """Samples the plant into the body's odometry (hexbot.fakes.body), written to `path` as it goes."""
+    import numpy as np
+
+    from hexbot.fakes.body import LegOdometry, TrajectoryRecorder
+
+    def sample():
+        now, joint_angles = emulator.sample_joints()
+        return now, np.asarray(joint_angles)
+
+    return TrajectoryRecorder(sample, LegOdometry(design), path, clock=time.monotonic)
+
+
+def _initial_pose(pose: str, mounting) -> dict[int, float]:
+    """Servo angles by id of the limp robot at start: {} for every servo at its centre."""
+    if pose == "centre":
+        return {}
+    from hexbot.calibrate.reference import reference_angle
+
+    return {servo_id: mounting.servo_angle(servo_id, reference_angle(servo.joint.rsplit(".", 1)[1]))
+            for servo_id, servo in mounting.servos.items()}

@@ -48,7 +48,9 @@ def cmd_train(args) -> int:
     """`hexbot train`: train phases (a)-(c), write the model, its report and, if asked, the figures."""
     from hexbot.errors import HexbotError
     from hexbot.gaits.cpg_eval import PeriodicTarget, free_run, write_figures
-    from hexbot.gaits.cpg_train import TrainConfig, export_model, train
+    from hexbot.gaits.cpg_training.export import export_model
+    from hexbot.gaits.cpg_training.pipeline import train
+    from hexbot.gaits.cpg_training.settings import TrainConfig
     from hexbot.gaits.ik_dataset import IkDataset
 
     out = Path(args.out)

@@ -24,20 +24,17 @@ expose body motion, so the default is `StandingBody`: a body standing still unde
 with small noise and an optional sway synchronised with the gait.
 
 Faults (`Faults`) hit streamed MTData2 frames only, so start-up stays deterministic; at most one
-per frame. `hexbot emulate imu` serves until SIGINT/SIGTERM, printing the device path first;
-`hexbot.fakes.process.EmulatorProcess("imu")` runs it in a child process.
+per frame. `hexbot emulate imu` (hexbot/cli/emulate.py) serves it until SIGINT/SIGTERM, printing
+the device path first; `hexbot.fakes.process.EmulatorProcess("imu")` runs it in a child process.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import random
 import select
-import signal
 import struct
-import sys
 import threading
 import time
 from collections import deque
@@ -48,7 +45,6 @@ from typing import Protocol
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import Mid
 from hexbot.errors import HexbotError
-from hexbot.fakes.process import wait_for_stop
 from hexbot.fakes.pty import PtyServer
 from hexbot.imu.sample import (
     DAY_TICKS,
@@ -552,65 +548,3 @@ def _encode(identifier: int, reading: ImuReading, counter: int, ticks: int) -> b
         "free_acceleration": lambda: xbus.enu_to_local(reading.free_acceleration, frame),
     }[name]()
     return xbus.encode_packet(identifier, xbus.encode_values(value, precision))
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of `hexbot emulate imu`."""
-    parser.add_argument("--baudrate", type=int, default=115_200,
-                        help="line speed the stream is paced at (default 115200, the MTi-30's)")
-    parser.add_argument("--rate", type=int, default=100,
-                        help="Hz of the stream stored at power-up, a divisor of 400 (default 100)")
-    parser.add_argument("--idle", action="store_true",
-                        help="start in config mode instead of streaming the stored configuration")
-    parser.add_argument("--sway", type=float, metavar="HZ", default=0.0,
-                        help="sway the body with a gait of this frequency (default 0: stand still)")
-    parser.add_argument("--start-ticks", type=int, default=0, metavar="N",
-                        help=f"SampleTimeFine at the first sample (it wraps at {DAY_TICKS})")
-    parser.add_argument("--fault", metavar="SPEC", action="append", default=[],
-                        help=f"inject a fault, repeatable: {FAULT_FORMS}")
-    parser.add_argument("--seed", type=int, default=0, help="seed for faults and noise (default 0)")
-
-
-def emulator_from_args(args: argparse.Namespace) -> ImuEmulator:
-    """The emulator the command-line options describe; HexbotError for a bad option."""
-    faults = Faults.from_specs(args.fault)
-    if args.baudrate <= 0:
-        raise HexbotError(f"--baudrate must be positive, got {args.baudrate}")
-    if args.rate <= 0 or MAX_RATE_HZ % args.rate:
-        raise HexbotError(f"--rate must divide {MAX_RATE_HZ} Hz, got {args.rate}")
-    if not 0 <= args.start_ticks < DAY_TICKS:
-        raise HexbotError(f"--start-ticks must be within 0..{DAY_TICKS - 1}")
-    if args.sway < 0:
-        raise HexbotError(f"--sway must be a frequency >= 0 Hz, got {args.sway}")
-    plant = StandingBody(sway=Sway(frequency_hz=args.sway) if args.sway > 0 else None, seed=args.seed)
-    return ImuEmulator(plant, args.baudrate, faults, measuring=not args.idle, rate=args.rate,
-                       start_ticks=args.start_ticks, seed=args.seed)
-
-
-def serve(args: argparse.Namespace) -> int:
-    """Emulate the MTi until SIGINT or SIGTERM; the device path is the first line on stdout."""
-    emulator = emulator_from_args(args)
-    stop_signals = {signal.SIGINT, signal.SIGTERM}
-    # Blocked before the serving thread starts (it inherits the mask) and waited for here: no
-    # handler races with start-up, and either signal ends the loop cleanly.
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
-    try:
-        with emulator:
-            print(emulator.device, flush=True)
-            print(_describe(emulator, args), file=sys.stderr, flush=True)
-            wait_for_stop(stop_signals)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
-    return 0
-
-
-def _describe(emulator: ImuEmulator, args: argparse.Namespace) -> str:
-    state = "in config mode" if args.idle else f"streaming {args.rate} Hz"
-    motion = f"swaying at {args.sway:g} Hz" if args.sway else "standing still"
-    faults = f", faults {' '.join(args.fault)}" if args.fault else ""
-    return (f"emulating an {PRODUCT_CODE} on {emulator.device} at {emulator.baudrate} baud, {state}, "
-            f"{motion}{faults}; Ctrl-C to stop")
