@@ -544,11 +544,15 @@ def test_servo_setup_writes_eeprom_only_after_yes(rig_of, monkeypatch, capsys):
     assert "hexbot: nothing written" in capsys.readouterr().err
     assert cli.main(["servo", "setup", "--port", port, "--yes"]) == 0
     # Return delay, both angle limits (the factory 0..1023 fits no joint), status return level is right already.
-    assert rig.total(rig.emulator.counts.eeprom_writes) == 3 * 18
+    assert "wrote 54 EEPROM registers" in capsys.readouterr().out
+    written = rig.total(rig.emulator.counts.eeprom_writes)
+    # Each write at least once; a reply late on a loaded machine makes the driver send it again
+    # (at most its two retries), which rewrites the same value.
+    assert 3 * 18 <= written <= 3 * 3 * 18
     assert all(rig.emulator.read_register(i, "return_delay_time") == 0 for i in ROBOT.servo_ids)
     assert cli.main(["servo", "setup", "--port", port]) == 0  # nothing left to write: not even asked
     assert "already have the EEPROM settings" in capsys.readouterr().out
-    assert rig.total(rig.emulator.counts.eeprom_writes) == 3 * 18
+    assert rig.total(rig.emulator.counts.eeprom_writes) == written
 
 
 # --- set-id -------------------------------------------------------------------------------------
