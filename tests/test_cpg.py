@@ -385,8 +385,8 @@ def test_refit_readout_fits_a_target_by_least_squares_within_the_mask():
 # --- export ---------------------------------------------------------------------------------------
 
 
-# torch 2.13 marks torch.jit deprecated (in favour of torch.export); it still works, and the issue
-# asks for a TorchScript file loadable with torch.jit.load alone.
+# torch 2.13 marks torch.jit deprecated (in favour of torch.export); it still works, and a model
+# file must load with torch.jit.load alone, without hexbot's Python code.
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_the_step_compiles_with_torchscript_and_computes_the_same():
     """Scripted and reloaded: the frozen step bit for bit; the training step up to rounding."""
