@@ -51,6 +51,7 @@ class Wire:
         self.port = serial.Serial(device, baudrate, timeout=0)
         self.parser = XbusParser()
         self.received = 0
+        self.unread: list[xbus.Frame] = []  # frames that came after the one until() returned
 
     def send(self, raw: bytes) -> None:
         self.port.write(raw)
@@ -66,12 +67,17 @@ class Wire:
         return frames
 
     def until(self, mid: int, seconds: float = 2.0) -> xbus.Frame | None:
+        """The next frame with `mid`, skipping those before it. Frames read with it in one batch
+        stay for the next call: two answers can arrive together (ResetAck, then WakeUp 20 ms on)."""
         deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            for frame in self.frames(0.02):
+        while True:
+            while self.unread:
+                frame = self.unread.pop(0)
                 if frame.mid == mid:
                     return frame
-        return None
+            if time.monotonic() >= deadline:
+                return None
+            self.unread = self.frames(0.02)
 
     def close(self) -> None:
         self.port.close()
