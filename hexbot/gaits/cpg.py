@@ -176,7 +176,7 @@ class InitDistribution:
     The hats are what the normalization layer (or the raw parametrization) reads, so one draw can
     be read both ways. w_out is drawn directly (no exp); b_out is a constant. The defaults give
     units near the gait's frequency with weak coupling; `standard()` draws every hat from
-    N(0, 1), the distribution of benchmarks/cpg_claims.py.
+    N(0, 1), the distribution of tools/cpg_claims.py.
     """
 
     ta: tuple[float, float] = (0.0, 0.3)

@@ -5,7 +5,7 @@ and the ROS 2 decoder of `mcap-ros2-support`. Prints every channel with its sche
 count and rate over the log's span, decodes every sensor_msgs/JointState message, counts the
 loop's ticks by phase, and the IMU's rate on its stamps.
 
-    python benchmarks/telemetry_log_check.py run.mcap
+    python tools/telemetry_log_check.py run.mcap
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ device timestamps are strictly monotonic, the sample rate on the device clock an
 clock against 400 Hz, parser counters, CPU time of this process. Then at 115200 baud a request
 for 400 Hz, which must be refused naming the highest rate that fits.
 
-    python benchmarks/imu_stream.py [--duration 60] [--fault flip:0.01 ...]
+    python tools/imu_stream.py [--duration 60] [--fault flip:0.01 ...]
 
 Until hexbot.cli wires `hexbot emulate imu`, the child runs the emulator's serve() directly.
 """

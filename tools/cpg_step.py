@@ -4,12 +4,14 @@ Loads the model file with torch.jit.load alone (as the robot does), on one threa
 then times 10000 calls of forward(state, steps) -> (state, angles), each on its own with
 time.perf_counter_ns, twice: one Euler step a call, and one 50 Hz tick a call (the model's
 steps per tick, 10 for the 0.94 s gait, fused into one call as CpgGait runs it). Median and p99
-per call, and per Euler step, against the issue's targets (median <= 30 us, p99 <= 150 us).
+per call, and per Euler step, against targets of median <= 30 us and p99 <= 150 us a step: a
+50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99) of the 20 ms tick, which
+the bus cycle (3.5 ms of wire time at least) and the rest of the loop share.
 Then a fresh Python process loads the same file and runs DIGEST_STEPS steps from
 initial_state(); the SHA-256 of its angles must equal the one the training process computed
 before export (kept in the file's training metadata, "output_digest") and this process's.
 
-    python benchmarks/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--steps 10000]
+    python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--steps 10000]
 
 Prints the figures; run by hand, not a test.
 """

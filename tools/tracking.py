@@ -1,8 +1,10 @@
 """How well and how fast `hexbot track` measures a walking robot, against pupil-apriltags.
 
-The issue's benchmark: synthetic 1280x720 videos at 30 fps of an 80 mm AprilTag 36h11 on a robot
-walking at 0.15 m/s about 1.4 m from the camera (camera 1.2 m up, looking down at ~50 deg),
-with motion blur (1/60 s exposure), defocus (0.6 px) and sensor noise (2 grey levels). Each
+The scene: synthetic 1280x720 videos at 30 fps of an 80 mm AprilTag 36h11 on a robot walking at
+0.15 m/s about 1.4 m from the camera (camera 1.2 m up, looking down at ~50 deg), with motion
+blur (1/60 s exposure), defocus (0.6 px) and sensor noise (2 grey levels): a tag small enough
+for the robot's back, at about the IK gait's speed, filmed from the edge of the floor it walks
+on; the renderer knows the true pose of every frame, the yardstick of the figures. Each
 video is written to disk losslessly (FFV1) and read back through VideoFileSource, so the
 timestamps are the stream's. Every video is then tracked in floor mode (tag 0.12 m above the
 floor, floor found from the first 30 frames) by:
@@ -21,7 +23,7 @@ by tens of percent within minutes (other virtual machines on the host), so every
 over every video `--repeats` times, in rounds (each round runs them all once), and each frame's
 time is its best over the rounds: a slow spell then costs all detectors alike.
 
-    python benchmarks/tracking.py [--videos 3] [--duration 8] [--repeats 3] [--keep DIR]
+    python tools/tracking.py [--videos 3] [--duration 8] [--repeats 3] [--keep DIR]
 
 Run by hand; not a test.
 """

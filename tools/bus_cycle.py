@@ -1,8 +1,10 @@
 """How long one bus cycle takes through Ax12Bus, against a bare dynamixel-sdk loop.
 
-One cycle is 18 READs of present position (2 bytes) and one SYNC_WRITE of 18 goal positions,
-the cycle whose wire time REFERENCE.md gives as 3.5 ms at 1 Mbps with return delay 0. Loops run
-against the same servo emulator, in a child process so that it has a core of its own:
+One cycle is 18 READs of present position (2 bytes) and one SYNC_WRITE of 18 goal positions:
+at 1 Mbps (10 us a byte) with return delay 0, 18 x (8-byte instruction + 8-byte status) and a
+62-byte SYNC_WRITE are 350 bytes, 3.5 ms of wire time, the floor the driver's cost is measured
+against. Loops run against the same servo emulator, in a child process so that it has a core of
+its own:
 
 - driver: Ax12Bus.read_register(id, "present_position") x 18 + Ax12Bus.write_goals, waiting
   for replies asleep in select() (the default);
@@ -14,7 +16,7 @@ against the same servo emulator, in a child process so that it has a core of its
 first with instant answers, then with the emulator in wire-time mode (answers delayed as a
 1 Mbps bus would deliver them, return delay time set to 0 on every servo first).
 
-    python benchmarks/bus_cycle.py [--cycles 2000]
+    python tools/bus_cycle.py [--cycles 2000]
 
 Prints p50/p99/mean wall time and process CPU time per cycle, the driver/bare ratios and, in
 wire-time mode, the cycle against its wire time. Run by hand; not a test.

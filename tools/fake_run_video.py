@@ -10,7 +10,7 @@ then `hexbot track` on the video with the command the run printed, and prints:
 - the run's tick jitter and bus cycle time (the filming is after the run, but the emulator
   samples its plant for the trajectory during it).
 
-    python benchmarks/fake_run_video.py [--duration 10] [--keep DIR]
+    python tools/fake_run_video.py [--duration 10] [--keep DIR]
 
 Run by hand; not a test.
 """

@@ -6,7 +6,7 @@ flip, a truncation or a corrupted length byte (a third each), fed to XbusParser 
 sizes (1..256 bytes), for several seeds. An intact frame is recovered when the parser yields it
 byte for byte; "spurious" counts yielded frames that were never sent.
 
-    python benchmarks/xbus_corruption.py [--seeds 20] [--repeat 5]
+    python tools/xbus_corruption.py [--seeds 20] [--repeat 5]
 """
 
 from __future__ import annotations

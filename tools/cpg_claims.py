@@ -1,4 +1,4 @@
-"""The paper's claims about its CPG network, as experiments (issue 3, part 6).
+"""The paper's claims about its CPG network, as experiments.
 
 (a) Random parametrizations. The same random hats of 3-unit networks (all three units coupled),
     every hat from N(0, 1) (InitDistribution.standard(); without the layer Ta, Tr, w_fe, beta,
@@ -42,7 +42,7 @@
     test also runs on that trained body and on its first leg alone (its three units, the coxa's
     coupling to the other legs left out).
 
-    python benchmarks/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
+    python tools/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
 
 Prints the figures; run by hand, not a test. About four minutes on 2 cores.
 """

@@ -7,7 +7,7 @@ pairs' differences and their spread. The target: the p99 with the log within 0.2
 without. On a machine shared with other work, the runs' own spread is often larger than that:
 compare the difference with it before drawing a conclusion.
 
-    python benchmarks/telemetry_overhead.py [--duration 15] [--runs 6]
+    python tools/telemetry_overhead.py [--duration 15] [--runs 6]
 
 Timing figures depend on the machine's load: the script prints the load average before and after.
 """
