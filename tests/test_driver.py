@@ -2,7 +2,7 @@
 real pseudo-terminal.
 
 Each fault knob of the emulator has a test here, and so has each dynamixel-sdk pitfall the
-driver guards against (REFERENCE.md): every such test fails if its guard is removed.
+driver guards against (docs/facts.md): every such test fails if its guard is removed.
 """
 
 from __future__ import annotations

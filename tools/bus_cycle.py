@@ -2,8 +2,8 @@
 
 One cycle is 18 READs of present position (2 bytes) and one SYNC_WRITE of 18 goal positions:
 at 1 Mbps (10 us a byte) with return delay 0, 18 x (8-byte instruction + 8-byte status) and a
-62-byte SYNC_WRITE are 350 bytes, 3.5 ms of wire time, the floor the driver's cost is measured
-against. Loops run against the same servo emulator, in a child process so that it has a core of
+62-byte SYNC_WRITE are 350 bytes, 3.5 ms of wire time (docs/facts.md), the floor the driver's
+cost is measured against. Loops run against the same servo emulator, in a child process so that it has a core of
 its own:
 
 - driver: Ax12Bus.read_register(id, "present_position") x 18 + Ax12Bus.write_goals, waiting
