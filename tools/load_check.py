@@ -19,6 +19,7 @@ followed by the tests that failed. `--hogs 0` is the unloaded baseline. The quot
 conditions still run. The cgroup and the hogs are removed on every way out, Ctrl-C included.
 
     sudo python tools/load_check.py [--quota 15] [--hogs 4] [--files tests/test_cli.py ...] [-k EXPR]
+                                    [--timeout 3600] [--logs DIR]
 
 --quota and --hogs take one value, a comma-separated list, or are repeated; `none` leaves that
 kind of condition out. Run by hand; not a test, and not part of CI. Exit 0 when every condition
@@ -216,7 +217,8 @@ class Hogs:
         self.processes = []
 
 
-def run_tests(files: list[str], keyword: str | None, timeout: float, quota: CpuQuota | None) -> Outcome:
+def run_tests(files: list[str], keyword: str | None, timeout: float, quota: CpuQuota | None,
+              keep_log: Path | None = None) -> Outcome:
     """One pytest run of this checkout's tests; counts from its JUnit XML report."""
     with tempfile.TemporaryDirectory(prefix="hexbot-load-check-") as folder:
         report = Path(folder) / "junit.xml"
@@ -244,11 +246,17 @@ def run_tests(files: list[str], keyword: str | None, timeout: float, quota: CpuQ
             _interrupt(process)
             raise
         output = log.read_text(errors="replace")
+        if keep_log is not None:
+            keep_log.write_text(output)
         outcome = Outcome(seconds=time.monotonic() - started, note=note)
         if report.is_file():
             _count(outcome, report)
         elif not note:
             outcome.note = f"pytest exited {process.returncode} without a report: {_last_line(output)}"
+        # pytest's short summary (-ra, set in pyproject.toml) names each failure with its reason.
+        summary = [line[:200] for line in output.splitlines() if line.startswith(("FAILED ", "ERROR "))]
+        if summary:
+            outcome.failures = summary
         return outcome
 
 
@@ -322,6 +330,7 @@ def main() -> int:
                         help="test files (or node ids) to run (default: the five timing-sensitive files)")
     parser.add_argument("-k", dest="keyword", metavar="EXPR", help="pytest -k expression")
     parser.add_argument("--timeout", type=float, default=3600.0, help="seconds a condition may take (default 3600)")
+    parser.add_argument("--logs", type=Path, metavar="DIR", help="keep each condition's pytest output in DIR")
     args = parser.parse_args()
     try:
         quotas = [] if args.quota == ["none"] else _numbers(float, args.quota or ["15"])
@@ -330,6 +339,12 @@ def main() -> int:
         parser.error(str(e))
     if any(not 0 < q <= 100 for q in quotas) or any(n < 0 for n in hogs):
         parser.error("a quota is in (0, 100] percent, a hog count 0 or more")
+
+    if args.logs is not None:
+        args.logs.mkdir(parents=True, exist_ok=True)
+
+    def log_file(label: str) -> Path | None:
+        return args.logs / (label.replace(" ", "-").replace("%", "pct") + ".log") if args.logs else None
 
     signal.signal(signal.SIGTERM, _raise_stop)
     signal.signal(signal.SIGHUP, _raise_stop)
@@ -345,7 +360,7 @@ def main() -> int:
                 print(f"{label}: skipped: {e}", flush=True)
                 continue
             try:
-                outcome = run_tests(args.files, args.keyword, args.timeout, quota)
+                outcome = run_tests(args.files, args.keyword, args.timeout, quota, log_file(label))
                 throttled = quota.throttled()
                 if throttled:
                     outcome.note = f"{outcome.note}; {throttled}" if outcome.note else throttled
@@ -361,7 +376,7 @@ def main() -> int:
                 all_clean = False
                 continue
             try:
-                outcome = run_tests(args.files, args.keyword, args.timeout, None)
+                outcome = run_tests(args.files, args.keyword, args.timeout, None, log_file(label))
             finally:
                 crowd.stop()
             all_clean &= report(label, outcome)
