@@ -148,7 +148,7 @@ class Ax12Port(PortHandler):
         # while it waits. Sleep in select() until a byte arrives or the deadline passes, after
         # polling for at most `spin` seconds: waking from select() costs ~0.05 ms a reply on a
         # small computer, which a short poll saves at the price of CPU time
-        # (benchmarks/bus_cycle.py measures both).
+        # (tools/bus_cycle.py measures both).
         if length <= 0:
             return b""  # the SDK asks for a negative count after a status packet with LEN < 2
         remaining_ms = self.packet_timeout - self.getTimeSinceStart()

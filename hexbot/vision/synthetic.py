@@ -9,7 +9,7 @@ ChArUco board views too, to test and benchmark the calibration.
 
 It is part of the vision code, not of the fake robot: it renders through the same camera model
 (hexbot.vision.intrinsics) and is a frame source like those of hexbot.vision.sources, and the
-tests, benchmarks/tracking.py and the fake run's video (hexbot.fakes.run_video) all use it.
+tests, tools/tracking.py and the fake run's video (hexbot.fakes.run_video) all use it.
 
 Why it is built like this:
 

@@ -10,7 +10,7 @@ then `hexbot track` on the video with the command the run printed, and prints:
 - the run's tick jitter and bus cycle time (the filming is after the run, but the emulator
   samples its plant for the trajectory during it).
 
-    python benchmarks/fake_run_video.py [--duration 10] [--keep DIR]
+    python tools/fake_run_video.py [--duration 10] [--keep DIR]
 
 Run by hand; not a test.
 """
@@ -59,7 +59,7 @@ def main() -> None:
     nominal = TripodParams().speed
     r = json.loads(report.read_text())
 
-    print(f"\n| figure | speed m/s | distance m |\n|---|---|---|")
+    print("\n| figure | speed m/s | distance m |\n|---|---|---|")
     print(f"| tracker (hexbot track, floor mode) | {tracked['mean_speed']:.4f} | {tracked['distance']:.4f} |")
     print(f"| truth, windowed as the tracker | {truth_speed:.4f} | {truth_distance:.4f} |")
     print(f"| truth, distance / time | {truth_distance / (t[-1] - t[0]):.4f} | |")

@@ -6,15 +6,14 @@ device timestamps are strictly monotonic, the sample rate on the device clock an
 clock against 400 Hz, parser counters, CPU time of this process. Then at 115200 baud a request
 for 400 Hz, which must be refused naming the highest rate that fits.
 
-    python benchmarks/imu_stream.py [--duration 60] [--fault flip:0.01 ...]
+    python tools/imu_stream.py [--duration 60] [--fault flip:0.01 ...]
 
-Until hexbot.cli wires `hexbot emulate imu`, the child runs the emulator's serve() directly.
+The child is `hexbot emulate imu`, as `hexbot run --backend fake` starts it.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import numpy as np
@@ -24,20 +23,12 @@ from hexbot.errors import HexbotError
 from hexbot.fakes.process import EmulatorProcess
 from hexbot.imu.stability import stability
 
-SERVE = """
-import argparse, sys
-from hexbot.fakes import imu_emulator
-parser = argparse.ArgumentParser()
-imu_emulator.add_arguments(parser)
-sys.exit(imu_emulator.serve(parser.parse_args(sys.argv[1:])))
-"""
-COMMAND = [sys.executable, "-c", SERVE]
 RATE = 400
 
 
 def stream(duration: float, faults: list[str]) -> None:
     args = ["--baudrate", "921600", "--sway", "1.0", *(f"--fault={f}" for f in faults)]
-    with EmulatorProcess("imu", args, command=COMMAND) as emulator, XsensMTi(emulator.device, 921_600) as imu:
+    with EmulatorProcess("imu", args) as emulator, XsensMTi(emulator.device, 921_600) as imu:
         info = imu.connect(rate_hz=RATE)
         print(f"{info.product_code} emulated on {emulator.device}, 921600 baud, {RATE} Hz, {duration:g} s"
               + (f", faults {' '.join(faults)}" if faults else ""))
@@ -66,7 +57,7 @@ def stream(duration: float, faults: list[str]) -> None:
 
 
 def refusal() -> None:
-    with EmulatorProcess("imu", ["--baudrate", "115200"], command=COMMAND) as emulator, \
+    with EmulatorProcess("imu", ["--baudrate", "115200"]) as emulator, \
             XsensMTi(emulator.device, 115_200) as imu:
         imu.go_to_config()
         try:
