@@ -168,5 +168,14 @@ def test_a_lost_bus_leaves_every_servo_unconfirmed_without_raising(bus):
     assert joints.disable_torque() == IDS
 
 
+def test_a_port_lost_while_confirming_leaves_the_servos_unconfirmed_without_raising(bus):
+    class GoneAfterBroadcast(Counting):
+        def read_register(self, servo_id, name):
+            raise BusError("/dev/ttyUSB0: lost the serial port (Input/output error); check the USB cable")
+
+    joints = Ax12Joints(ROBOT, GoneAfterBroadcast(bus))
+    assert joints.disable_torque() == IDS
+
+
 def test_the_boundary_names_the_alarms_the_driver_reports():
     assert ALARMS == ax12.ALARMS

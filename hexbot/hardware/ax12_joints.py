@@ -124,5 +124,5 @@ class Ax12Joints:
     def _torque_is_off(self, servo_id: int) -> bool:
         try:
             return self.bus.read_register(servo_id, "torque_enable") == 0
-        except ServoError:
+        except HexbotError:  # no answer, or the port lost after the broadcast went out
             return False
