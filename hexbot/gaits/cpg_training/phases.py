@@ -198,11 +198,6 @@ def coupling_room(legs: CPGNetwork) -> Tensor:
     return torch.where(over, limit - rows.amax(-1), limit - rows[:, 0])
 
 
-COXA_PAIRS = ((0, 1), (1, 2), (3, 4), (4, 5), (0, 3), (1, 4), (2, 5))
-"""The coxa couplings of the body (leg indices in LEGS order): front-middle and middle-rear on
-each side, and left-right for each pair of legs, the neighbours that walk in antiphase."""
-
-
 def initial_coupling(legs: CPGNetwork, fraction: float) -> Tensor:
     """The coxa coupling (B, 6, 6) of phase (b)'s networks: `fraction` of the fixed-point room,
     the same total on every coxa.
