@@ -21,16 +21,20 @@ is and does instead:
   stores in the file's training report as output_digest).
 
 It prints both digests of both files, which archive entries differ in bytes (for information),
-and exits 0 when parameters and outputs match, 1 otherwise. About 7 minutes on two cores.
+each training phase's free-run RMSE and the targets missed by either model (so that a model that
+is not the same can still be seen to be as good), and exits 0 when parameters and outputs match,
+1 otherwise. About 7 minutes on two idle cores.
 
 The same commands give the same model only where the arithmetic is the same. torch's small
 matrix products go through MKL, whose kernels (and so their rounding) depend on the instruction
-set it picks for the CPU: the shipped model's outputs, computed here with AVX-512 kernels, are not
-the ones its training process stored. So before training, the script looks for the
-MKL_ENABLE_INSTRUCTIONS setting (none, AVX512, AVX2, SSE4_2) under which this machine computes
-the stored output digest of the model it compares with, and trains and compares under it;
---as-is skips that search. When no setting reproduces the stored outputs, it says so: a model
-made there cannot be matched bit for bit here.
+set it picks for the CPU: on an AVX-512 machine the shipped model's outputs are not the ones its
+training process stored; with MKL_ENABLE_INSTRUCTIONS=SSE4_2 they are. So before training, the
+script looks for the MKL_ENABLE_INSTRUCTIONS setting (none, AVX512, AVX2, SSE4_2) under which
+this machine computes the stored output digest of the model it compares with, and trains and
+compares under it; --as-is skips that search. That settles the model's forward arithmetic, not
+necessarily the training's: on the machine this was written on, training under SSE4_2 still took
+another path from the first phase on, so the shipped model was not reproduced there (see
+docs/facts.md, "TorchScript").
 
     python tools/regenerate_cpg_model.py [--keep DIR] [--model hexbot/gaits/cpg_default.pt] [--as-is]
 
@@ -148,6 +152,19 @@ def describe(path: Path) -> dict:
     }
 
 
+def training(old: Path, new: Path) -> None:
+    """Each phase's free-run RMSE in both training reports, and the targets either missed."""
+    import torch
+
+    reports = [json.loads(torch.jit.load(str(path), map_location="cpu").training_report) for path in (old, new)]
+    phases = zip(*(report.get("phases", []) for report in reports))
+    print("free-run rmse by phase, shipped / regenerated: " + ", ".join(
+        f"{a['name']} {a['evaluation']['rmse']:.4f} / {b['evaluation']['rmse']:.4f}" for a, b in phases))
+    for label, report in zip(("shipped", "regenerated"), reports):
+        missed = [name for name, target in report.get("targets", {}).items() if not target["met"]]
+        print(f"{label} model: {'every target met' if not missed else 'targets missed: ' + ', '.join(missed)}")
+
+
 def compare(new: Path, old: Path) -> bool:
     from hexbot.gaits.cpg_train import DIGEST_STEPS
 
@@ -164,6 +181,7 @@ def compare(new: Path, old: Path) -> bool:
     differing = sorted(name for name in old_entries.keys() | new_entries.keys()
                        if old_entries.get(name) != new_entries.get(name))
     print(f"archive entries whose bytes differ: {', '.join(differing) if differing else 'none'}")
+    training(old, new)
     parameters, outputs = a["parameters"] == b["parameters"], a["outputs"] == b["outputs"]
     print(f"parameters {'match' if parameters else 'DIFFER'}, outputs {'match' if outputs else 'DIFFER'}: "
           f"{'the shipped model is reproduced' if parameters and outputs else 'NOT reproduced'}")
