@@ -9,7 +9,9 @@ per call, and per Euler step, against targets of median <= 30 us and p99 <= 150 
 the bus cycle (3.5 ms of wire time at least) and the rest of the loop share.
 Then a fresh Python process loads the same file and runs DIGEST_STEPS steps from
 initial_state(); the SHA-256 of its angles must equal the one the training process computed
-before export (kept in the file's training metadata, "output_digest") and this process's.
+before export (kept in the file's training metadata, "output_digest") and this process's. The
+stored digest holds only where MKL computes as it did in training: for the shipped model on an
+AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md, "TorchScript").
 
     python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--steps 10000]
 
