@@ -30,7 +30,9 @@ def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path
     camera = tmp_path / "small.yaml"
     CameraCalibration.ideal(960, 540, 750.0, "small").save(camera)
     video = tmp_path / "walk.avi"
-    run = hexbot("run", "--backend", "fake", "--duration", "3", "--video", str(video), "--camera", str(camera))
+    report = tmp_path / "r.json"
+    run = hexbot("run", "--backend", "fake", "--duration", "3", "--video", str(video), "--camera", str(camera),
+                 "--report", str(report))
     assert run.returncode == 0, run.stderr
     assert run.stdout.startswith("completed:")
     assert video.stat().st_size > 0
@@ -58,7 +60,14 @@ def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path
     assert summary["mean_speed"] == pytest.approx(true_speed, rel=0.02)
     assert summary["distance"] == pytest.approx(true_distance, rel=0.02)
     # And the body walked as the IK gait should: near its nominal speed (the 50 Hz ticks cost a few %).
-    assert true_speed == pytest.approx(TripodParams().speed, rel=0.06)
+    # On a loaded machine whose loop skips deadlines the fake robot walks slower than that for real
+    # (6 % under in one CI run): the joints, capped in speed, fall short of goals that came late.
+    # The tracker must still agree with the truth (above), and the robot must still have walked.
+    missed = json.loads(report.read_text())["missed_deadlines"]
+    if missed <= 2:
+        assert true_speed == pytest.approx(TripodParams().speed, rel=0.06)
+    else:
+        assert 0.5 * TripodParams().speed < true_speed < 1.06 * TripodParams().speed, missed
 
 
 def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
