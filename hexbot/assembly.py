@@ -8,13 +8,12 @@ around the run (the fake robot's video). A new backend is one more class in BACK
 else here changes.
 
     spec = RunSpec(gait="ik", backend="fake", duration=10)
-    outcome = run(spec)          # torque is off when this returns or raises
+    outcome = run(spec, warn=print)   # torque is off when this returns or raises
     print(outcome.report.summary_line())
 """
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
@@ -171,8 +170,7 @@ class RunOutcome:
     warnings: list[str] = field(default_factory=list)  # e.g. a log that could not keep up
 
 
-def run(spec: RunSpec, warn: Callable[[str], None] = lambda message: print(f"hexbot: warning: {message}",
-                                                                            file=sys.stderr)) -> RunOutcome:
+def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
     """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.
 
     Every option a user can get wrong is refused before anything starts (one-line HexbotError);

@@ -211,9 +211,10 @@ class ServoHealth:
         feedback, first = read.feedback, self.max_temperature is None
         self.max_temperature = feedback.temperature if first else max(self.max_temperature, feedback.temperature)
         self.min_voltage = feedback.voltage if first else min(self.min_voltage, feedback.voltage)
-        for alarm in read.alarms:
+        alarms = read.alarms  # filtered from the flags on each access: once a read, on the 50 Hz path
+        for alarm in alarms:
             self.record(read.servo_id, alarm, t)
-        if not read.alarms:
+        if not alarms:
             self.last_clean[read.servo_id] = now
 
     def persistent_fault(self, now: float) -> str | None:
