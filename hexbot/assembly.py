@@ -24,6 +24,7 @@ from hexbot.errors import HexbotError
 from hexbot.gaits import Gait, make_gait
 from hexbot.robot import Robot, load_robot
 from hexbot.runtime import RunReport
+from hexbot.vision.film import Film
 
 
 @dataclass(frozen=True)
@@ -46,8 +47,11 @@ class RunSpec:
     faults: tuple[str, ...] = ()
     wire_time: bool = False
     mounting: str | None = None
-    video: Path | None = None  # film the fake run into this file afterwards
+    video: Path | None = None  # film the walk into this file afterwards (fake and sim)
     camera: Path | None = None  # the video's camera intrinsics
+    # The simulated robot's own knobs (--backend sim).
+    fast: bool = False  # a simulated clock: the world advances only while the loop sleeps
+    seed: int = 0  # the simulated world's draw: start pose, floor friction, servo figures
 
 
 @dataclass(frozen=True)
@@ -71,9 +75,18 @@ class Backend(Protocol):
         """Told "gait" and "stop" as those phases begin, between two ticks: it must return at once."""
         ...
 
-    def after_run(self) -> list[str]:
-        """Lines for the user once the run is over (e.g. the video it filmed)."""
+    def after_run(self) -> AfterRun:
+        """What the backend adds once the run is over (e.g. the video it filmed)."""
         ...
+
+
+@dataclass
+class AfterRun:
+    """What a backend adds to a run once it is over."""
+
+    lines: list[str] = field(default_factory=list)  # for the user, e.g. the video it filmed
+    film: Film | None = None  # the video of the walk, if one was filmed
+    summary: dict = field(default_factory=dict)  # sections for the JSON report, e.g. the simulator's truth
 
 
 class HardwareBackend:
@@ -87,8 +100,9 @@ class HardwareBackend:
         if spec.faults or spec.wire_time or spec.mounting:
             raise HexbotError("--fault, --wire-time and --mounting apply to --backend fake only")
         if spec.video or spec.camera:
-            raise HexbotError("--video films the fake robot: it needs --backend fake "
+            raise HexbotError("--video films the fake or simulated robot: it needs --backend fake or sim "
                               "(film a real robot with a camera and 'hexbot track')")
+        _refuse_sim_options(spec, "hardware")
         self.spec = spec
 
     def start(self, stack: ExitStack) -> Ports:
@@ -97,8 +111,13 @@ class HardwareBackend:
     def on_phase(self, phase: str) -> None:
         pass
 
-    def after_run(self) -> list[str]:
-        return []
+    def after_run(self) -> AfterRun:
+        return AfterRun()
+
+
+def _refuse_sim_options(spec: RunSpec, backend: str) -> None:
+    if spec.fast or spec.seed:
+        raise HexbotError(f"--fast and --seed drive the simulated robot: they need --backend sim, not {backend}")
 
 
 FAKE_IMU_BODY = "emulated: a scripted sway once a gait cycle, the same for every gait, not the gait's own motion"
@@ -118,6 +137,7 @@ class FakeBackend:
 
         for fault in spec.faults:
             parse_fault(fault)  # a bad spec is told here, in one line, before anything starts
+        _refuse_sim_options(spec, "fake")
         self.spec = spec
         self.gait = gait
         self.video = None
@@ -150,9 +170,12 @@ class FakeBackend:
         if self.video:
             self.video(phase)
 
-    def after_run(self) -> list[str]:
+    def after_run(self) -> AfterRun:
         # After the run: the emulator has written the whole trajectory by now.
-        return self.video.render() if self.video else []
+        if not self.video:
+            return AfterRun()
+        film, lines = self.video.render()
+        return AfterRun(lines, film)
 
 
 BACKENDS: dict[str, Callable[[RunSpec, Robot, Gait], Backend]] = {
@@ -168,6 +191,7 @@ class RunOutcome:
     summary: dict
     lines: list[str] = field(default_factory=list)  # e.g. the video filmed after the run
     warnings: list[str] = field(default_factory=list)  # e.g. a log that could not keep up
+    film: Film | None = None  # the walk's video (--video)
 
 
 def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
@@ -221,7 +245,9 @@ def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
         if log.stats.error or log.stats.dropped:
             outcome.warnings.append(f"the log {spec.log} is incomplete: "
                                     f"{log.stats.error or f'{log.stats.dropped} records dropped'}")
-    outcome.lines = backend.after_run()
+    after = backend.after_run()
+    summary.update(after.summary)
+    outcome.lines, outcome.film = after.lines, after.film
     return outcome
 
 

@@ -72,7 +72,7 @@ def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path
 
 def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
     result = hexbot("run", "--backend", "hardware", "--port", "/dev/null", "--video", str(tmp_path / "v.mp4"))
-    assert result.returncode == 2 and "--video films the fake robot" in result.stderr
+    assert result.returncode == 2 and "--video films the fake or simulated robot" in result.stderr
     result = hexbot("run", "--video", str(tmp_path / "v.gif"))
     assert result.returncode == 2 and "use a .mp4, .avi or .mkv" in result.stderr
     result = hexbot("run", "--camera", str(tmp_path / "c.yaml"))
@@ -86,5 +86,5 @@ def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):
 def test_a_run_that_never_walks_films_nothing_and_says_so(tmp_path):
     video = RunVideo.prepare(tmp_path / "walk.mp4", None)
     video("stop")  # a run stopped during its start ramp: the stop phase came, the walk never did
-    assert video.render() == [f"no video: the run stopped before it walked (body trajectory in {video.trajectory_path})"]
+    assert video.render() == (None, [f"no video: the run stopped before it walked (body trajectory in {video.trajectory_path})"])
     assert not (tmp_path / "walk.mp4").exists()

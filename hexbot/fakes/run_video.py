@@ -17,13 +17,13 @@ the tracker's floor mode wants the tag at one known height while it finds the fl
 from __future__ import annotations
 
 import math
-import shlex
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hexbot.errors import HexbotError
+from hexbot.vision.film import Film
 
 if TYPE_CHECKING:
     from hexbot.vision.intrinsics import CameraCalibration
@@ -103,10 +103,10 @@ class RunVideo:
         elif phase == "stop" and self.walk_start is not None:
             self.walk_end = time.monotonic()
 
-    def render(self) -> list[str]:
-        """Film the walk; returns lines for the user (what was written, the truth, how to track it)."""
+    def render(self) -> tuple[Film | None, list[str]]:
+        """Film the walk: the Film (None when the run never walked) and lines for the user."""
         if self.walk_start is None or self.walk_end is None or self.walk_end - self.walk_start < 1 / FPS:
-            return [f"no video: the run stopped before it walked (body trajectory in {self.trajectory_path})"]
+            return None, [f"no video: the run stopped before it walked (body trajectory in {self.trajectory_path})"]
         import numpy as np
 
         from hexbot.fakes.body import read_trajectory
@@ -127,14 +127,14 @@ class RunVideo:
         walked = math.hypot(truth[-1].x - truth[0].x, truth[-1].y - truth[0].y)
         span = truth[-1].t - truth[0].t
         c = self.calibration
-        return [
-            f"video {self.path}: {len(truth)} frames, {c.width}x{c.height} at {FPS:g} fps, {duration:.2f} s of "
-            f"walking, tag in view in {sum(g.visible for g in truth)}; truth {truth_path}, "
-            f"body trajectory {self.trajectory_path}",
+        film = Film(self.path, self.camera_file, truth_path, TAG_ID, TAG_SIZE, height, len(truth),
+                    sum(g.visible for g in truth), FPS, c.width, c.height,
+                    "the synthetic camera, from the legs' odometry")
+        summary, track = film.lines()
+        return film, [
+            f"{summary}; body trajectory {self.trajectory_path}",
             f"truth: the body walked {walked:.4f} m in {span:.2f} s ({walked / span if span > 0 else 0.0:.4f} m/s)",
-            f"track it: hexbot track --source {shlex.quote(str(self.path))} "
-            f"--camera {shlex.quote(str(self.camera_file))} --tag-id {TAG_ID} --tag-size {TAG_SIZE:g} "
-            f"--tag-height {height:.4f}",
+            track,
         ]
 
 

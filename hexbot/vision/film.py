@@ -1,0 +1,42 @@
+"""A filmed walk: the video a run made of itself, and what `hexbot track` needs to measure it.
+
+The fake robot films its walk with the synthetic camera (hexbot.fakes.run_video), the simulated
+robot with MuJoCo's renderer (hexbot.sim.render); either hands back a `Film`, so the run's
+report, `hexbot experiment` and the user's shell see one record whoever drew the frames.
+"""
+
+from __future__ import annotations
+
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Film:
+    """A video of a walk, its camera intrinsics, its per-frame truth and the tag it shows."""
+
+    video: Path
+    camera_file: Path  # ROS camera_info YAML of the camera that filmed it
+    truth_file: Path  # per-frame truth CSV (t, x, y, yaw, visible), hexbot.vision.synthetic's layout
+    tag_id: int
+    tag_size: float  # m, the black square's side
+    tag_height: float  # m above the floor (median over the walk), for the tracker's floor mode
+    frames: int
+    frames_in_view: int  # frames with the whole tag in the image
+    fps: float
+    width: int
+    height: int
+    rendered_by: str  # e.g. "MuJoCo offscreen (EGL)" or "synthetic camera"
+
+    def track_command(self) -> str:
+        """The `hexbot track` command that measures this video."""
+        q = lambda p: shlex.quote(str(p))  # noqa: E731
+        return (f"hexbot track --source {q(self.video)} --camera {q(self.camera_file)} --tag-id {self.tag_id} "
+                f"--tag-size {self.tag_size:g} --tag-height {self.tag_height:.4f}")
+
+    def lines(self) -> list[str]:
+        """What to tell the user once the film is written."""
+        return [f"video {self.video}: {self.frames} frames, {self.width}x{self.height} at {self.fps:g} fps, "
+                f"tag in view in {self.frames_in_view}, drawn by {self.rendered_by}; truth {self.truth_file}",
+                f"track it: {self.track_command()}"]
