@@ -23,7 +23,7 @@ from typing import ClassVar, Protocol
 from hexbot.errors import HexbotError
 from hexbot.gaits import Gait, make_gait
 from hexbot.robot import Robot, load_robot
-from hexbot.runtime import RunReport
+from hexbot.runtime import Clock, RunReport
 from hexbot.vision.film import Film
 
 
@@ -61,6 +61,7 @@ class Ports:
     servos: str
     imu: str | None = None  # None: the run has no IMU
     imu_body: str | None = None  # what moves an emulated IMU, told beside its figures (None: a real IMU)
+    clock: Clock | None = None  # the run's clock, if not the machine's (the simulator's stepped clock)
 
 
 class Backend(Protocol):
@@ -178,8 +179,119 @@ class FakeBackend:
         return AfterRun(lines, film)
 
 
+SIM_IMU_BODY = "simulated: the MuJoCo trunk's own motion, with the MTi-30's noise figures"
+
+
+class SimBackend:
+    """The simulated robot (hexbot.sim, the sim extra): a MuJoCo world in a child process that
+    serves the servo bus and the MTi on two ptys, in real time or, with --fast, stepped by the
+    run's own clock (hexbot.sim.clock). After the run it tells the simulator's truth of the walk
+    and, with --video, renders the walk from the states it recorded."""
+
+    name = "sim"
+    FPS = 25.0  # the paper's camera rate
+
+    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
+        import tempfile
+
+        from hexbot.sim import import_mujoco
+
+        if spec.port or spec.imu_port:
+            raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
+        import_mujoco()  # a missing sim extra is one line, before anything starts
+        if robot.mass is None:
+            raise HexbotError(f"{robot.source}: --backend sim needs the robot's masses: add a [mass] section "
+                              "(see calibration/phantomx.toml)")
+        from hexbot.fakes.servos.faults import parse_fault
+
+        for fault in spec.faults:
+            parse_fault(fault)
+        self.spec, self.robot = spec, robot
+        self.video = None
+        if spec.video or spec.camera:
+            from hexbot.sim.run_video import SimVideo
+
+            self.video = SimVideo.prepare(spec.video, spec.camera)
+        # The simulator's records: beside the video when there is one (the user may want the
+        # truth), else in a directory of the run's own.
+        if self.video:
+            self.records = self.video.path.with_name(self.video.path.name + ".sim")
+            self.records.mkdir(exist_ok=True)
+        else:
+            self._tmp = tempfile.TemporaryDirectory(prefix="hexbot-sim-")
+            self.records = Path(self._tmp.name)
+        self.clock = None
+        self.walk: dict[str, float] = {}
+
+    def start(self, stack: ExitStack) -> Ports:
+        from hexbot.fakes.process import EmulatorProcess
+
+        spec = self.spec
+        args = ["--seed", str(spec.seed), "--record", str(self.records), "--fps", f"{self.FPS:g}",
+                "--imu-baudrate", str(spec.imu_baudrate), "--imu-rate", str(spec.imu_rate)]
+        args += [f"--fault={fault}" for fault in spec.faults]
+        args += ["--wire-time"] if spec.wire_time else []
+        args += [f"--mounting={spec.mounting}"] if spec.mounting else []
+        args += ["--robot", str(spec.robot)] if spec.robot else []
+        pass_fds = ()
+        if spec.fast:
+            import socket
+
+            from hexbot.sim.clock import SteppedClock
+
+            ours, theirs = socket.socketpair()
+            stack.callback(ours.close)
+            args += ["--clock-fd", str(theirs.fileno())]
+            pass_fds = (theirs.fileno(),)
+        try:
+            simulator = stack.enter_context(EmulatorProcess("sim", args, start_timeout=60.0, devices=2,
+                                                            pass_fds=pass_fds))
+        finally:
+            if spec.fast:
+                theirs.close()  # the child holds its own copy
+        if spec.fast:
+            self.clock = SteppedClock(ours)
+        servos, imu = simulator.devices
+        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock)
+
+    def on_phase(self, phase: str) -> None:
+        # On the clock the simulator stamps its records with: the stepped clock, or the wall's.
+        import time
+
+        now = self.clock.now() if self.clock else time.monotonic()
+        if phase == "gait":
+            self.walk["start"] = now
+        elif phase == "stop" and "start" in self.walk:
+            self.walk["end"] = now
+
+    def after_run(self) -> AfterRun:
+        import json
+
+        from hexbot.sim.recording import read_truth_rows, walk_truth
+
+        world = json.loads((self.records / "world.json").read_text())
+        clock = ("simulated (--fast): the world advanced only while the loop slept, so missed deadlines, jitter "
+                 "and bus times are not measured" if self.spec.fast else "real time")
+        section = {"body": "simulated (MuJoCo)", "clock": clock, "seed": world["seed"], "params": world["params"]}
+        if "end" not in self.walk:
+            return AfterRun(["simulator truth: the run stopped before it walked"], summary={"sim": section})
+        truth = walk_truth(read_truth_rows(self.records / "truth.csv"), self.walk["start"], self.walk["end"])
+        section["truth"] = truth.to_dict()
+        lines = [truth.line()]
+        if self.spec.fast:
+            factor = self.clock.real_time_factor()
+            section["real_time_factor"] = round(factor, 2) if factor else None
+            pace = f", {factor:.1f}x real time" if factor else ""
+            lines.append(f"clock: simulated (--fast){pace}; missed deadlines, jitter and bus times are not measured")
+        film = None
+        if self.video:
+            film, film_lines = self.video.render(self.robot, self.spec.seed, self.records, self.walk)
+            lines += film_lines
+        return AfterRun(lines, film, {"sim": section})
+
+
 BACKENDS: dict[str, Callable[[RunSpec, Robot, Gait], Backend]] = {
-    backend.name: backend for backend in (FakeBackend, HardwareBackend)
+    backend.name: backend for backend in (FakeBackend, HardwareBackend, SimBackend)
 }
 
 
@@ -228,7 +340,7 @@ def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
             for listener in listeners:
                 listener(phase)
 
-        runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate),
+        runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate), clock=ports.clock,
                           on_phase=on_phase, on_tick=log.put if log else None)
         with stop_on_signals(runtime):
             report = runtime.run(spec.duration, gait_name=spec.gait)

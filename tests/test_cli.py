@@ -203,7 +203,7 @@ def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
     (["run", "--fault", "melt:3"], "melt:3"),
     (["run", "--report", "/hexbot-no-such-dir/r.json"], "no such directory"),
     (["run", "--port", "/dev/ttyUSB0"], "need --backend hardware"),  # the default backend is the fake one
-    (["run", "--backend", "hardware", "--port", "/dev/ttyUSB0", "--video", "walk.mp4"], "films the fake robot"),
+    (["run", "--backend", "hardware", "--port", "/dev/ttyUSB0", "--video", "walk.mp4"], "films the fake or simulated robot"),
     (["run", "--backend", "hardware", "--port", "/dev/ttyUSB0", "--fault", "silent:7"], "--backend fake only"),
     (["scan", "--port", "/dev/hexbot-no-such-port"], "/dev/hexbot-no-such-port"),
     (["dance"], "invalid choice"),

@@ -12,6 +12,7 @@ import argparse
 import signal
 import sys
 import time
+from pathlib import Path
 from contextlib import ExitStack
 
 from hexbot.cli.options import EXIT_OK, add_robot
@@ -62,6 +63,24 @@ def register(commands) -> None:
                      help=f"inject a fault, repeatable: {imu_emulator.FAULT_FORMS}")
     imu.add_argument("--seed", type=int, default=0, help="seed for faults and noise (default 0)")
     imu.set_defaults(handler=cmd_emulate_imu)
+
+    sim = devices.add_parser("sim", help="the simulated robot (MuJoCo, the sim extra): its servo bus and its MTi "
+                             "on two pseudo-terminals; prints both paths first, serves until Ctrl-C")
+    add_robot(sim, ": the robot simulated, built exactly as the file describes it, masses included")
+    sim.add_argument("--seed", type=int, default=0, help="the world's draw: start pose, floor friction, servo figures "
+                     "(default 0: nominal figures)")
+    sim.add_argument("--clock-fd", type=int, metavar="FD", help="step the world on a simulated clock driven over this "
+                     "inherited socket (hexbot run --fast); default: real time")
+    sim.add_argument("--record", type=Path, metavar="DIR", help="write the truth (truth.csv), the states to render "
+                     "(frames.npz) and the world's figures (world.json) into this directory")
+    sim.add_argument("--fps", type=float, default=25.0, help="rate of the recorded states to render (default 25)")
+    sim.add_argument("--fault", metavar="SPEC", action="append", default=[],
+                     help=f"inject a servo fault, repeatable: {FAULT_FORMS}")
+    sim.add_argument("--wire-time", action="store_true", help="delay every servo answer as a 1 Mbps bus would")
+    sim.add_argument("--mounting", metavar="SPEC", help=f"servos mounted off the description, {MOUNTING_FORMS}")
+    sim.add_argument("--imu-baudrate", type=int, default=115_200, help="the MTi's line speed (default 115200)")
+    sim.add_argument("--imu-rate", type=int, default=100, help="Hz of the MTi's stored stream (default 100)")
+    sim.set_defaults(handler=cmd_emulate_sim)
 
 
 def cmd_emulate_servos(args: argparse.Namespace) -> int:
@@ -129,8 +148,48 @@ def cmd_emulate_imu(args: argparse.Namespace) -> int:
     return _serve(emulator, describe)
 
 
+def cmd_emulate_sim(args: argparse.Namespace) -> int:
+    import json
+    import socket
+    from dataclasses import asdict
+
+    from hexbot.errors import HexbotError
+    from hexbot.fakes.mounting import Mounting, parse_mounting
+    from hexbot.fakes.servos.faults import parse_fault
+    from hexbot.robot import load_robot
+    from hexbot.sim import import_mujoco
+
+    import_mujoco()  # a missing sim extra is one line, before anything starts
+    from hexbot.sim.serve import Recorder, SimulatedRobot
+    from hexbot.sim.world import SimParams, SimWorld
+
+    robot = load_robot(args.robot)
+    schedule = [parse_fault(spec) for spec in args.fault]
+    mounting = parse_mounting(args.mounting, robot) if args.mounting else Mounting.build(robot)
+    params = SimParams.draw(args.seed) if args.seed else SimParams()
+    world = SimWorld(robot, params, seed=args.seed)
+    recorder = Recorder(None, None, args.fps)
+    if args.record:
+        if not args.record.is_dir():
+            raise HexbotError(f"--record {args.record}: no such directory")
+        (args.record / "world.json").write_text(json.dumps({"seed": args.seed, "params": asdict(params)}, indent=2,
+                                                          default=lambda v: v.tolist()))  # numpy figures
+        recorder = Recorder(args.record / "truth.csv", args.record / "frames.npz", args.fps)
+    channel = socket.socket(fileno=args.clock_fd) if args.clock_fd is not None else None
+    simulated = SimulatedRobot(world, robot, mounting, clock_channel=channel, recorder=recorder,
+                               servo_options=dict(wire_time=args.wire_time, schedule=schedule, seed=args.seed),
+                               imu_options=dict(baudrate=args.imu_baudrate, rate=args.imu_rate, seed=args.seed))
+
+    def describe() -> list[str]:
+        clock = "stepped by the run's clock" if channel else "in real time"
+        return [f"simulating {robot.name} ({robot.source}, seed {args.seed}) {clock}: servos on "
+                f"{simulated.devices[0]}, MTi on {simulated.devices[1]}; Ctrl-C to stop"]
+
+    return _serve(simulated, describe)
+
+
 def _serve(emulator, describe, record=None) -> int:
-    """Serve `emulator` until SIGINT or SIGTERM (or the run that started it ends): its device path
+    """Serve `emulator` until SIGINT or SIGTERM (or the run that started it ends): its device paths
     first on stdout, what it emulates on stderr."""
     from hexbot.fakes.process import wait_for_stop
 
@@ -143,7 +202,8 @@ def _serve(emulator, describe, record=None) -> int:
             stack.enter_context(emulator)
             if record:
                 record(stack)
-            print(emulator.device, flush=True)
+            # One path a line: the simulator serves two devices, the servo bus first.
+            print("\n".join(getattr(emulator, "devices", (emulator.device,))), flush=True)
             for line in describe():
                 print(line, file=sys.stderr, flush=True)
             wait_for_stop(stop_signals)

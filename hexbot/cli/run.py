@@ -7,7 +7,7 @@ from pathlib import Path
 
 from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_servo_bus, check_parent, positive_float, warn
 
-BACKEND_NAMES = ("fake", "hardware")  # hexbot.assembly.BACKENDS, named here so --help needs no import
+BACKEND_NAMES = ("fake", "hardware", "sim")  # hexbot.assembly.BACKENDS, named here so --help needs no import
 
 
 def register(commands) -> None:
@@ -21,7 +21,8 @@ def register(commands) -> None:
                      "train' (default: the model that ships with hexbot)")
     run.add_argument("--backend", choices=BACKEND_NAMES, default="fake",
                      help="fake: start the servo and IMU emulators on pseudo-terminals; hardware: the robot "
-                     "on --port (default: fake)")
+                     "on --port; sim: the simulated robot (MuJoCo, the sim extra) behind the same emulators "
+                     "(default: fake)")
     add_servo_bus(run, port_required=False)
     run.add_argument("--duration", type=positive_float, default=10.0,
                      help="seconds of walking, not counting the start and stop ramps (default: 10)")
@@ -34,18 +35,24 @@ def register(commands) -> None:
                      "gains the paper's stability indicators over the walk (the fake backend always emulates one)")
     imu.add_argument("--imu-baudrate", type=int, default=115_200, help="IMU baud rate (default: 115200)")
     imu.add_argument("--imu-rate", type=int, default=100, help="IMU sample rate in Hz (default: 100)")
-    fake = run.add_argument_group("the fake robot (--backend fake)")
+    fake = run.add_argument_group("the fake and the simulated robot (--backend fake, sim)")
     fake.add_argument("--fault", action="append", default=[], metavar="SPEC",
                       help="inject a servo fault, e.g. silent:7@10 (servo 7 goes silent 10 s after start); "
                       "repeatable, see 'hexbot emulate servos --help'")
     fake.add_argument("--wire-time", action="store_true", help="delay replies as a 1 Mbps bus would")
     fake.add_argument("--mounting", metavar="SPEC", help="servos mounted off the robot file (horn offsets, "
                       "mirrored servos), e.g. random:7; see 'hexbot emulate servos --help'")
-    fake.add_argument("--video", type=Path, help="after the run, film the walk (an AprilTag on the robot's back, "
-                      "seen by a synthetic camera) into this .mp4, .avi or .mkv, with the ground truth beside it, "
-                      "for 'hexbot track' (see docs/tracking.md)")
+    fake.add_argument("--video", type=Path, help="after the run, film the walk (an AprilTag on the robot's back; "
+                      "fake: a synthetic camera, sim: rendered by MuJoCo) into this .mp4, .avi or .mkv, with the "
+                      "ground truth beside it, for 'hexbot track' (see docs/tracking.md)")
     fake.add_argument("--camera", type=Path, help="--video: the camera's intrinsics, ROS camera_info YAML "
-                      "(default: 1280x720, f = 1000 px, written beside the video)")
+                      "(default: the backend's own camera, written beside the video)")
+    sim = run.add_argument_group("the simulated robot (--backend sim)")
+    sim.add_argument("--fast", action="store_true", help="a simulated clock: the world advances only while the "
+                     "loop sleeps, as fast as the machine allows, the same for a seed every time (deadlines and "
+                     "jitter are then not measured)")
+    sim.add_argument("--seed", type=int, default=0, help="the world's draw: start pose, floor friction and servo "
+                     "figures varied within stated bounds (default 0: the nominal world; docs/simulation.md)")
     run.set_defaults(handler=cmd_run)
 
 
@@ -58,7 +65,7 @@ def cmd_run(args) -> int:
                    baudrate=args.baudrate, duration=args.duration, rate=args.rate, log=args.log,
                    imu_port=args.imu_port, imu_baudrate=args.imu_baudrate, imu_rate=args.imu_rate,
                    faults=tuple(args.fault), wire_time=args.wire_time, mounting=args.mounting,
-                   video=args.video, camera=args.camera)
+                   video=args.video, camera=args.camera, fast=args.fast, seed=args.seed)
     outcome = run(spec, warn=warn)
     for message in outcome.warnings:
         warn(message)

@@ -290,12 +290,17 @@ class ImuEmulator(PtyServer):
         earlier would (True), or wait in config mode (False).
     start_ticks: SampleTimeFine when measurement first starts.
     seed: seeds the faults' random choices.
+    clock: the device's time, s (default: perf_counter). With `paced=False` it is a simulated
+        clock that only moves when a simulator advances it: the stream then advances only in
+        `service(now)`, which the simulator calls as its world reaches each sample, and the line
+        is not paced (bytes go out at once; a simulated second has no wire time).
     """
 
     label = "IMU emulator"
 
     def __init__(self, plant: BodyPlant | None = None, baudrate: int = 115_200, faults: Faults | None = None,
-                 *, measuring: bool = True, rate: int = 100, start_ticks: int = 0, seed: int = 0):
+                 *, measuring: bool = True, rate: int = 100, start_ticks: int = 0, seed: int = 0,
+                 clock=time.perf_counter, paced: bool = True):
         if MAX_RATE_HZ % rate:
             raise ValueError(f"rate must divide {MAX_RATE_HZ} Hz, got {rate}")
         self.plant = plant if plant is not None else StandingBody()
@@ -306,13 +311,14 @@ class ImuEmulator(PtyServer):
         self.state = "measurement" if measuring else "config"
         self.outputs = [_Output(xbus.data_id(name), _EVERY_SAMPLE if name in ("packet_counter", "sample_time_fine")
                                 else rate) for name in STORED_OUTPUTS]
-        self._byte_time = 10.0 / baudrate
+        self._clock, self.paced = clock, paced
+        self._byte_time = 10.0 / baudrate if paced else 0.0
         self._rng = random.Random(seed)
         self._parser = xbus.XbusParser()
         self._outbox: deque[tuple[float, bytes]] = deque()  # (arrival time, bytes), in order
         self._line_free_at = 0.0
         self._start_ticks = start_ticks
-        self._clock_zero: float | None = None  # perf_counter time at which SampleTimeFine read start_ticks
+        self._clock_zero: float | None = None  # device clock time at which SampleTimeFine read start_ticks
         self._counter = 0
         self._stream_start = 0.0
         self._stream_ticks = 0  # unwrapped ticks at the stream's first sample
@@ -327,7 +333,7 @@ class ImuEmulator(PtyServer):
 
     def _on_start(self) -> None:
         if self.state == "measurement":
-            self._begin_stream(time.perf_counter())
+            self._begin_stream(self._clock())
 
     @property
     def stream_rate(self) -> int:
@@ -337,12 +343,25 @@ class ImuEmulator(PtyServer):
 
     # --- serving ------------------------------------------------------------------------------
 
+    def service(self, now: float) -> None:
+        """Everything due by `now` on a simulated clock: the samples, then what they put on the line."""
+        with self._lock:
+            self._tick(now)
+
+    def next_sample_due(self, now: float) -> float:
+        """When the stream's next sample is due (inf when it is not streaming), on the device clock."""
+        with self._lock:
+            if self.state != "measurement" or not self.stream_rate:
+                return math.inf
+            return self._due(self._k)
+
     def _serve(self) -> None:
         while True:
-            now = time.perf_counter()
+            now = self._clock()
             with self._lock:
                 self._tick(now)
-                timeout = self._next_event(now)
+                # On a simulated clock, time moves only in service(): wait for the host alone.
+                timeout = self._next_event(now) if self.paced else None
             ready, _, _ = select.select([self._master, self._wake_read], [], [], timeout)
             if self._wake_read in ready:
                 return
@@ -353,7 +372,7 @@ class ImuEmulator(PtyServer):
                     continue
                 with self._lock:
                     for frame in self._parser.feed(data):
-                        self._handle(frame, time.perf_counter())
+                        self._handle(frame, self._clock())
 
     def _tick(self, now: float) -> None:
         """Everything due by `now`: the reset's WakeUp, its window closing, samples, deliveries."""
@@ -471,7 +490,8 @@ class ImuEmulator(PtyServer):
         self._k += 1
         self._counter = (self._counter + 1) & 0xFFFF
         self.stats.samples += 1
-        backlog = (self._line_free_at - due) / self._byte_time  # bytes still waiting for the line
+        # Bytes still waiting for the line (an unpaced line never has any).
+        backlog = (self._line_free_at - due) / self._byte_time if self.paced else 0.0
         if backlog > OUTPUT_BUFFER_BYTES:
             self.stats.overflowed += 1
             self.stats.faulted_counters.append(counter)

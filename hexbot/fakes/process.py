@@ -21,23 +21,30 @@ from hexbot.errors import HexbotError
 PARENT_ENV = "HEXBOT_EMULATOR_PARENT"  # set for the child: the pid whose end ends the emulator
 
 class EmulatorProcess:
-    """`hexbot emulate DEVICE` (servos, imu) in a child process in its own session.
+    """`hexbot emulate DEVICE` (servos, imu, sim) in a child process in its own session.
 
     `with EmulatorProcess("servos", ["--wire-time"]) as emulator:` then open `emulator.device`.
     `args` are the options of that emulator's add_arguments; `command` replaces the default
-    `python -m hexbot emulate DEVICE` (the options are appended to it). Raises HexbotError, with the
-    child's stderr, if no device path comes within `start_timeout` seconds. After the block,
+    `python -m hexbot emulate DEVICE` (the options are appended to it). An emulator serving
+    several devices (the simulator: the servo bus, then the IMU) prints a path a line: `devices`
+    names how many to wait for, `devices` then holds them all. `pass_fds` are file descriptors
+    the child inherits (the simulator's clock channel). Raises HexbotError, with the child's
+    stderr, if the paths do not come within `start_timeout` seconds. After the block,
     `returncode` is the child's exit code (0 when it stopped on our SIGTERM).
     """
 
     def __init__(self, kind: str, args: Sequence[str] = (), start_timeout: float = 10.0,
-                 stop_timeout: float = 2.0, command: Sequence[str] | None = None):
+                 stop_timeout: float = 2.0, command: Sequence[str] | None = None, *, devices: int = 1,
+                 pass_fds: Sequence[int] = ()):
         self.kind = kind
         self.args = list(args)
         self.command = list(command) if command else [sys.executable, "-m", "hexbot", "emulate", kind]
         self.start_timeout = start_timeout
         self.stop_timeout = stop_timeout
+        self.expected_devices = devices
+        self.pass_fds = tuple(pass_fds)
         self.device: str | None = None
+        self.devices: list[str] = []
         self.returncode: int | None = None
         self._process: subprocess.Popen | None = None
 
@@ -47,10 +54,11 @@ class EmulatorProcess:
         # emulator until it has stopped; the run ends the emulator itself on the way out.
         # In its own session it gets no SIGHUP when the run dies (kill -9): it watches its parent.
         self._process = subprocess.Popen([*self.command, *self.args], stdout=subprocess.PIPE,
-                                         stderr=self._stderr, start_new_session=True,
+                                         stderr=self._stderr, start_new_session=True, pass_fds=self.pass_fds,
                                          env={**os.environ, PARENT_ENV: str(os.getpid())})
         try:
-            self.device = self._read_device()
+            self.devices = self._read_devices()
+            self.device = self.devices[0]
         except BaseException:
             self._stop()
             raise
@@ -59,11 +67,11 @@ class EmulatorProcess:
     def __exit__(self, *exc_info) -> None:
         self._stop()
 
-    def _read_device(self) -> str:
+    def _read_devices(self) -> list[str]:
         stdout = self._process.stdout.fileno()
         deadline = time.monotonic() + self.start_timeout
         received = b""
-        while b"\n" not in received:
+        while received.count(b"\n") < self.expected_devices:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise HexbotError(f"the {self.kind} emulator gave no device path within {self.start_timeout:g} s"
@@ -74,7 +82,7 @@ class EmulatorProcess:
                     raise HexbotError(f"the {self.kind} emulator exited with code {self._process.wait()} before "
                                       f"giving its device path{self._stderr_text()}")
                 received += chunk
-        return received.split(b"\n", 1)[0].decode()
+        return received.decode().split("\n")[: self.expected_devices]
 
     def _stderr_text(self) -> str:
         self._stderr.seek(0)

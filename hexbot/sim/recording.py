@@ -1,0 +1,111 @@
+"""What the simulator writes down about a run, and the truth of its walk read back from it.
+
+The simulator process records, on the run's clock (time.monotonic in real time, the simulated
+time with --fast), the trunk's pose at `TRUTH_RATE` Hz into a CSV that grows while it runs, and
+the whole state (MuJoCo's qpos) at the video's frame rate, saved when it stops, for rendering
+the walk afterwards. The run knows when its walk began and ended on the same clock, so
+`walk_truth` gives the simulator's ground truth over exactly the walk phase: what the camera and
+the IMU are measured against.
+
+No MuJoCo here: the run's side reads these files without loading the simulator.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+TRUTH_RATE = 100.0  # Hz
+FALLEN_TILT = math.radians(45.0)
+
+
+@dataclass(frozen=True)
+class TruthRow:
+    """The trunk at time t (the run's clock): position (m), z-y-x angles (rad), fallen or not."""
+
+    t: float
+    x: float
+    y: float
+    z: float
+    roll: float
+    pitch: float
+    yaw: float
+    fallen: bool
+
+
+TRUTH_FIELDS = tuple(f.name for f in fields(TruthRow))
+
+
+class TruthWriter:
+    """The truth CSV, written a row at a time and flushed, so a killed simulator leaves its rows."""
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        self._file = self.path.open("w", newline="")
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(TRUTH_FIELDS)
+
+    def write(self, row: TruthRow) -> None:
+        self._writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) for v in
+                               (row.t, row.x, row.y, row.z, row.roll, row.pitch, row.yaw, row.fallen)])
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def read_truth_rows(path: Path | str) -> list[TruthRow]:
+    with Path(path).open(newline="") as f:
+        return [TruthRow(*(float(r[k]) for k in TRUTH_FIELDS[:-1]), bool(int(r["fallen"]))) for r in csv.DictReader(f)]
+
+
+def save_frames(path: Path | str, times: list[float], qpos: list[np.ndarray]) -> None:
+    """The states to render, at the video's rate: t (run clock, s) and MuJoCo qpos rows."""
+    np.savez(path, t=np.asarray(times, dtype=float), qpos=np.asarray(qpos, dtype=float))
+
+
+def load_frames(path: Path | str) -> tuple[np.ndarray, np.ndarray]:
+    with np.load(path) as data:
+        return data["t"], data["qpos"]
+
+
+@dataclass(frozen=True)
+class WalkTruth:
+    """The simulator's ground truth over a walk: where the trunk went and whether it fell."""
+
+    walk_s: float  # duration of the walk phase
+    distance_m: float  # straight-line distance from where the walk began to where it ended
+    velocity_mps: float  # distance_m / walk_s
+    heading_deg: float  # direction of travel, from the robot's heading at the walk's start (0 = straight ahead)
+    yaw_drift_deg: float  # change of the robot's heading over the walk
+    falls: int  # times the trunk went from standing to fallen during the run (tilt > 45 deg or belly down)
+
+    def to_dict(self) -> dict:
+        return {k: round(v, 5) if isinstance(v, float) else v for k, v in asdict(self).items()}
+
+    def line(self) -> str:
+        fell = f", fell {self.falls} time{'s' if self.falls != 1 else ''}" if self.falls else ", no fall"
+        return (f"simulator truth: walked {self.distance_m:.3f} m in {self.walk_s:.2f} s ({self.velocity_mps:.3f} m/s), "
+                f"heading {self.heading_deg:+.1f} deg, yaw drift {self.yaw_drift_deg:+.1f} deg{fell}")
+
+
+def walk_truth(rows: list[TruthRow], start: float, end: float) -> WalkTruth:
+    """The truth between the run-clock times `start` and `end` (the walk phase)."""
+    t = np.array([r.t for r in rows])
+    yaw = np.unwrap([r.yaw for r in rows])
+    at = lambda values, when: float(np.interp(when, t, values))  # noqa: E731
+    x0, y0, x1, y1 = (at([getattr(r, k) for r in rows], w) for w, k in ((start, "x"), (start, "y"), (end, "x"), (end, "y")))
+    yaw0, yaw1 = at(yaw, start), at(yaw, end)
+    dx, dy = x1 - x0, y1 - y0
+    distance = math.hypot(dx, dy)
+    travel = math.atan2(dy, dx) if distance > 1e-6 else yaw0
+    # A robot that lies down at the end of the run (its stop ramp) has not fallen: only the
+    # walk and the standing ramps count, and only a change from standing to fallen.
+    standing = [r.fallen for r in rows if r.t <= end]
+    falls = sum(1 for before, after in zip(standing, standing[1:]) if after and not before)
+    walk_s = end - start
+    return WalkTruth(walk_s, distance, distance / walk_s if walk_s > 0 else 0.0,
+                     math.degrees(math.remainder(travel - yaw0, math.tau)), math.degrees(yaw1 - yaw0), falls)

@@ -1,0 +1,191 @@
+"""The simulated robot served as a robot: one process holds the world and answers on two ptys.
+
+`hexbot emulate sim` (and `hexbot run --backend sim`, which starts it in a child process) builds
+a SimWorld (hexbot.sim.world) and puts the project's own emulators in front of it: the servo
+emulator (hexbot.fakes.servos) with the simulated joints as its plant, the MTi emulator
+(hexbot.fakes.imu_emulator) with the simulated trunk as its body. The run's real drivers open
+the two ptys exactly as they open the robot's serial ports.
+
+Time, two ways:
+
+- real time (default): a physics thread keeps the world's time on the wall clock
+  (time.monotonic), stepping it every millisecond; the emulators answer at once from the state
+  of the moment, the MTi streams on its own schedule as the device does.
+- stepped (--fast, with a clock channel from the run, hexbot.sim.clock): the world advances
+  only when the run's loop sleeps, as fast as the machine allows; the MTi's samples are taken
+  as the world reaches each of them, so the same seed gives the same samples.
+
+Locks: the servo emulator, the MTi emulator and the physics thread each call into the world;
+`LockedWorld` serialises them (SimWorld itself is single-threaded). The physics thread never
+holds the world's lock while it calls into an emulator, which may be waiting for it.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from hexbot.fakes.mounting import Mounting
+from hexbot.fakes.plant import JointState
+from hexbot.robot import Robot
+from hexbot.sim.recording import TRUTH_RATE, TruthRow, TruthWriter, save_frames
+
+REAL_TIME_STEP = 0.001  # s between the physics thread's catch-ups with the wall clock
+
+
+class LockedWorld:
+    """The world as the emulators see it: every call under one lock, servo angles through the
+    mounting (a servo mounted off the description moves its joint by another angle)."""
+
+    def __init__(self, world, design: Robot, mounting: Mounting):
+        self.world, self.lock, self.mounting = world, threading.Lock(), mounting
+        self._design = {j.servo_id: j for j in design.joints}
+
+    def _as_designed(self, servo_id: int, servo_angle: float) -> float:
+        """The servo angle that, on a robot built as described, gives this servo's joint angle."""
+        joint = self._design[servo_id]
+        return joint.direction * self.mounting.joint_angle(servo_id, servo_angle) + joint.offset
+
+    def _as_mounted(self, servo_id: int, designed_angle: float) -> float:
+        joint = self._design[servo_id]
+        return self.mounting.servo_angle(servo_id, (designed_angle - joint.offset) * joint.direction)
+
+    # The servo emulator's Plant (hexbot.fakes.plant).
+    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, **registers) -> None:
+        with self.lock:
+            self.world.command(servo_id, self._as_designed(servo_id, goal), speed, torque_on, now, **registers)
+
+    def state(self, servo_id: int, now: float) -> JointState:
+        with self.lock:
+            state = self.world.state(servo_id, now)
+        # A mirrored servo turns (and feels its load) the other way round.
+        sign = self.mounting.servos[servo_id].direction * self._design[servo_id].direction
+        return state._replace(position=self._as_mounted(servo_id, state.position), velocity=sign * state.velocity,
+                              load=sign * state.load)
+
+    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
+        with self.lock:
+            self.world.move_by_hand(servo_id, self._as_designed(servo_id, position), now)
+
+    # The MTi emulator's BodyPlant (hexbot.fakes.imu_emulator).
+    def reading(self, t: float):
+        with self.lock:
+            return self.world.reading(t)
+
+
+class Recorder:
+    """The truth at TRUTH_RATE and the states to render at `fps`, on the run's clock."""
+
+    def __init__(self, truth_path: Path | None, frames_path: Path | None, fps: float):
+        self.truth = TruthWriter(truth_path) if truth_path else None
+        self.frames_path, self.fps = frames_path, fps
+        self.times: list[float] = []
+        self.states: list = []
+        self._next_truth = self._next_frame = -math.inf
+
+    def due(self, sim_t: float) -> float:
+        """The next simulated time at which something must be recorded."""
+        return min(self._next_truth if self.truth else math.inf, self._next_frame if self.frames_path else math.inf)
+
+    def record(self, world, sim_t: float, run_t: float) -> None:
+        """Record what is due at `sim_t` (the world stands there), stamped `run_t`."""
+        if self.truth and sim_t >= self._next_truth:
+            b = world.truth()
+            self.truth.write(TruthRow(run_t, b.x, b.y, b.z, b.roll, b.pitch, b.yaw, b.fallen))
+            self._next_truth = _next_on_grid(sim_t, 1.0 / TRUTH_RATE)
+        if self.frames_path and sim_t >= self._next_frame:
+            self.times.append(run_t)
+            self.states.append(world.qpos())
+            self._next_frame = _next_on_grid(sim_t, 1.0 / self.fps)
+
+    def close(self) -> None:
+        if self.truth:
+            self.truth.close()
+        if self.frames_path:
+            save_frames(self.frames_path, self.times, self.states)
+
+
+def _next_on_grid(t: float, period: float) -> float:
+    return (math.floor(t / period + 1e-9) + 1) * period
+
+
+class SimulatedRobot:
+    """A SimWorld behind a servo emulator and an MTi emulator; `with` starts and stops them all.
+
+    clock_channel: None for real time, or the simulator's end of the run's SteppedClock
+    (hexbot.sim.clock) for stepped time.
+    """
+
+    def __init__(self, world, design: Robot, mounting: Mounting, *, clock_channel: socket.socket | None = None,
+                 recorder: Recorder | None = None, servo_options: dict | None = None, imu_options: dict | None = None):
+        from hexbot.fakes.imu_emulator import ImuEmulator
+        from hexbot.fakes.servos.server import ServoEmulator
+
+        self.world = world
+        self.plant = LockedWorld(world, design, mounting)
+        self.channel = clock_channel
+        self.recorder = recorder or Recorder(None, None, 25.0)
+        stepped = clock_channel is not None
+        sim_now: Callable[[], float] = lambda: world.time  # noqa: E731 (read without the lock: a float)
+        # On the run's clock: the simulated time when stepped; the wall clock in real time.
+        self._t0 = time.monotonic()
+        self.run_time: Callable[[float], float] = (lambda t: t) if stepped else (lambda t: self._t0 + t)
+        self.servos = ServoEmulator(design.servo_ids, self.plant, clock=sim_now if stepped else time.monotonic,
+                                    mounting=mounting, poll=not stepped, **(servo_options or {}))
+        self.imu = ImuEmulator(self.plant, clock=sim_now if stepped else time.perf_counter, paced=not stepped,
+                               **(imu_options or {}))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def devices(self) -> tuple[str, str]:
+        return self.servos.device, self.imu.device
+
+    def __enter__(self) -> SimulatedRobot:
+        self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
+        self.servos.start()
+        self.imu.start()
+        self._t0 = time.monotonic() - self.world.time
+        target = self._serve_stepped if self.channel else self._serve_real_time
+        self._thread = threading.Thread(target=target, name="physics", daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self.channel:
+            self.channel.close()  # wakes the stepping thread out of its recv
+        self._thread.join(timeout=5.0)
+        self.imu.stop()
+        self.servos.stop()
+        self.recorder.close()
+
+    def advance(self, target: float) -> float:
+        """Step the world to `target` (simulated s), recording and sampling the MTi on the way."""
+        world, recorder = self.world, self.recorder
+        while world.time < target - 1e-9 and not self._stop.is_set():
+            stop_at = min(target, recorder.due(world.time))
+            if self.channel:
+                stop_at = min(stop_at, self.imu.next_sample_due(world.time))
+            with self.plant.lock:
+                before = world.time
+                world.step_to(stop_at)
+                if world.time <= before:  # the event falls inside a timestep: take that step
+                    world.step_to(before + world.model.opt.timestep)
+                recorder.record(world, world.time, self.run_time(world.time))
+            if self.channel:
+                self.imu.service(world.time)
+        return world.time
+
+    def _serve_stepped(self) -> None:
+        from hexbot.sim.clock import serve_clock
+
+        serve_clock(self.channel, self.advance)
+
+    def _serve_real_time(self) -> None:
+        while not self._stop.wait(REAL_TIME_STEP):
+            self.advance(time.monotonic() - self._t0)
