@@ -62,6 +62,7 @@ class Ports:
     imu: str | None = None  # None: the run has no IMU
     imu_body: str | None = None  # what moves an emulated IMU, told beside its figures (None: a real IMU)
     clock: Clock | None = None  # the run's clock, if not the machine's (the simulator's stepped clock)
+    device_clock: Callable[[], float] | None = None  # reads the IMU's device time on the run's clock, if it can
 
 
 class Backend(Protocol):
@@ -252,7 +253,8 @@ class SimBackend:
         if spec.fast:
             self.clock = SteppedClock(ours)
         servos, imu = simulator.devices
-        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock)
+        # Stepped, the MTi emulator's clock is the world's (its SampleTimeFine starts at 0 with the world).
+        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, device_clock=self.clock.now if self.clock else None)
 
     def on_phase(self, phase: str) -> None:
         # On the clock the simulator stamps its records with: the stepped clock, or the wall's.
@@ -332,7 +334,7 @@ def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
         if slow:
             warn(slow)
         imu = _open_imu(ports.imu, spec, stack) if ports.imu else None
-        stability = StabilityOverWalk(imu, ports.imu_body) if imu else None
+        stability = StabilityOverWalk(imu, ports.imu_body, ports.device_clock) if imu else None
         log = _open_log(spec, robot, gait, ports.servos, imu, stack) if spec.log else None
         listeners = [listener for listener in (stability, backend.on_phase) if listener is not None]
 
@@ -403,23 +405,35 @@ class StabilityOverWalk:
     the indicators are computed in finish(), after the run.
     """
 
-    def __init__(self, imu, body: str | None = None):
+    def __init__(self, imu, body: str | None = None, device_clock: Callable[[], float] | None = None):
         from hexbot.imu.stability import StabilityRecorder
 
         self.imu = imu
         self.recorder = StabilityRecorder(imu)
         self.body = body  # what moves an emulated IMU, told beside its figures (None: a real IMU)
+        # A run clock that reads the MTi's own time (the simulator's stepped clock: its MTi counts
+        # the world's time). With it the walk's samples are chosen by their device time, not by
+        # when they arrived, so a stepped run keeps exactly the same samples every time.
+        self.device_clock = device_clock
+        self.window: list[float] = []
         self.result = None
 
     def __call__(self, phase: str) -> None:
         if phase == "gait":
             self.recorder.start()
-        elif self.recorder.running:
+        if self.device_clock is not None:
+            self.window.append(self.device_clock())
+        elif phase != "gait" and self.recorder.running:
             self.recorder.halt()
 
     def finish(self) -> None:
-        if self.recorder.running:
+        if not self.recorder.running:
+            return
+        if self.device_clock is None:
             self.result = self.recorder.stop()
+        elif len(self.window) == 2:
+            self.recorder.wait_for_time(self.window[1], timeout=2.0)  # the walk's last samples, still on the way
+            self.result = self.recorder.stop(window=(self.window[0], self.window[1]))
 
     def summary(self) -> dict | None:
         """The report's `imu` section; None when the run stopped before it walked."""

@@ -21,6 +21,7 @@ measured acceleration turned into ENU by the orientation when free acceleration 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -156,8 +157,9 @@ class StabilityRecorder:
         self.device.unsubscribe(self._queue)
         self._stopping.set()
 
-    def stop(self) -> Stability:
-        """Stop recording (if halt() has not already) and return the run's indicators."""
+    def stop(self, window: tuple[float, float] | None = None) -> Stability:
+        """Stop recording (if halt() has not already) and return the run's indicators, over the
+        samples whose device time falls in `window` (start excluded, end included) if given."""
         if self._thread is None:
             raise RuntimeError("the stability recorder was not started")
         if not self._stopping.is_set():
@@ -165,7 +167,20 @@ class StabilityRecorder:
         self._thread.join()
         self._thread = None
         self.samples.extend(self._queue.drain())
+        if window is not None:
+            start, end = window
+            self.samples = [s for s in self.samples if s.time is not None and start < s.time <= end]
         return stability(self.samples)
+
+    def wait_for_time(self, t: float, timeout: float) -> bool:
+        """Wait until a sample of device time >= t has been recorded; False after `timeout` s."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            last = self.samples[-1] if self.samples else None  # appended by the collecting thread
+            if last is not None and last.time is not None and last.time >= t:
+                return True
+            time.sleep(0.005)
+        return False
 
     def _collect(self) -> None:
         while not self._stopping.is_set():

@@ -1,0 +1,155 @@
+"""The simulated robot's process plumbing, on a stand-in world: the stepped clock, the MTi sampled
+on the world's time, the records, and the mounting between the emulators and the world.
+
+The world here is kinematic (hexbot.fakes.plant) so these run without MuJoCo; tests/test_sim_backend.py
+runs the real one."""
+
+from __future__ import annotations
+
+import socket
+import types
+
+import numpy as np
+import pytest
+
+from hexbot.assembly import StabilityOverWalk
+from hexbot.drivers.dynamixel import Ax12Bus
+from hexbot.drivers.xsens import XsensMTi
+from hexbot.fakes.imu_emulator import StandingBody
+from hexbot.fakes.mounting import Mounting
+from hexbot.fakes.plant import KinematicPlant
+from hexbot.gaits import make_gait
+from hexbot.hardware.ax12_joints import Ax12Joints
+from hexbot.robot import load_robot
+from hexbot.runtime import Runtime
+from hexbot.sim.clock import SteppedClock
+from hexbot.sim.recording import TruthRow, load_frames, read_truth_rows, walk_truth
+from hexbot.sim.serve import Recorder, SimulatedRobot
+
+DT = 0.002
+
+
+class KinematicWorld:
+    """The SimWorld interface over the kinematic plant: servos at constant speed, a body that walks
+    along x at 0.1 m/s of world time."""
+
+    def __init__(self, robot):
+        self.steps = 0
+        self.plant = KinematicPlant(robot.servo_ids)
+        self.body = StandingBody(seed=1)
+        self.model = types.SimpleNamespace(opt=types.SimpleNamespace(timestep=DT))
+        self.commands: list[tuple[float, int, float]] = []
+
+    @property
+    def time(self) -> float:
+        return self.steps * DT
+
+    def step_to(self, t: float) -> None:
+        self.steps = max(self.steps, int(t / DT + 1e-6))
+
+    def command(self, servo_id, goal, speed, torque_on, now, **registers):
+        self.commands.append((self.time, servo_id, goal))
+        self.plant.command(servo_id, goal, speed, torque_on, self.time)
+
+    def state(self, servo_id, now):
+        s = self.plant.state(servo_id, self.time)
+        return types.SimpleNamespace(position=s.position, velocity=s.velocity, load=0.0,
+                                     _replace=lambda **kw: types.SimpleNamespace(**kw))
+
+    def move_by_hand(self, *args):
+        raise ValueError("cannot be moved by hand in the simulator")
+
+    def reading(self, t):
+        return self.body.reading(self.time)
+
+    def truth(self):
+        return types.SimpleNamespace(x=0.1 * self.time, y=0.0, z=0.1, roll=0.0, pitch=0.0, yaw=0.0, fallen=False)
+
+    def qpos(self):
+        return np.array([0.1 * self.time])
+
+
+def stepped_run(tmp_path, duration=1.0, mounting=None):
+    robot = load_robot()
+    world = KinematicWorld(robot)
+    ours, theirs = socket.socketpair()
+    recorder = Recorder(tmp_path / "truth.csv", tmp_path / "frames.npz", 25.0)
+    simulated = SimulatedRobot(world, robot, mounting or Mounting.build(robot), clock_channel=theirs, recorder=recorder)
+    phases = {}
+    with simulated:
+        clock = SteppedClock(ours)
+        with Ax12Bus(simulated.devices[0], robot.baudrate, names=robot.servo_names) as bus, \
+                XsensMTi(simulated.devices[1], 115_200, queue_size=None) as imu:
+            imu.connect(rate_hz=100)
+            stability = StabilityOverWalk(imu, device_clock=clock.now)
+
+            def on_phase(phase):
+                phases[phase] = clock.now()
+                stability(phase)
+
+            report = Runtime(robot, make_gait("ik", robot), Ax12Joints(robot, bus), clock=clock,
+                             on_phase=on_phase).run(duration, gait_name="ik")
+            stability.finish()
+            result = stability.result
+        ours.close()
+    return world, report, result, phases, clock
+
+
+def test_the_world_moves_only_while_the_loop_sleeps_and_every_command_lands_on_a_tick(tmp_path):
+    world, report, _, phases, clock = stepped_run(tmp_path)
+    assert report.ticks == 50 and report.missed_deadlines == 0
+    assert world.time == pytest.approx(clock.now())
+    # Goals land at the instant their tick was due: whole 20 ms ticks of world time.
+    torque_on_times = {round(t / 0.02, 6) for t, _, _ in world.commands if t > 0}
+    assert torque_on_times and all(k == int(k) for k in torque_on_times)
+    # The walk phase: its 50 ticks, and the stop phase told at the wake-up after the last of them.
+    assert phases["stop"] - phases["gait"] == pytest.approx(1.02, abs=1e-9)
+    assert clock.real_time_factor() > 0
+
+
+def test_the_mti_samples_on_the_world_clock_at_its_rate_exactly_over_the_walk(tmp_path):
+    _, _, stability, phases, _ = stepped_run(tmp_path)
+    # Chosen by device time, (gait, stop]: the same 102 samples however late the pty delivered them.
+    assert stability.samples == 102
+    assert stability.duration_s == pytest.approx(1.01, abs=1e-9)
+    assert stability.sample_rate_hz == pytest.approx(100.0, rel=1e-6)
+    assert stability.dropped_samples == 0
+
+
+def test_the_records_are_on_the_runs_clock(tmp_path):
+    world, _, _, phases, _ = stepped_run(tmp_path)
+    rows = read_truth_rows(tmp_path / "truth.csv")
+    assert rows[0].t == 0.0 and rows[-1].t == pytest.approx(world.time, abs=0.011)
+    assert np.diff([r.t for r in rows]) == pytest.approx(0.01, abs=1e-9)
+    truth = walk_truth(rows, phases["gait"], phases["stop"])
+    assert truth.velocity_mps == pytest.approx(0.1, rel=1e-6) and truth.falls == 0
+    times, states = load_frames(tmp_path / "frames.npz")
+    assert np.diff(times) == pytest.approx(0.04, abs=1e-9) and states.shape == (len(times), 1)
+
+
+def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_gives():
+    from hexbot.drivers.ax12 import RAD_PER_TICK
+    from hexbot.sim.serve import LockedWorld
+
+    robot = load_robot()
+    world = KinematicWorld(robot)
+    locked = LockedWorld(world, robot, Mounting.build(robot, {3: 25}, mirrored=[5]))
+    locked.command(3, 0.3, 1.0, True, 0.0)
+    locked.command(5, 0.3, 1.0, True, 0.0)
+    goals = {servo_id: goal for _, servo_id, goal in world.commands}
+    # Horn 25 ticks on: the same servo angle turns the joint 25 ticks less than the description says.
+    assert goals[3] == pytest.approx(0.3 - 25 * RAD_PER_TICK)
+    # Mirrored (direction and offset flipped): servo angle 0.3 puts the joint at -(0.3 + offset), which a
+    # servo mounted as described reaches at -0.3.
+    assert goals[5] == pytest.approx(-0.3)
+    world.steps = 10_000  # long enough for both to get there
+    assert locked.state(3, 0.0).position == pytest.approx(0.3)
+    assert locked.state(5, 0.0).position == pytest.approx(0.3)
+
+
+def test_walk_truth_counts_falls_during_the_walk_not_the_sit_down():
+    rows = [TruthRow(t, 0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0, fallen) for t, fallen in
+            [(0, True), (1, False), (2, False), (3, True), (4, False), (5, False), (6, True)]]
+    truth = walk_truth(rows, 1.0, 5.0)
+    assert truth.falls == 1 and truth.distance_m == pytest.approx(0.4) and truth.velocity_mps == pytest.approx(0.1)
+    assert truth.heading_deg == pytest.approx(0.0) and truth.yaw_drift_deg == 0.0
