@@ -65,6 +65,31 @@ class RestPose:
 
 
 @dataclass(frozen=True)
+class MassProperties:
+    """Masses (kg) of the robot's parts, for the physics simulation (hexbot.sim).
+
+    trunk: everything on the body but the servos (plates, electronics, battery, IMU);
+    coxa, femur, tibia: one leg segment's brackets and links, its servo not included;
+    servo: one servo, placed where the servo sits (the coxa servo on the trunk, the femur servo
+    on the coxa link, the tibia servo at the knee).
+    """
+
+    trunk: float
+    coxa: float
+    femur: float
+    tibia: float
+    servo: float
+
+    def total(self, legs: int) -> float:
+        """The whole robot's mass: the trunk, and per leg three segments and three servos."""
+        return self.trunk + legs * (self.coxa + self.femur + self.tibia + 3 * self.servo)
+
+
+MASS_KEYS = ("trunk", "coxa", "femur", "tibia", "servo")
+"""Keys of the optional [mass] section of a robot file, in kg."""
+
+
+@dataclass(frozen=True)
 class Robot:
     """Everything hexbot knows about the robot, loaded from one description file."""
 
@@ -76,6 +101,7 @@ class Robot:
     baudrate: int
     max_joint_speed: float  # rad/s
     rest: RestPose
+    mass: MassProperties | None = None  # None: the file has no [mass] section (only the simulator needs it)
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -189,7 +215,21 @@ class _Reader:
         )
         legs = self.legs(data)
         joints = self.joints(data, legs)
-        return Robot(name, self.source, geometry, legs, joints, baudrate, max_speed, rest)
+        return Robot(name, self.source, geometry, legs, joints, baudrate, max_speed, rest, self.mass(data))
+
+    def mass(self, data: dict) -> MassProperties | None:
+        """The optional [mass] section; every key is required once the section is there."""
+        if "mass" not in data:
+            return None
+        table = self.table(data, "mass")
+        unknown = set(table) - set(MASS_KEYS)
+        if unknown:
+            raise self.fail(f"mass.{sorted(unknown)[0]}", f"unknown part; [mass] has {', '.join(MASS_KEYS)}")
+        # Every part weighs something: a weightless moving link has no inertia to simulate.
+        return MassProperties(
+            trunk=self.number(table, "trunk", "mass", 0.01, 20.0),
+            **{key: self.number(table, key, "mass", 1e-3, 1.0) for key in MASS_KEYS[1:]},
+        )
 
     def legs(self, data: dict) -> tuple[Leg, ...]:
         raw = data.get("legs")

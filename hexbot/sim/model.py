@@ -1,0 +1,195 @@
+"""The MuJoCo model of the robot, generated from its robot file (the one source of geometry).
+
+The trunk is a plate with the six coxa servos at the mounts; each leg is a chain of three hinge
+joints whose angles are exactly the kinematics' joint angles (hexbot/kinematics.py):
+
+    coxa   at the mount (x, y, 0), yawed by the mount's yaw, axis +z: positive turns the leg
+           counter-clockwise seen from above;
+    femur  coxa length out along the leg, axis -y of the leg frame: positive lifts the knee;
+    tibia  femur length further, axis -y: positive unfolds the foot upward, negative folds it down.
+
+The foot tip (site `<leg>.foot`) is the tibia length beyond the knee. The foot's collision sphere
+sits inside the tibia's end, touching the tip, so a vertical tibia stands exactly on its tip.
+
+Names a renderer or a world looks up: body `trunk` (free joint `root`), geom `trunk` (the plate),
+geom `tag` (the AprilTag on the top plate), site `imu` (the body origin), joints named like the
+robot's joints ("front_left.coxa"), foot geoms and sites "<leg>.foot", geom `floor`.
+
+Only feet and trunk collide, and only with the floor: the legs cannot touch each other on the
+gaits hexbot runs, and skipping those pairs keeps a step cheap.
+"""
+
+from __future__ import annotations
+
+import math
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from hexbot.errors import HexbotError
+from hexbot.robot import Robot
+from hexbot.sim import import_mujoco
+from hexbot.sim.params import SimParams
+
+TIMESTEP = 0.002  # s of physics per step
+GRAVITY = 9.80665  # m/s^2, standard gravity (what the IMU code calls STANDARD_GRAVITY)
+
+TAG_ID = 0  # AprilTag 36h11 id on the robot's back
+TAG_SIZE = 0.08  # m, side of the black square
+TAG_BORDER_CELLS = 2  # white cells around the black square (a cell is TAG_SIZE / 8 for 36h11)
+TAG_CELLS = 8  # 36h11: 6 x 6 data cells inside a one-cell black border
+TAG_THICKNESS = 0.002  # m, the printed card
+TAG_PIXELS_PER_CELL = 32  # texture resolution: 384 px for the whole card
+
+TRUNK_HALF = (0.125, 0.08, 0.022)  # m, half extents of the body plates' box
+TAG_ABOVE_BODY = TRUNK_HALF[2] + TAG_THICKNESS
+"""m from the body origin (the coxa axes' plane) up to the tag's printed face."""
+
+SERVO_HALF = (0.025, 0.016, 0.019)  # m, half of an AX-12A's 50 x 32 x 38 mm case (ROBOTIS e-manual)
+FEMUR_RADIUS = 0.012  # m, visual and inertia of the femur's side brackets
+TIBIA_RADIUS = 0.008  # m
+FOOT_RADIUS = 0.010  # m, the rounded foot tip
+
+# Joint figures. Armature is the gear train's reflected rotor inertia: a coreless motor of about
+# 5e-8 kg m^2 behind the AX-12A's 254:1 reduction gives 3e-3 kg m^2. It dominates a light leg's
+# inertia, and is what keeps the explicit torque law stable at a 2 ms step.
+ARMATURE = 0.003  # kg m^2
+JOINT_DAMPING = 0.005  # N m s/rad: viscous loss of the gear train (matters when limp)
+JOINT_FRICTION = 0.02  # N m: dry friction of the gear train; a limp leg stays where it is put
+
+# Foot contact: a stiff but not rigid contact (time constant 10 ms, damping ratio 1), and solimp
+# that lets a foot sink a fraction of a millimetre, as a hard plastic tip on a floor does.
+FOOT_SOLREF = (0.01, 1.0)
+FOOT_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+ROLLING_FRICTION = (0.005, 0.0001)  # torsional, rolling: small, so a foot pivots on its tip
+
+MASS_HINT = "add a [mass] section (trunk, coxa, femur, tibia, servo in kg) as in calibration/phantomx.toml"
+
+
+def build_model(robot: Robot, params: SimParams = SimParams()):
+    """The compiled mujoco.MjModel of `robot` standing on a floor with `params`' friction.
+
+    Raises a one-line HexbotError if the robot file has no [mass] section.
+    """
+    mujoco = import_mujoco()
+    xml, assets = model_xml(robot, params)
+    return mujoco.MjModel.from_xml_string(xml, assets)
+
+
+def model_xml(robot: Robot, params: SimParams = SimParams()) -> tuple[str, dict[str, bytes]]:
+    """The MJCF text of the robot and the in-memory assets it names (the tag's texture)."""
+    if robot.mass is None:
+        raise HexbotError(f"{robot.source}: the simulator needs the robot's masses: {MASS_HINT}")
+    legs = "\n".join(_leg_xml(robot, i) for i in range(len(robot.legs)))
+    coxa_servos = "\n".join(_coxa_servo_xml(robot, i) for i in range(len(robot.legs)))
+    tag_half = _tag_card_side() / 2
+    xml = f"""
+<mujoco model={quoteattr(robot.name)}>
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" gravity="0 0 {-GRAVITY}"/>
+  <visual><global offwidth="1280" offheight="720"/></visual>
+  <asset>
+    <texture name="tag" type="2d" file="tag.png"/>
+    <material name="tag" texture="tag"/>
+    <texture name="floor" type="2d" builtin="checker" rgb1=".55 .55 .52" rgb2=".45 .45 .43" width="512" height="512"/>
+    <material name="floor" texture="floor" texrepeat="10 10" texuniform="true"/>
+    <material name="plate" rgba=".15 .15 .17 1"/>
+    <material name="servo" rgba=".05 .05 .05 1"/>
+    <material name="bracket" rgba=".75 .75 .78 1"/>
+  </asset>
+  <default>
+    <joint armature="{ARMATURE}" damping="{JOINT_DAMPING}" frictionloss="{JOINT_FRICTION}"/>
+    <geom contype="0" conaffinity="0" material="bracket"/>
+    <default class="collide">
+      <geom contype="1" conaffinity="0" condim="3"/>
+    </default>
+  </default>
+  <worldbody>
+    <light name="sun" directional="true" pos="0 0 3" dir="0 0 -1" diffuse=".8 .8 .8"/>
+    <geom name="floor" type="plane" size="0 0 0.05" material="floor" contype="0" conaffinity="1" priority="1"
+          friction="{params.floor_friction} {ROLLING_FRICTION[0]} {ROLLING_FRICTION[1]}"/>
+    <body name="trunk" pos="0 0 {TRUNK_HALF[2]}">
+      <freejoint name="root"/>
+      <geom name="trunk" class="collide" type="box" size="{_v(TRUNK_HALF)}" mass="{robot.mass.trunk}" material="plate"/>
+      <geom name="tag" type="box" size="{tag_half} {tag_half} {TAG_THICKNESS / 2}" pos="0 0 {TAG_ABOVE_BODY - TAG_THICKNESS / 2}"
+            euler="0 0 {-math.pi / 2}" material="tag" mass="0"/>
+      <site name="imu" pos="0 0 0" size="0.01"/>
+{coxa_servos}
+{legs}
+    </body>
+  </worldbody>
+  <sensor>
+    <accelerometer name="accelerometer" site="imu"/>
+    <gyro name="gyro" site="imu"/>
+  </sensor>
+</mujoco>
+"""
+    return xml, {"tag.png": tag_texture_png()}
+
+
+def _coxa_servo_xml(robot: Robot, i: int) -> str:
+    """The servo that turns leg i's coxa: fixed to the trunk at the mount, long side along the leg."""
+    leg = robot.legs[i]
+    return (f'      <geom name="{leg.name}.coxa_servo" type="box" size="{_v(SERVO_HALF)}" pos="{leg.x} {leg.y} 0" '
+            f'euler="0 0 {leg.yaw}" mass="{robot.mass.servo}" material="servo"/>')
+
+
+def _leg_xml(robot: Robot, i: int) -> str:
+    """Leg i's coxa, femur and tibia bodies, each with its joint, link and the next joint's servo."""
+    leg, g, m = robot.legs[i], robot.geometry, robot.mass
+    coxa, femur, tibia = robot.joints[3 * i:3 * i + 3]
+    foot_centre = g.tibia - FOOT_RADIUS
+    return f"""
+      <body name="{coxa.name}" pos="{leg.x} {leg.y} 0" euler="0 0 {leg.yaw}">
+        <joint name="{coxa.name}" type="hinge" axis="0 0 1" range="{coxa.lower} {coxa.upper}"/>
+        <geom type="box" size="{g.coxa / 2} 0.012 0.004" pos="{g.coxa / 2} 0 -0.02" mass="{m.coxa}"/>
+        <geom name="{femur.name}_servo" type="box" size="{_v(SERVO_HALF)}" pos="{g.coxa} 0 0" euler="{math.pi / 2} 0 0"
+              mass="{m.servo}" material="servo"/>
+        <body name="{femur.name}" pos="{g.coxa} 0 0">
+          <joint name="{femur.name}" type="hinge" axis="0 -1 0" range="{femur.lower} {femur.upper}"/>
+          <geom type="capsule" fromto="0 0 0 {g.femur} 0 0" size="{FEMUR_RADIUS}" mass="{m.femur}"/>
+          <geom name="{tibia.name}_servo" type="box" size="{_v(SERVO_HALF)}" pos="{g.femur} 0 0" euler="{math.pi / 2} 0 0"
+                mass="{m.servo}" material="servo"/>
+          <body name="{tibia.name}" pos="{g.femur} 0 0">
+            <joint name="{tibia.name}" type="hinge" axis="0 -1 0" range="{tibia.lower} {tibia.upper}"/>
+            <geom type="capsule" fromto="0 0 0 {foot_centre} 0 0" size="{TIBIA_RADIUS}" mass="{m.tibia}"/>
+            <geom name="{leg.name}.foot" class="collide" type="sphere" size="{FOOT_RADIUS}" pos="{foot_centre} 0 0"
+                  mass="0" solref="{_v(FOOT_SOLREF)}" solimp="{_v(FOOT_SOLIMP)}" material="servo"/>
+            <site name="{leg.name}.foot" pos="{g.tibia} 0 0" size="0.004"/>
+          </body>
+        </body>
+      </body>"""
+
+
+def tag_texture_png() -> bytes:
+    """The tag card as PNG: AprilTag 36h11 TAG_ID, TAG_BORDER_CELLS white cells around it.
+
+    MuJoCo maps the image onto the box's top face with its first row towards the geom's +y; the
+    geom is turned -90 deg about z, so the marker's top edge faces the robot's front (+x) and its
+    x axis (left to right) the robot's right, as hexbot.vision.synthetic mounts the tag.
+    """
+    import cv2
+
+    ok, png = cv2.imencode(".png", tag_texture_image())
+    if not ok:
+        raise HexbotError("could not encode the AprilTag texture as PNG")
+    return png.tobytes()
+
+
+def tag_texture_image() -> np.ndarray:
+    """The tag card as a grey image (uint8), the printed marker's top edge at row 0."""
+    import cv2
+
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    marker = cv2.aruco.generateImageMarker(dictionary, TAG_ID, TAG_CELLS * TAG_PIXELS_PER_CELL)
+    border = TAG_BORDER_CELLS * TAG_PIXELS_PER_CELL
+    return cv2.copyMakeBorder(marker, border, border, border, border, cv2.BORDER_CONSTANT, value=255)
+
+
+def _tag_card_side() -> float:
+    """m, side of the whole card: the black square and its white border."""
+    return TAG_SIZE * (TAG_CELLS + 2 * TAG_BORDER_CELLS) / TAG_CELLS
+
+
+def _v(values) -> str:
+    return " ".join(repr(float(v)) for v in values)
