@@ -433,12 +433,12 @@ def test_in_wire_time_a_read_takes_at_least_its_time_on_a_1_mbps_bus(make_bus):
 def test_the_kinematic_plant_moves_at_speed_and_stops_at_the_goal():
     plant = KinematicPlant([1])
     plant.command(1, goal=-1.0, speed=2.0, torque_on=True, now=10.0)
-    assert plant.state(1, 10.25) == pytest.approx((-0.5, -2.0))
-    assert plant.state(1, 11.0) == (-1.0, 0.0)
+    assert plant.state(1, 10.25)[:2] == pytest.approx((-0.5, -2.0))
+    assert plant.state(1, 11.0)[:2] == (-1.0, 0.0)
 
 
 def test_the_kinematic_plant_starts_where_told_and_rejects_unknown_servos():
-    assert KinematicPlant([1, 2], initial={2: 0.3}).state(2, 0.0) == (0.3, 0.0)
+    assert KinematicPlant([1, 2], initial={2: 0.3}).state(2, 0.0)[:2] == (0.3, 0.0)
     with pytest.raises(ValueError):
         KinematicPlant([1], initial={9: 0.3})
 

@@ -92,3 +92,236 @@ def test_model_carries_the_tag_on_the_top_plate_and_renders_720p():
     assert tag.pos[2] + tag.size[2] == pytest.approx(TAG_ABOVE_BODY)
     assert model.vis.global_.offwidth >= 1280 and model.vis.global_.offheight >= 720
     assert model.opt.timestep == pytest.approx(0.002)
+
+
+# --- the AX-12A torque law ----------------------------------------------------------------------
+
+from hexbot.drivers import ax12  # noqa: E402
+from hexbot.fakes.plant import Compliance  # noqa: E402
+from hexbot.sim.actuator import NO_LOAD_SPEED, STALL_TORQUE, Ax12Actuators, ServoFigures  # noqa: E402
+from hexbot.sim.params import DRAW_BOUNDS, SimParams  # noqa: E402
+from hexbot.sim.world import SimWorld  # noqa: E402
+
+TICK = ax12.RAD_PER_TICK
+DT = 0.002
+
+
+def one_servo(voltage=12.0, backlash=0.0, **command) -> Ax12Actuators:
+    servo = Ax12Actuators(ServoFigures.at_voltage(voltage, np.ones(1), np.ones(1), backlash), np.zeros(1))
+    servo.command(0, **{"goal": 0.0, "speed": 0.0, "torque_on": True, **command})
+    return servo
+
+
+def torque_at(servo: Ax12Actuators, position: float, velocity: float = 0.0) -> float:
+    return float(servo.torque(np.array([position]), np.array([velocity]), DT)[0])
+
+
+def test_no_torque_within_the_compliance_margin_and_punch_just_outside():
+    servo = one_servo(compliance=Compliance(cw_margin=4, ccw_margin=4, punch=100))
+    assert torque_at(servo, 3.5 * TICK) == 0.0  # goal 3.5 ticks below: within the CW margin
+    assert torque_at(servo, -3.5 * TICK) == 0.0
+    # Half a tick beyond the margin the ramp gives next to nothing; punch lifts it to 100/1023.
+    assert torque_at(servo, -4.5 * TICK) == pytest.approx(STALL_TORQUE * 100 / 1023)
+    assert torque_at(servo, 4.5 * TICK) == pytest.approx(-STALL_TORQUE * 100 / 1023)
+
+
+def test_cw_and_ccw_compliance_are_separate():
+    servo = one_servo(compliance=Compliance(cw_margin=10, ccw_margin=1, punch=0))
+    assert torque_at(servo, 5 * TICK) == 0.0  # goal below: CW, within its 10-tick margin
+    assert torque_at(servo, -5 * TICK) > 0.0  # goal above: CCW, beyond its 1-tick margin
+
+
+def test_torque_ramps_over_the_slope_to_stall():
+    servo = one_servo(compliance=Compliance(cw_margin=1, ccw_margin=1, cw_slope=32, ccw_slope=32, punch=0))
+    assert torque_at(servo, -(1 + 16) * TICK) == pytest.approx(STALL_TORQUE / 2)
+    assert torque_at(servo, -(1 + 32) * TICK) == pytest.approx(STALL_TORQUE)
+    assert torque_at(servo, -100 * TICK) == pytest.approx(STALL_TORQUE)  # saturated: stall at rest
+
+
+def test_torque_falls_linearly_with_speed_to_zero_at_no_load_speed():
+    servo = one_servo(goal=1.0)  # far from the goal: full drive
+    assert torque_at(servo, 0.0, NO_LOAD_SPEED / 2) == pytest.approx(STALL_TORQUE / 2)
+    assert torque_at(servo, 0.0, NO_LOAD_SPEED) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_stall_torque_and_no_load_speed_scale_with_voltage():
+    servo = one_servo(voltage=11.1, goal=1.0)
+    assert torque_at(servo, 0.0) == pytest.approx(STALL_TORQUE * 11.1 / 12)
+    assert torque_at(servo, 0.0, NO_LOAD_SPEED * 11.1 / 12) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_moving_speed_caps_how_fast_the_setpoint_runs_to_the_goal():
+    servo = one_servo(goal=1.0, speed=2.0)
+    for _ in range(50):  # 0.1 s
+        torque_at(servo, 0.0)
+    assert servo.setpoint[0] == pytest.approx(0.2)
+    # Moving speed 0 is no speed control: the setpoint is the goal, the motor runs flat out.
+    free = one_servo(goal=1.0, speed=0.0)
+    assert torque_at(free, 0.0) == pytest.approx(STALL_TORQUE) and free.setpoint[0] == 1.0
+
+
+def test_torque_limit_caps_the_torque_and_zero_or_torque_off_is_limp():
+    assert torque_at(one_servo(goal=1.0, torque_limit=0.5), 0.0) == pytest.approx(STALL_TORQUE / 2)
+    assert torque_at(one_servo(goal=1.0, torque_limit=0.0), 0.0, 1.0) == 0.0
+    limp = one_servo(goal=1.0, torque_on=False)
+    assert torque_at(limp, 0.0, 1.0) == 0.0 and limp.load[0] == 0.0
+
+
+def test_backlash_leaves_the_output_without_torque_until_the_gears_meet_again():
+    servo = one_servo(backlash=math.radians(1.0), goal=1.0)
+    torques = [torque_at(servo, 0.0) for _ in range(20)]
+    assert torques[0] == 0.0 and torques[-1] == pytest.approx(STALL_TORQUE)  # crossed, then engaged
+    servo.command(0, goal=-1.0, speed=0.0, torque_on=True)
+    reverse = [torque_at(servo, 0.0) for _ in range(20)]
+    assert reverse[0] == 0.0 and reverse[-1] == pytest.approx(-STALL_TORQUE)
+    # Full drive crosses 1 degree at the no-load speed: about 3 ms, two steps of 2 ms.
+    assert sum(t == 0.0 for t in reverse) == math.ceil(math.radians(1.0) / (NO_LOAD_SPEED * DT))
+    assert servo.load[0] == pytest.approx(-1.0)
+
+
+# --- the world ---------------------------------------------------------------------------------
+
+
+def servo_angles(world: SimWorld, joints: np.ndarray) -> np.ndarray:
+    return world._map.to_servo(joints)
+
+
+def stand_up(world: SimWorld, seconds: float = 1.5) -> None:
+    """Torque on, ramp the joints from the lying pose to the IK gait's standing pose, hold."""
+    from hexbot.kinematics import body_ik, standing_feet
+
+    start = world.joint_angles()
+    stand = body_ik(ROBOT, standing_feet(ROBOT, 0.13, 0.10))
+    t0 = world.time
+    for k in range(1, 51):
+        target = servo_angles(world, start + (stand - start) * k / 50)
+        for servo_id, goal in zip(ROBOT.servo_ids, target):
+            world.command(servo_id, goal, ROBOT.max_joint_speed, True, now=123.0)
+        world.step_to(t0 + k * 0.02)
+    world.step_to(t0 + seconds)
+
+
+def go_limp(world: SimWorld) -> None:
+    for servo_id in ROBOT.servo_ids:
+        world.command(servo_id, 0.0, 0.0, False, now=0.0)
+
+
+def test_world_starts_lying_limp_on_its_belly_at_the_start_pose():
+    world = SimWorld(ROBOT, SimParams(start_x=0.3, start_y=-0.2, start_yaw=0.5))
+    truth = world.truth()
+    assert world.time == 0.0
+    assert (truth.x, truth.y, truth.yaw) == pytest.approx((0.3, -0.2, 0.5), abs=2e-3)
+    assert truth.fallen and world.trunk_on_floor() and abs(truth.roll) < 0.02 and abs(truth.pitch) < 0.02
+    # Servo angles by servo id, as the robot file maps them.
+    joints = world.joint_angles()
+    for i, joint in enumerate(ROBOT.joints):
+        state = world.state(joint.servo_id, now=0.0)
+        assert state.position == pytest.approx(joint.direction * joints[i] + joint.offset)
+        assert state.voltage == 12.0 and state.load == 0.0
+    with pytest.raises(ValueError, match="cannot be moved by hand in the simulator"):
+        world.move_by_hand(7, 0.1, now=0.0)
+
+
+def test_torque_on_stands_the_body_up_and_holds_it_and_limp_collapses():
+    world = SimWorld(ROBOT)
+    stand_up(world)
+    standing = world.truth()
+    assert 0.08 < standing.z < 0.11 and not standing.fallen
+    world.step_to(world.time + 1.0)
+    assert world.truth().z == pytest.approx(standing.z, abs=2e-3)  # holds, does not sag or creep
+    femur = world.state(ROBOT.joints[1].servo_id, 0.0)
+    assert 0.05 < abs(femur.load) < 0.8  # carrying part of the body's weight
+    go_limp(world)
+    world.step_to(world.time + 2.0)
+    fallen = world.truth()
+    assert fallen.z < 0.03 and fallen.fallen
+
+
+def test_imu_at_rest_feels_gravity_up_and_reads_level():
+    world = SimWorld(ROBOT, seed=3)
+    readings = []
+    for k in range(1, 101):
+        world.step_to(k * 0.01)
+        readings.append(world.reading(t=999.0))
+    acc = np.array([r.acceleration for r in readings])
+    np.testing.assert_allclose(acc.mean(axis=0), [0.0, 0.0, 9.80665], atol=0.03)
+    assert 0.003 < acc[:, 2].std() < 0.02  # the MTi-30's noise, not a perfect sensor
+    free = np.array([r.free_acceleration for r in readings])
+    assert abs(free[:, 2].mean()) < 0.03
+    gyro = np.array([r.rate_of_turn for r in readings])
+    assert np.abs(gyro.mean(axis=0)).max() < 0.003
+    from hexbot.imu.sample import quat_to_euler
+    roll_pitch = np.array([quat_to_euler(r.orientation)[:2] for r in readings])
+    assert np.abs(roll_pitch).max() < math.radians(1.5)
+
+
+def test_sim_params_draw_is_deterministic_and_within_bounds():
+    assert SimParams.draw(7) == SimParams.draw(7)
+    assert SimParams.draw(7) != SimParams.draw(8)
+    for seed in range(20):
+        params = SimParams.draw(seed)
+        for name, bounds in DRAW_BOUNDS.items():
+            values = np.atleast_1d(getattr(params, name))
+            assert all(v in bounds for v in values), name
+        assert len(params.stall_torque_scale) == 18
+    assert SimParams().supply_voltage == 12.0
+
+
+def test_bad_sim_params_are_one_line_errors():
+    with pytest.raises(HexbotError, match="stall_torque_scale needs one number or 18"):
+        SimWorld(ROBOT, SimParams(stall_torque_scale=(1.0, 1.0)))
+    with pytest.raises(HexbotError, match="floor_friction must be positive"):
+        SimWorld(ROBOT, SimParams(floor_friction=0.0))
+
+
+def test_same_seed_and_commands_give_the_same_trajectory():
+    def run(seed):
+        world = SimWorld(ROBOT, SimParams.draw(5), seed=seed)
+        stand_up(world, seconds=1.2)
+        return world.qpos(), world.reading(0.0)
+
+    (q1, r1), (q2, r2), (_, r3) = run(1), run(1), run(2)
+    np.testing.assert_array_equal(q1, q2)
+    assert r1 == r2 and r1 != r3
+
+
+def test_weak_servos_cannot_hold_the_body_up():
+    # A tenth of the AX-12A's torque: the legs give way under the 2 kg body.
+    world = SimWorld(ROBOT, SimParams(stall_torque_scale=0.1))
+    stand_up(world)
+    assert world.truth().z < 0.06
+
+
+# --- the emulated servo and its plant ----------------------------------------------------------
+
+
+class RecordingPlant:
+    """A plant that keeps what it was commanded and reports a fixed load and voltage."""
+
+    def __init__(self):
+        self.commands = []
+
+    def command(self, servo_id, goal, speed, torque_on, now, *, torque_limit=1.0, compliance=Compliance()):
+        self.commands.append((torque_limit, compliance))
+
+    def state(self, servo_id, now):
+        from hexbot.fakes.plant import JointState
+        return JointState(0.0, 0.0, load=-0.25, voltage=11.4)
+
+
+def test_emulated_servo_gives_the_plant_its_torque_registers_and_reports_load_and_voltage():
+    from hexbot.drivers.ax12 import REGISTERS, WRITE
+    from hexbot.fakes.servos.packets import Packet
+    from hexbot.fakes.servos.servo import Counts, Servo
+
+    plant = RecordingPlant()
+    servo = Servo(1, plant, 0.0, Counts())
+    # Margins 3, 4 and slopes 16, 64 in one write from address 26, then torque limit 512.
+    servo.execute(Packet(1, WRITE, bytes([REGISTERS["cw_compliance_margin"].address, 3, 4, 16, 64]), True), 0.0)
+    servo.execute(Packet(1, WRITE, bytes([REGISTERS["torque_limit"].address]) + (512).to_bytes(2, "little"), True), 0.0)
+    torque_limit, compliance = plant.commands[-1]
+    assert torque_limit == pytest.approx(512 / 1023)
+    assert compliance == Compliance(cw_margin=3, ccw_margin=4, cw_slope=16, ccw_slope=64, punch=32)
+    servo.refresh_feedback(0.0)
+    assert ax12.signed_from_word(servo.get("present_load")) == round(-0.25 * ax12.LOAD_FULL_SCALE)
+    assert servo.get("present_voltage") == 114

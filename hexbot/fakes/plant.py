@@ -2,8 +2,9 @@
 
 The servo emulator speaks the wire protocol and keeps the control tables; a plant owns the
 physics behind them. `KinematicPlant` moves every servo straight toward its goal at its moving
-speed, with no inertia, load or gravity. A physics simulation can replace it later by
-implementing the same two methods of `Plant`, without touching the emulator or the drivers.
+speed, with no inertia, load or gravity. The physics simulation (hexbot.sim.world.SimWorld)
+implements the same `Plant`, without touching the emulator or the drivers; it is what the
+torque limit, the compliance registers, the load and the voltage are for.
 
 All angles are servo angles in radians from the servo's centre (tick 512), speeds in rad/s,
 times in seconds of whatever clock the caller uses (the plant never reads a clock itself).
@@ -19,18 +20,41 @@ from hexbot.drivers import ax12
 
 
 class JointState(NamedTuple):
-    """Where a servo is and how fast it turns (positive = increasing angle)."""
+    """Where a servo is and how fast it turns (positive = increasing angle), what it carries and
+    the supply it runs on."""
 
     position: float  # rad from the servo centre
     velocity: float  # rad/s
+    load: float = 0.0  # output torque over stall torque, -1..1, positive = toward increasing angle
+    voltage: float = 12.0  # V at the servo
+
+
+@dataclass(frozen=True)
+class Compliance:
+    """An AX-12A's compliance registers (26-29) and punch (48), in their own units.
+
+    Margins and slopes are in position ticks: no torque within the margin of the goal, then torque
+    ramping up to full over the slope. Punch, in 1/1023 of max torque, is the least torque the
+    motor gets outside the margin. CW is toward decreasing position, CCW toward increasing.
+    Defaults are the factory values.
+    """
+
+    cw_margin: int = 1
+    ccw_margin: int = 1
+    cw_slope: int = 32
+    ccw_slope: int = 32
+    punch: int = 32
 
 
 class Plant(Protocol):
     """What the servo emulator needs from the physical world."""
 
-    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float) -> None:
+    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, *,
+                torque_limit: float = 1.0, compliance: Compliance = Compliance()) -> None:
         """From `now` on, drive the servo toward `goal` (rad) at `speed` (rad/s, 0 = as fast as
-        it can), or let it go limp if `torque_on` is false."""
+        it can), or let it go limp if `torque_on` is false. `torque_limit` is the torque limit
+        register as a fraction of max torque (0..1); a plant without forces may ignore it and
+        `compliance`."""
 
     def state(self, servo_id: int, now: float) -> JointState:
         """The servo's position and velocity at time `now`."""
@@ -78,8 +102,10 @@ class KinematicPlant:
             for servo_id in servo_ids
         }
 
-    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float) -> None:
-        """Start a new straight move from wherever the servo is at `now`."""
+    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, *,
+                torque_limit: float = 1.0, compliance: Compliance = Compliance()) -> None:
+        """Start a new straight move from wherever the servo is at `now`; with no forces to limit,
+        the torque limit and compliance change nothing."""
         if speed < 0:
             raise ValueError(f"speed must be >= 0 rad/s, got {speed}")
         here = self.state(servo_id, now).position

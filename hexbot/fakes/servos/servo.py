@@ -1,8 +1,9 @@
 """One emulated AX-12A (`Servo`): its 50-byte control table (hexbot.drivers.ax12 holds the
 facts) and what it does with an instruction packet addressed to it (`Status`: its answer).
 
-Goal position, moving speed and torque go to a plant (hexbot.fakes.plant) that owns the joint
-positions, and READs of the present position, speed and `moving` come back from it. The
+Goal position, moving speed, torque, torque limit, compliance and punch go to a plant
+(hexbot.fakes.plant) that owns the joint positions, and READs of the present position, speed,
+load, voltage and `moving` come back from it. The
 servos write their tally of writes and driven commands into a shared `Counts`
 (ServoEmulator.counts)."""
 
@@ -13,7 +14,7 @@ from dataclasses import dataclass, field
 
 from hexbot.drivers import ax12
 from hexbot.drivers.ax12 import ACTION, PING, READ, REG_WRITE, WRITE
-from hexbot.fakes.plant import Plant
+from hexbot.fakes.plant import Compliance, Plant
 from hexbot.fakes.servos.packets import Packet
 
 
@@ -116,10 +117,12 @@ class Servo:
         return Status()
 
     def refresh_feedback(self, now: float) -> None:
-        """Copy the plant's state into the present position, present speed and moving registers."""
+        """Copy the plant's state into the present position, speed, load, voltage and moving registers."""
         state = self._plant.state(self.key, now)
         self.set("present_position", ax12.angle_to_ticks(state.position))
         self.set("present_speed", ax12.word_from_signed(round(state.velocity / ax12.RAD_S_PER_SPEED_UNIT)))
+        self.set("present_load", ax12.word_from_signed(round(state.load * ax12.LOAD_FULL_SCALE)))
+        self.set("present_voltage", min(255, max(0, round(state.voltage / ax12.VOLTS_PER_UNIT))))
         self.set("moving", int(state.velocity != 0.0))
 
     def enforce_alarms(self, active_errors: set[str], now: float) -> None:
@@ -184,6 +187,13 @@ class Servo:
         torque_on = self.get("torque_enable") == 1 and self.get("torque_limit") > 0
         goal = ax12.ticks_to_angle(self.get("goal_position"))
         speed = self.get("moving_speed") * ax12.RAD_S_PER_SPEED_UNIT
+        compliance = Compliance(
+            cw_margin=self.get("cw_compliance_margin"), ccw_margin=self.get("ccw_compliance_margin"),
+            cw_slope=self.get("cw_compliance_slope"), ccw_slope=self.get("ccw_compliance_slope"),
+            punch=self.get("punch"),
+        )
         if torque_on:
             self._counts.driven[self.key] += 1
-        self._plant.command(self.key, goal, speed, torque_on, now)
+        self._plant.command(self.key, goal, speed, torque_on, now,
+                            torque_limit=self.get("torque_limit") / ax12.REGISTERS["torque_limit"].max_value,
+                            compliance=compliance)

@@ -1,0 +1,145 @@
+"""The AX-12A as a torque law, for all servos at once, applied at every physics step.
+
+Everything here is in the servo's own frame (servo angle = direction * joint angle + offset, rad
+from the centre tick), since the servo's registers are. Per servo and step:
+
+1. Setpoint. With a moving speed set, the servo does not jump at a new goal: its setpoint runs
+   toward the goal at the moving speed; moving speed 0 means no speed control, the setpoint is
+   the goal (and the motor's torque-speed curve is all that limits how fast it gets there). When torque comes on, the setpoint starts from where
+   the servo stands, so it moves off to the goal at the moving speed.
+2. Compliance. e = setpoint - position. Within the margin (CCW margin for e > 0, CW for e < 0)
+   the motor gets no drive. Beyond it the drive ramps linearly from 0 to full over the slope, but
+   is never below punch, and never above the torque limit: drive = min(limit, max(punch,
+   (|e| - margin) / slope)), a fraction of full supply (PWM duty), signed like e.
+3. Motor. A DC motor behind a gear train: torque = stall * (drive - speed / no_load_speed). At
+   full drive that is the linear torque-speed curve, stall torque at rest and 0 at the no-load
+   speed; within the margin (drive 0) the driven motor brakes. Stall torque and no-load speed both
+   scale with the supply voltage (back-EMF and winding resistance fixed).
+4. Backlash. The motor and the output are joined through `backlash` of play. While the motor's
+   side crosses the gap it turns at its free speed (drive * no_load_speed) and transmits nothing;
+   once it touches the other side it drives the output. The position sensor is on the output, as
+   the AX-12A's potentiometer is.
+5. Torque off: no drive, no braking, no torque; the leg is held only by the gear train's friction
+   and damping, which the model puts on the joints (hexbot.sim.model).
+
+Figures and sources: docs/simulation.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hexbot.drivers import ax12
+from hexbot.fakes.plant import Compliance
+
+STALL_TORQUE = 1.5  # N m at 12 V (ROBOTIS AX-12A e-manual)
+NO_LOAD_SPEED = ax12.NO_LOAD_SPEED  # rad/s at 12 V: 59 rpm (ROBOTIS AX-12A e-manual)
+NOMINAL_VOLTAGE = 12.0  # V the two figures above are given at
+MAX_PUNCH = ax12.REGISTERS["punch"].max_value  # punch is in 1/1023 of full drive
+
+
+@dataclass(frozen=True)
+class ServoFigures:
+    """What makes each servo strong and fast: arrays (n,) in canonical joint order, and the play."""
+
+    stall_torque: np.ndarray  # N m at the supply voltage
+    no_load_speed: np.ndarray  # rad/s at the supply voltage
+    backlash: float  # rad of total play in the gear train
+
+    @classmethod
+    def at_voltage(cls, voltage: float, torque_scale: np.ndarray, speed_scale: np.ndarray,
+                   backlash: float) -> ServoFigures:
+        """AX-12As at `voltage`: both stall torque and no-load speed are proportional to it."""
+        ratio = voltage / NOMINAL_VOLTAGE
+        return cls(STALL_TORQUE * ratio * np.asarray(torque_scale, float),
+                   NO_LOAD_SPEED * ratio * np.asarray(speed_scale, float), float(backlash))
+
+
+class Ax12Actuators:
+    """The registers that drive n servos, their internal state, and the torque law.
+
+    `command` sets one servo's registers (as the emulator's control table would); `torque`
+    computes every servo's output torque for one step and advances the setpoints and the gears.
+    """
+
+    def __init__(self, figures: ServoFigures, position: np.ndarray):
+        n = len(figures.stall_torque)
+        self.figures = figures
+        self.goal = np.array(position, float)
+        self.setpoint = np.array(position, float)
+        self.speed_cap = np.zeros(n)  # rad/s, 0 = no speed control
+        self.torque_on = np.zeros(n, bool)
+        self.torque_limit = np.ones(n)  # fraction of full drive
+        self.cw_margin = np.zeros(n)  # rad
+        self.ccw_margin = np.zeros(n)
+        self.cw_slope = np.ones(n)  # rad
+        self.ccw_slope = np.ones(n)
+        self.punch = np.zeros(n)  # fraction of full drive
+        self.gap = np.zeros(n)  # motor side minus output, within +-backlash / 2
+        self.output = np.zeros(n)  # N m, the last step's output torque
+        for i in range(n):
+            self.set_compliance(i, Compliance())
+
+    def command(self, i: int, goal: float, speed: float, torque_on: bool, torque_limit: float = 1.0,
+                compliance: Compliance = Compliance()) -> None:
+        """Servo i's goal (rad), moving speed (rad/s, 0 = none), torque enable, torque limit (0..1)."""
+        self.goal[i] = goal
+        self.speed_cap[i] = max(0.0, speed)
+        self.torque_on[i] = torque_on and torque_limit > 0.0
+        self.torque_limit[i] = min(1.0, max(0.0, torque_limit))
+        self.set_compliance(i, compliance)
+
+    def set_compliance(self, i: int, compliance: Compliance) -> None:
+        tick = ax12.RAD_PER_TICK
+        self.cw_margin[i] = compliance.cw_margin * tick
+        self.ccw_margin[i] = compliance.ccw_margin * tick
+        # A slope register of 0 would be a step from nothing to full drive: take it as one tick.
+        self.cw_slope[i] = max(1, compliance.cw_slope) * tick
+        self.ccw_slope[i] = max(1, compliance.ccw_slope) * tick
+        self.punch[i] = min(compliance.punch, MAX_PUNCH) / MAX_PUNCH
+
+    @property
+    def load(self) -> np.ndarray:
+        """Present load: output torque over stall torque, -1..1."""
+        return np.clip(self.output / self.figures.stall_torque, -1.0, 1.0)
+
+    def torque(self, position: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
+        """Every servo's output torque (N m, servo frame) for a step of dt from this state."""
+        f = self.figures
+        self._advance_setpoints(position, dt)
+        drive = self.drive(self.setpoint - position)
+        raw = f.stall_torque * (drive - velocity / f.no_load_speed)
+        raw[~self.torque_on] = 0.0
+        self.output = self._through_gears(raw, drive, velocity, dt)
+        return self.output
+
+    def drive(self, error: np.ndarray) -> np.ndarray:
+        """Signed drive (fraction of full supply) for position errors (rad): compliance, punch, limit."""
+        ccw = error > 0
+        margin = np.where(ccw, self.ccw_margin, self.cw_margin)
+        slope = np.where(ccw, self.ccw_slope, self.cw_slope)
+        beyond = np.abs(error) - margin
+        magnitude = np.minimum(self.torque_limit, np.maximum(self.punch, beyond / slope))
+        return np.where(beyond > 0, np.copysign(magnitude, error), 0.0) * self.torque_on
+
+    def _advance_setpoints(self, position: np.ndarray, dt: float) -> None:
+        # A limp servo's setpoint stays where it stands, so torque on starts from there.
+        self.setpoint[~self.torque_on] = position[~self.torque_on]
+        # Beyond the no-load speed a cap changes nothing: the motor itself is what limits the speed.
+        cap = np.where(self.speed_cap > 0, self.speed_cap, np.inf)
+        step = np.clip(self.goal - self.setpoint, -cap * dt, cap * dt)
+        self.setpoint += step
+
+    def _through_gears(self, raw: np.ndarray, drive: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
+        """The torque that reaches the output through the backlash, and the gap's new width."""
+        half = self.figures.backlash / 2
+        if half == 0.0:
+            return raw
+        # Engaged: the motor side touches the output on the side it pushes toward.
+        engaged = ((self.gap >= half) & (raw > 0)) | ((self.gap <= -half) & (raw < 0))
+        free_speed = drive * self.figures.no_load_speed
+        crossing = np.clip(self.gap + (free_speed - velocity) * dt, -half, half)
+        self.gap = np.where(engaged, self.gap, crossing)
+        return np.where(engaged, raw, 0.0)

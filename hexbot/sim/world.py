@@ -1,0 +1,256 @@
+"""The simulated robot on its floor: physics stepped on demand, seen through the servos and the IMU.
+
+`SimWorld` implements the servo emulator's `Plant` (hexbot.fakes.plant) and the IMU emulator's
+`BodyPlant` (hexbot.fakes.imu_emulator), so the real drivers talk to simulated devices exactly as
+to the robot's, and tells the body's true pose (`truth`) for judging a run.
+
+Time is the world's own: it starts at 0 and moves only in `step_to`, in whole 2 ms steps. The
+`now` and `t` that the emulators pass (their clocks) are ignored: whatever is asked is answered
+from the world's current state, and whoever serves the emulators decides when to step.
+
+SimWorld is single-threaded: it holds no lock, so callers serialise every call (a server that
+steps the physics in one thread and answers the emulators in another must take its own lock).
+
+The robot starts as a real one is put down: lying limp on its belly at the start pose, its legs
+splayed with the feet on the floor, so a run's start ramp lifts it up as it does on the robot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hexbot.fakes.imu_emulator import ImuReading
+from hexbot.fakes.plant import Compliance, JointState
+from hexbot.hardware.joint_map import JointMap
+from hexbot.imu.sample import euler_to_quat, quat_rotate, quat_to_euler
+from hexbot.kinematics import body_ik, standing_feet
+from hexbot.robot import Robot
+from hexbot.sim import import_mujoco
+from hexbot.sim.actuator import Ax12Actuators, ServoFigures
+from hexbot.sim.model import GRAVITY, TIMESTEP, TRUNK_HALF, build_model
+from hexbot.sim.params import SimParams
+
+__all__ = ["BodyTruth", "ImuNoise", "SimParams", "SimWorld"]
+
+FALLEN_TILT = math.radians(45.0)
+"""A trunk tilted further than this from level (or upside down) has fallen."""
+
+SETTLE_TIME = 0.5  # s of limp physics before time 0, so the robot lies at rest when the world starts
+LYING_FOOT_HEIGHT = TRUNK_HALF[2]  # m below the body origin: feet at the belly's level, on the floor
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """The MTi-30's noise, as the datasheet gives it, and the bandwidth it is sampled at.
+
+    White noise of the accelerometer and the gyroscope has the datasheet's density over a noise
+    bandwidth of `bandwidth` Hz (half the MTi-30's 400 Hz internal rate); the orientation has the
+    datasheet's roll/pitch accuracy as a slowly wandering error (first-order Gauss-Markov with
+    `orientation_time` s correlation), since a filter's error drifts rather than jumps from
+    sample to sample. Yaw gets no error.
+    """
+
+    acceleration_density: float = 60e-6 * GRAVITY  # m/s^2/sqrt(Hz): 60 ug/sqrt(Hz)
+    rate_density: float = math.radians(0.01)  # rad/s/sqrt(Hz): 0.01 deg/s/sqrt(Hz)
+    roll_pitch: float = math.radians(0.2)  # rad RMS
+    orientation_time: float = 1.0  # s
+    bandwidth: float = 200.0  # Hz
+
+    @property
+    def acceleration_sigma(self) -> float:
+        return self.acceleration_density * math.sqrt(self.bandwidth)
+
+    @property
+    def rate_sigma(self) -> float:
+        return self.rate_density * math.sqrt(self.bandwidth)
+
+
+@dataclass(frozen=True)
+class BodyTruth:
+    """Where the trunk really is, for judging a run (the IMU and the camera only estimate it).
+
+    x, y, z: m, body origin in ENU (z above the floor); roll, pitch, yaw: rad, Z-Y-X, body -> ENU.
+    fallen: the trunk touches the floor, or tilts over FALLEN_TILT, or lies upside down. The robot
+    lying on its belly before the start ramp lifts it reads fallen too: it is not standing.
+    """
+
+    t: float
+    x: float
+    y: float
+    z: float
+    roll: float
+    pitch: float
+    yaw: float
+    fallen: bool
+
+
+class SimWorld:
+    """The robot of `robot` on a floor, with `params`' figures; `seed` seeds the IMU's noise.
+
+    Servo methods take servo ids and servo angles (servo angle = direction * joint angle + offset,
+    as the robot file says: the simulated robot is built exactly as described).
+    """
+
+    def __init__(self, robot: Robot, params: SimParams = SimParams(), seed: int = 0,
+                 imu_noise: ImuNoise = ImuNoise()):
+        mujoco = import_mujoco()
+        self._mj_step = mujoco.mj_step
+        n = len(robot.joints)
+        self.robot = robot
+        self.params = params.validate(n)
+        self.model = build_model(robot, params)
+        self.data = mujoco.MjData(self.model)
+        self.imu_noise = imu_noise
+        self._rng = np.random.default_rng(seed)
+        self._map = JointMap.from_robot(robot)
+        self._index = {servo_id: i for i, servo_id in enumerate(robot.servo_ids)}
+        joint_ids = [self.model.joint(j.name).id for j in robot.joints]
+        self._qpos = self.model.jnt_qposadr[joint_ids]
+        self._qvel = self.model.jnt_dofadr[joint_ids]
+        self._trunk = self.model.body("trunk").id
+        self._trunk_geom = self.model.geom("trunk").id
+        self._floor = self.model.geom("floor").id
+        self._accelerometer = self.model.sensor_adr[self.model.sensor("accelerometer").id]
+        self._gyro = self.model.sensor_adr[self.model.sensor("gyro").id]
+        self._orientation_error = np.zeros(2)  # roll, pitch
+        self._imu_time: float | None = None
+        figures = ServoFigures.at_voltage(params.supply_voltage, params.per_joint("stall_torque_scale", n),
+                                          params.per_joint("no_load_speed_scale", n), params.backlash)
+        self._lie_down(mujoco)
+        self.servos = Ax12Actuators(figures, self._servo_positions())
+        self._settle(mujoco)
+
+    # --- time ---------------------------------------------------------------------------------
+
+    @property
+    def time(self) -> float:
+        """Simulated seconds since the world started (0 at construction)."""
+        return self._steps * TIMESTEP
+
+    def step_to(self, t: float) -> None:
+        """Advance the physics in whole steps up to t (s); a t in the past does nothing."""
+        steps = math.floor(t / TIMESTEP + 1e-6) - self._steps
+        for _ in range(steps):
+            self._step()
+
+    def _step(self) -> None:
+        d = self._map.direction
+        position = d * self.data.qpos[self._qpos] + self._map.offset
+        velocity = d * self.data.qvel[self._qvel]
+        self.data.qfrc_applied[self._qvel] = d * self.servos.torque(position, velocity, TIMESTEP)
+        self._mj_step(self.model, self.data)
+        self._steps += 1
+
+    # --- the servos (hexbot.fakes.plant.Plant) --------------------------------------------------
+
+    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, *,
+                torque_limit: float = 1.0, compliance: Compliance = Compliance()) -> None:
+        """The servo's goal (servo rad), moving speed (rad/s, 0 = none), torque, torque limit (0..1)."""
+        self.servos.command(self._servo(servo_id), goal, speed, torque_on, torque_limit, compliance)
+
+    def state(self, servo_id: int, now: float) -> JointState:
+        """The servo's present position and speed (servo frame), load and supply voltage."""
+        i = self._servo(servo_id)
+        d = self._map.direction[i]
+        return JointState(
+            position=float(d * self.data.qpos[self._qpos[i]] + self._map.offset[i]),
+            velocity=float(d * self.data.qvel[self._qvel[i]]),
+            load=float(self.servos.load[i]),
+            voltage=self.params.supply_voltage,
+        )
+
+    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
+        """Nobody's hand reaches into the physics: turning a joint would need a force on the body."""
+        raise ValueError(f"servo {servo_id} cannot be moved by hand in the simulator")
+
+    def _servo(self, servo_id: int) -> int:
+        try:
+            return self._index[servo_id]
+        except KeyError:
+            raise KeyError(f"no servo {servo_id} on the simulated robot") from None
+
+    # --- the IMU (hexbot.fakes.imu_emulator.BodyPlant) -----------------------------------------
+
+    def reading(self, t: float) -> ImuReading:
+        """What the MTi-30 at the body origin measures now, with its noise.
+
+        Sensors are those of the last step's start (at most 2 ms old). Specific force and rate of
+        turn are in the body frame, orientation body -> ENU, free acceleration ENU.
+        """
+        noise = self.imu_noise
+        true_q = tuple(float(v) for v in self.data.xquat[self._trunk])
+        roll, pitch, yaw = quat_to_euler(true_q)
+        error = self._wander_orientation_error()
+        q = euler_to_quat(roll + error[0], pitch + error[1], yaw)
+        sensors = self.data.sensordata
+        specific = sensors[self._accelerometer:self._accelerometer + 3] + self._rng.normal(0.0, noise.acceleration_sigma, 3)
+        rate = sensors[self._gyro:self._gyro + 3] + self._rng.normal(0.0, noise.rate_sigma, 3)
+        specific_force = tuple(float(v) for v in specific)
+        # The device removes gravity with its own orientation estimate, error and all.
+        up = quat_rotate(q, specific_force)
+        free = (up[0], up[1], up[2] - GRAVITY)
+        return ImuReading(orientation=q, acceleration=specific_force, free_acceleration=free,
+                          rate_of_turn=tuple(float(v) for v in rate))
+
+    def _wander_orientation_error(self) -> np.ndarray:
+        """The roll/pitch error a step of Gauss-Markov process further, since the last reading."""
+        noise = self.imu_noise
+        if self._imu_time is None:
+            self._orientation_error = self._rng.normal(0.0, noise.roll_pitch, 2)
+        else:
+            keep = math.exp(-max(0.0, self.time - self._imu_time) / noise.orientation_time)
+            fresh = self._rng.normal(0.0, noise.roll_pitch * math.sqrt(1.0 - keep * keep), 2)
+            self._orientation_error = keep * self._orientation_error + fresh
+        self._imu_time = self.time
+        return self._orientation_error
+
+    # --- the truth ------------------------------------------------------------------------------
+
+    def truth(self) -> BodyTruth:
+        """The trunk's true pose now, and whether the robot has fallen (see BodyTruth)."""
+        x, y, z = (float(v) for v in self.data.qpos[:3])
+        q = tuple(float(v) for v in self.data.qpos[3:7])
+        roll, pitch, yaw = quat_to_euler(q)
+        # The body's z axis in ENU has up-component 1 - 2 (qx^2 + qy^2): the cosine of the tilt.
+        tilted = 1.0 - 2.0 * (q[1] ** 2 + q[2] ** 2) < math.cos(FALLEN_TILT)
+        return BodyTruth(self.time, x, y, z, roll, pitch, yaw, tilted or self.trunk_on_floor())
+
+    def trunk_on_floor(self) -> bool:
+        """Whether the trunk (not a foot) touched the floor in the last step."""
+        contacts = self.data.contact.geom[:self.data.ncon]
+        return bool(np.any(np.all(np.sort(contacts, axis=1) == sorted((self._floor, self._trunk_geom)), axis=1)))
+
+    def qpos(self) -> np.ndarray:
+        """A copy of MuJoCo's generalised positions (the free joint `root`, then the joints), for rendering."""
+        return self.data.qpos.copy()
+
+    def joint_angles(self) -> np.ndarray:
+        """The joint angles (rad) in canonical order, as the kinematics and gaits speak them."""
+        return self.data.qpos[self._qpos].copy()
+
+    # --- putting the robot down -------------------------------------------------------------------
+
+    def _lie_down(self, mujoco) -> None:
+        """Belly on the floor at the start pose, legs splayed to the rest reach with the feet down."""
+        p = self.params
+        self.data.qpos[:3] = (p.start_x, p.start_y, TRUNK_HALF[2])
+        self.data.qpos[3:7] = euler_to_quat(0.0, 0.0, p.start_yaw)
+        feet = standing_feet(self.robot, self.robot.rest.foot_reach, LYING_FOOT_HEIGHT)
+        self.data.qpos[self._qpos] = body_ik(self.robot, feet)
+        self._steps = 0
+        mujoco.mj_forward(self.model, self.data)
+
+    def _settle(self, mujoco) -> None:
+        """Let the limp robot come to rest, then start the clock at 0 from there."""
+        for _ in range(round(SETTLE_TIME / TIMESTEP)):
+            self._step()
+        self._steps = 0
+        self.data.time = 0.0
+        self.servos.setpoint[:] = self.servos.goal[:] = self._servo_positions()
+        mujoco.mj_forward(self.model, self.data)
+
+    def _servo_positions(self) -> np.ndarray:
+        return self._map.to_servo(self.data.qpos[self._qpos])
