@@ -108,8 +108,8 @@ class SimWorld:
         self._map = JointMap.from_robot(robot)
         self._index = {servo_id: i for i, servo_id in enumerate(robot.servo_ids)}
         joint_ids = [self.model.joint(j.name).id for j in robot.joints]
-        self._qpos = self.model.jnt_qposadr[joint_ids]
-        self._qvel = self.model.jnt_dofadr[joint_ids]
+        self._qpos = _index(self.model.jnt_qposadr[joint_ids])
+        self._qvel = _index(self.model.jnt_dofadr[joint_ids])
         self._trunk = self.model.body("trunk").id
         self._trunk_geom = self.model.geom("trunk").id
         self._floor = self.model.geom("floor").id
@@ -156,8 +156,8 @@ class SimWorld:
         i = self._servo(servo_id)
         d = self._map.direction[i]
         return JointState(
-            position=float(d * self.data.qpos[self._qpos[i]] + self._map.offset[i]),
-            velocity=float(d * self.data.qvel[self._qvel[i]]),
+            position=float(d * self.data.qpos[self._qpos][i] + self._map.offset[i]),
+            velocity=float(d * self.data.qvel[self._qvel][i]),
             load=float(self.servos.load[i]),
             voltage=self.params.supply_voltage,
         )
@@ -254,3 +254,12 @@ class SimWorld:
 
     def _servo_positions(self) -> np.ndarray:
         return self._map.to_servo(self.data.qpos[self._qpos])
+
+
+def _index(addresses: np.ndarray) -> slice | np.ndarray:
+    """The joints' addresses in qpos or qvel: a slice when they are contiguous (the model lists the
+    joints in canonical order, so they are), which numpy reads several times faster each step."""
+    start = int(addresses[0])
+    if np.array_equal(addresses, np.arange(start, start + len(addresses))):
+        return slice(start, start + len(addresses))
+    return addresses
