@@ -45,7 +45,7 @@ TRUNK_HALF = (0.125, 0.08, 0.022)  # m, half extents of the body plates' box
 TAG_ABOVE_BODY = TRUNK_HALF[2] + TAG_THICKNESS
 """m from the body origin (the coxa axes' plane) up to the tag's printed face."""
 
-SERVO_HALF = (0.025, 0.016, 0.019)  # m, half of an AX-12A's 50 x 32 x 38 mm case (ROBOTIS e-manual)
+SERVO_HALF = (0.025, 0.016, 0.020)  # m, half of an AX-12A's 32 x 50 x 40 mm case (ROBOTIS AX-12A e-manual)
 FEMUR_RADIUS = 0.012  # m, visual and inertia of the femur's side brackets
 TIBIA_RADIUS = 0.008  # m
 FOOT_RADIUS = 0.010  # m, the rounded foot tip
