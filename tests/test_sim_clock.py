@@ -52,9 +52,7 @@ class KinematicWorld:
         self.plant.command(servo_id, goal, speed, torque_on, self.time)
 
     def state(self, servo_id, now):
-        s = self.plant.state(servo_id, self.time)
-        return types.SimpleNamespace(position=s.position, velocity=s.velocity, load=0.0,
-                                     _replace=lambda **kw: types.SimpleNamespace(**kw))
+        return self.plant.state(servo_id, self.time)
 
     def move_by_hand(self, *args):
         raise ValueError("cannot be moved by hand in the simulator")
@@ -147,9 +145,13 @@ def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_
     assert locked.state(5, 0.0).position == pytest.approx(0.3)
 
 
-def test_walk_truth_counts_falls_during_the_walk_not_the_sit_down():
-    rows = [TruthRow(t, 0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0, fallen) for t, fallen in
-            [(0, True), (1, False), (2, False), (3, True), (4, False), (5, False), (6, True)]]
-    truth = walk_truth(rows, 1.0, 5.0)
+def test_walk_truth_counts_falls_during_the_walk_not_lying_before_or_after_it():
+    def rows(down):
+        return [TruthRow(t, 0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0, fallen) for t, fallen in enumerate(down)]
+
+    # Lying (and flickering on the floor) before the walk, a fall in it, sitting down after it.
+    truth = walk_truth(rows([True, False, True, False, False, True, False, False, True]), 3.0, 7.0)
     assert truth.falls == 1 and truth.distance_m == pytest.approx(0.4) and truth.velocity_mps == pytest.approx(0.1)
     assert truth.heading_deg == pytest.approx(0.0) and truth.yaw_drift_deg == 0.0
+    assert walk_truth(rows([True, True, False, True]), 1.0, 3.0).falls == 2  # began down, then went down again
+    assert walk_truth(rows([True, False, False, True]), 1.0, 2.0).falls == 0

@@ -203,7 +203,7 @@ def _serve(emulator, describe, record=None) -> int:
             if record:
                 record(stack)
             # One path a line: the simulator serves two devices, the servo bus first.
-            print("\n".join(getattr(emulator, "devices", (emulator.device,))), flush=True)
+            print("\n".join(emulator.devices if hasattr(emulator, "devices") else [emulator.device]), flush=True)
             for line in describe():
                 print(line, file=sys.stderr, flush=True)
             wait_for_stop(stop_signals)

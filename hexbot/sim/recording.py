@@ -81,7 +81,7 @@ class WalkTruth:
     velocity_mps: float  # distance_m / walk_s
     heading_deg: float  # direction of travel, from the robot's heading at the walk's start (0 = straight ahead)
     yaw_drift_deg: float  # change of the robot's heading over the walk
-    falls: int  # times the trunk went from standing to fallen during the run (tilt > 45 deg or belly down)
+    falls: int  # times the trunk went down during the walk (touched the floor or tilted > 45 deg)
 
     def to_dict(self) -> dict:
         return {k: round(v, 5) if isinstance(v, float) else v for k, v in asdict(self).items()}
@@ -102,10 +102,10 @@ def walk_truth(rows: list[TruthRow], start: float, end: float) -> WalkTruth:
     dx, dy = x1 - x0, y1 - y0
     distance = math.hypot(dx, dy)
     travel = math.atan2(dy, dx) if distance > 1e-6 else yaw0
-    # A robot that lies down at the end of the run (its stop ramp) has not fallen: only the
-    # walk and the standing ramps count, and only a change from standing to fallen.
-    standing = [r.fallen for r in rows if r.t <= end]
-    falls = sum(1 for before, after in zip(standing, standing[1:]) if after and not before)
+    # The robot lies on its belly before the start ramp lifts it and after the stop ramp sets it
+    # down: only the walk counts, each time the trunk goes down, and a walk that began down.
+    down = [r.fallen for r in rows if start <= r.t <= end]
+    falls = int(bool(down) and down[0]) + sum(1 for before, after in zip(down, down[1:]) if after and not before)
     walk_s = end - start
     return WalkTruth(walk_s, distance, distance / walk_s if walk_s > 0 else 0.0,
                      math.degrees(math.remainder(travel - yaw0, math.tau)), math.degrees(yaw1 - yaw0), falls)

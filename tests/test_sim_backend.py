@@ -1,0 +1,94 @@
+"""`hexbot run --backend sim`: the simulated robot behind the real drivers, in real time and stepped."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hexbot.assembly import SIM_IMU_BODY, FAKE_IMU_BODY
+from hexbot.robot import default_robot_path
+
+HEXBOT = [sys.executable, "-m", "hexbot"]
+
+
+def hexbot(*args, env=None, timeout=300):
+    return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+
+
+def run_sim(tmp_path: Path, name: str, *args: str) -> dict:
+    report = tmp_path / f"{name}.json"
+    result = hexbot("run", "--backend", "sim", "--report", str(report), *args)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("completed:"), result.stdout
+    return json.loads(report.read_text())
+
+
+@pytest.fixture(scope="module")
+def fast_ik(tmp_path_factory):
+    return run_sim(tmp_path_factory.mktemp("fast"), "ik", "--fast", "--gait", "ik", "--duration", "4", "--seed", "3")
+
+
+def test_a_fast_ik_run_walks_the_simulated_robot_forward_without_falling(fast_ik):
+    truth = fast_ik["sim"]["truth"]
+    assert truth["falls"] == 0
+    assert truth["walk_s"] == pytest.approx(4.0, abs=0.05)
+    assert truth["velocity_mps"] > 0.05  # it walks (the figures for 10 s runs are in docs/simulation.md)
+    assert abs(truth["heading_deg"]) < 15
+    assert fast_ik["sim"]["seed"] == 3 and "simulated" in fast_ik["sim"]["clock"]
+
+
+def test_the_sim_imu_feels_the_simulated_trunk_not_the_fake_robot_sway(fast_ik):
+    imu = fast_ik["imu"]
+    assert imu["body"] == SIM_IMU_BODY != FAKE_IMU_BODY
+    assert imu["samples"] >= 380  # 100 Hz over the 4 s walk
+    assert imu["acc_z_var"] > 0 and imu["pitch_var"] > 0 and imu["roll_var"] > 0
+
+
+def test_a_fast_run_is_the_same_for_the_same_seed(tmp_path, fast_ik):
+    again = run_sim(tmp_path, "again", "--fast", "--gait", "ik", "--duration", "4", "--seed", "3")
+    assert again["sim"]["truth"] == fast_ik["sim"]["truth"]
+    assert again["sim"]["params"] == fast_ik["sim"]["params"]
+
+
+def test_another_seed_draws_another_world(tmp_path, fast_ik):
+    other = run_sim(tmp_path, "other", "--fast", "--gait", "ik", "--duration", "1", "--seed", "4")
+    assert other["sim"]["params"] != fast_ik["sim"]["params"]
+
+
+def test_a_real_time_run_walks_too(tmp_path):
+    report = run_sim(tmp_path, "rt", "--gait", "ik", "--duration", "2")
+    assert report["sim"]["clock"] == "real time"
+    assert report["sim"]["truth"]["falls"] == 0 and report["sim"]["truth"]["distance_m"] > 0.05
+
+
+def test_a_robot_file_without_masses_is_one_line(tmp_path):
+    text = default_robot_path().read_text()
+    start = text.index("[mass]")
+    end = text.index("\n[", start + 1)
+    robot = tmp_path / "nomass.toml"
+    robot.write_text(text[:start] + text[end + 1:])
+    result = hexbot("run", "--backend", "sim", "--robot", str(robot), "--duration", "1")
+    assert result.returncode == 2, result.stderr
+    assert "[mass]" in result.stderr and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_a_missing_sim_extra_is_one_line(tmp_path):
+    # A mujoco that cannot be imported, as on a machine without the sim extra.
+    (tmp_path / "mujoco.py").write_text("raise ImportError('No module named mujoco')\n")
+    result = hexbot("run", "--backend", "sim", "--duration", "1", env={"PYTHONPATH": str(tmp_path)})
+    assert result.returncode == 2, result.stderr
+    assert "sim extra" in result.stderr and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_fast_and_seed_need_the_sim_backend():
+    for args in (["--fast"], ["--seed", "2"]):
+        result = hexbot("run", "--backend", "fake", *args)
+        assert result.returncode == 2 and "need --backend sim" in result.stderr
