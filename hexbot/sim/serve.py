@@ -22,6 +22,7 @@ holds the world's lock while it calls into an emulator, which may be waiting for
 
 from __future__ import annotations
 
+import gc
 import math
 import socket
 import threading
@@ -146,6 +147,10 @@ class SimulatedRobot:
         return self.servos.device, self.imu.device
 
     def __enter__(self) -> SimulatedRobot:
+        # MuJoCo and numpy leave ~27k long-lived objects, which a full collection takes ~27 ms to
+        # walk: long enough for a servo read to time out. Nothing made so far is garbage.
+        gc.collect()
+        gc.freeze()
         self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
         self.servos.start()
         self.imu.start()
