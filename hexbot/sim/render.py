@@ -1,0 +1,392 @@
+"""The simulated robot filmed: MuJoCo's offscreen rendering of a walk, with the truth beside the video.
+
+`render_walk` takes the robot's qpos sampled at the video's frame rate during a simulated run
+and films it from a fixed camera (`CameraPlacement`): MuJoCo renders the model, AprilTag on the
+trunk included, into an offscreen OpenGL buffer (EGL on a headless machine). Beside the video it
+writes what `hexbot track` needs and what checks it:
+
+- FILE.camera.yaml: the intrinsics of the rendering camera (an ideal pinhole, the focal length
+  from the field of view);
+- FILE.truth.csv: the tag centre of every frame in the layout of hexbot.vision.synthetic's
+  truth (t, x, y, yaw, visible), with its height above the floor as one more column.
+
+Where no OpenGL context can be made (no EGL, or MUJOCO_GL names a backend that is not there),
+the tag is drawn instead from the same simulated poses by hexbot.vision.synthetic's camera,
+from the same place, and the `Film` says so: a simulated run never fails for want of a GPU.
+
+Why a free camera (`MjvCamera`, lookat/distance/azimuth/elevation) rather than a camera in the
+model: it films any compiled model without editing its XML, it has no roll (the image's up is
+world +z, as hexbot.vision.synthetic.CameraMount has it), so one placement gives the same view
+in both renderers, and the truth's projection is CameraMount's. The field of view and the
+offscreen buffer's size are set on a copy of the model, so the caller's model is left as it was.
+
+Pixels: MuJoCo's image has the principal point at the image centre, which is (W - 1) / 2,
+(H - 1) / 2 in OpenCV's convention (pixel centres on integers), what CameraCalibration.ideal
+writes; tests/test_sim_render.py checks it by detecting the rendered tag's corners against the
+projection of the true ones.
+
+Frames: floor frame = MuJoCo's world (x, y on the floor, z up, m). The tag's yaw is the direction
+of the printed marker's top edge, as in hexbot.vision.synthetic.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import os
+import shlex
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hexbot.errors import HexbotError
+from hexbot.fakes.run_video import CODECS
+from hexbot.vision.intrinsics import CameraCalibration
+from hexbot.vision.synthetic import BodyPose, CameraMount, tag_corners_local
+
+MUJOCO_RENDERER = "MuJoCo offscreen"
+FALLBACK = "synthetic camera"
+EXPOSURE = 0.8  # the brightest a white surface may be lit, of full scale: room for specular glints
+
+
+def _import_mujoco():
+    # EGL renders without a display; MUJOCO_GL is read once, when mujoco is first imported.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    return mujoco
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the camera is
+
+
+@dataclass(frozen=True)
+class CameraPlacement:
+    """A fixed camera: where it is and the point it looks at (world frame, m), its vertical field of
+    view (rad) and image size (px).
+
+    The default films a 10 s walk along +x from the origin, as the paper's external camera does:
+    fixed, to the right of the walk and high above it, looking down ~60 deg at the middle of the
+    walk. It holds the tag in view from 0.15 m behind the start to 2.4 m ahead (a walk of up to
+    ~2.2 m plus the start's +-0.05 m), ~0.15 m either side. Steep on purpose: the tracker finds
+    the floor from the tag's pose, which is the surer the less the tag is foreshortened (see
+    hexbot.fakes.run_video.camera_mount). 1280x720 because the tag must stay big enough over the
+    whole 2.5 m of view: ~30 px across at the far end, where 640x480 would give it ~15 px, too
+    few for the detector; tools/sim_render.py prints the tracking figures.
+    """
+
+    position: tuple[float, float, float] = (1.1, -1.05, 2.1)
+    look_at: tuple[float, float, float] = (1.1, 0.0, 0.1)
+    fovy: float = math.radians(40.0)
+    width: int = 1280
+    height: int = 720
+
+    def __post_init__(self):
+        if self.width <= 0 or self.height <= 0:
+            raise HexbotError(f"camera image {self.width}x{self.height}: both sides must be positive")
+        if not 0 < self.fovy < math.radians(170):
+            raise HexbotError(f"camera field of view {math.degrees(self.fovy):.1f} deg: give 0-170 deg (in rad)")
+        d = np.subtract(self.look_at, self.position)
+        if np.linalg.norm(d) < 1e-6:
+            raise HexbotError("the camera must look at a point other than where it stands")
+        if math.hypot(d[0], d[1]) < 1e-3 * abs(d[2]):
+            # MuJoCo's free camera takes its azimuth from the horizontal part of the view.
+            raise HexbotError("a camera looking straight up or down has no azimuth: tilt it a little")
+
+    @property
+    def focal_px(self) -> float:
+        """The focal length in pixels: half the image height over tan(fovy / 2), square pixels."""
+        return self.height / 2 / math.tan(self.fovy / 2)
+
+    def calibration(self, name: str = "sim_camera") -> CameraCalibration:
+        return CameraCalibration.ideal(self.width, self.height, self.focal_px, name)
+
+    def mount(self) -> CameraMount:
+        """The same camera for hexbot.vision.synthetic (and for projecting the truth)."""
+        return CameraMount(tuple(map(float, self.position)), tuple(map(float, self.look_at)))
+
+    def mjv_camera(self, mujoco):
+        """MuJoCo's free camera at this placement."""
+        d = np.subtract(self.look_at, self.position)
+        camera = mujoco.MjvCamera()
+        camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        camera.lookat[:] = self.look_at
+        camera.distance = float(np.linalg.norm(d))
+        camera.azimuth = math.degrees(math.atan2(d[1], d[0]))
+        camera.elevation = math.degrees(math.atan2(d[2], math.hypot(d[0], d[1])))
+        return camera
+
+
+# ---------------------------------------------------------------------------------------------
+# Where the tag is
+
+
+@dataclass(frozen=True)
+class SimTag:
+    """The AprilTag 36h11 in the model: the geom carrying its texture, its id and black-square side (m).
+
+    The texture is taken to lie on the geom's top face (+z), the marker's top edge towards the
+    geom's +y: where MuJoCo puts a 2-D texture on a box.
+    """
+
+    geom: str = "tag"
+    tag_id: int = 0
+    size: float = 0.08
+
+
+@dataclass(frozen=True)
+class TagState:
+    """The truth of one frame: video time (s), the tag centre (m) and its yaw (rad), and whether the
+    whole tag is inside the image. `corners` are its 4 corners in the world, OpenCV's marker order."""
+
+    t: float
+    x: float
+    y: float
+    height: float
+    yaw: float
+    visible: bool
+    corners: np.ndarray
+
+
+def tag_states(model, frames: Sequence[tuple[float, np.ndarray]], tag: SimTag, placement: CameraPlacement,
+               fps: float) -> list[TagState]:
+    """Where the tag is in every frame, from the model's kinematics at each qpos (no physics, no GL)."""
+    mujoco = _import_mujoco()
+    geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, tag.geom)
+    if geom < 0:
+        raise HexbotError(f"the model has no geom named {tag.geom!r} to carry the tag")
+    surface = _top_surface(mujoco, model, geom)
+    data = mujoco.MjData(model)
+    mount, calibration = placement.mount(), placement.calibration()
+    local = tag_corners_local(tag.size)
+    states = []
+    for i, (_, qpos) in enumerate(frames):
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(model, data)
+        r = data.geom_xmat[geom].reshape(3, 3)
+        centre = data.geom_xpos[geom] + surface * r[:, 2]
+        corners = local @ r.T + centre
+        top = r[:, 1]  # the marker's top edge points along the geom's +y
+        states.append(TagState(i / fps, float(centre[0]), float(centre[1]), float(centre[2]),
+                               math.atan2(top[1], top[0]), _inside(mount, calibration, corners), corners))
+    return states
+
+
+def _top_surface(mujoco, model, geom: int) -> float:
+    # The texture is on the face at +z: half the box's thickness above its centre; a plane has none.
+    kind = model.geom_type[geom]
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        return float(model.geom_size[geom][2])
+    if kind == mujoco.mjtGeom.mjGEOM_PLANE:
+        return 0.0
+    raise HexbotError("the tag geom must be a box or a plane (its texture on the top face)")
+
+
+def _inside(mount: CameraMount, calibration: CameraCalibration, corners: np.ndarray) -> bool:
+    # As hexbot.vision.synthetic judges it: every corner in front of the camera and 2 px inside the image.
+    cam = mount.floor_to_camera(corners)
+    if np.any(cam[:, 2] <= 0):
+        return False
+    px = (cam @ calibration.camera_matrix.T)[:, :2] / cam[:, 2:3]
+    return bool(np.all(px >= 2) and np.all(px[:, 0] <= calibration.width - 3) and
+                np.all(px[:, 1] <= calibration.height - 3))
+
+
+class StatePoses:
+    """A PoseSource for hexbot.vision.synthetic over the frames' tag states, linear between frames."""
+
+    def __init__(self, states: Sequence[TagState]):
+        self._t = np.array([s.t for s in states])
+        self._x = np.array([s.x for s in states])
+        self._y = np.array([s.y for s in states])
+        self._height = np.array([s.height for s in states])
+        self._yaw = np.unwrap([s.yaw for s in states])
+
+    def pose_at(self, t: float) -> BodyPose:
+        def at(v):
+            return float(np.interp(t, self._t, v))
+
+        return BodyPose(at(self._x), at(self._y), at(self._yaw), at(self._height))
+
+
+# ---------------------------------------------------------------------------------------------
+# The film
+
+
+@dataclass(frozen=True)
+class Film:
+    """What render_walk wrote: the video, its camera file and truth, and what `hexbot track` needs."""
+
+    video: Path
+    camera_file: Path
+    truth_file: Path
+    tag_id: int
+    tag_size: float  # m, the black square's side
+    tag_height: float  # m above the floor, the median over the walk (for --tag-height)
+    frames: int
+    frames_in_view: int  # frames with the whole tag inside the image
+    fps: float
+    rendered_by: str  # "MuJoCo offscreen (EGL)" or "synthetic camera: <why GL was unavailable>"
+
+    @property
+    def fell_back(self) -> bool:
+        return self.rendered_by.startswith(FALLBACK)
+
+    def track_command(self) -> str:
+        """The `hexbot track` command that measures this video in floor mode."""
+        return (f"hexbot track --source {shlex.quote(str(self.video))} --camera {shlex.quote(str(self.camera_file))} "
+                f"--tag-id {self.tag_id} --tag-size {self.tag_size:g} --tag-height {self.tag_height:.4f}")
+
+    def lines(self) -> list[str]:
+        """What was written and how to track it, for the user."""
+        out = [f"video {self.video}: {self.frames} frames at {self.fps:g} fps, tag in view in {self.frames_in_view}, "
+               f"rendered by {self.rendered_by}; truth {self.truth_file}, camera {self.camera_file}"]
+        if self.fell_back:
+            out.append(f"no OpenGL rendering here ({self.rendered_by.split(': ', 1)[1]}): the tag alone was drawn "
+                       "from the simulated poses, not the robot")
+        out.append(f"track it: {self.track_command()}")
+        return out
+
+
+def render_walk(model, frames: Sequence[tuple[float, np.ndarray]], path: Path | str,
+                placement: CameraPlacement = CameraPlacement(), fps: float = 25.0, *, tag: SimTag = SimTag()) -> Film:
+    """Film the robot at each (t s, qpos) of `frames` (sampled every 1/fps s) into `path` (.mp4, .avi, .mkv).
+
+    Writes PATH.camera.yaml and PATH.truth.csv beside it. MuJoCo renders when an OpenGL context
+    can be made; otherwise the synthetic camera draws the tag (`Film.rendered_by` says which).
+    """
+    path = Path(path)
+    _check_request(model, frames, path, fps)
+    states = tag_states(model, frames, tag, placement, fps)
+    calibration = placement.calibration()
+    fourcc = CODECS[path.suffix.lower()]
+    images, rendered_by = _mujoco_frames(model, frames, placement)
+    if images is None:
+        images = _synthetic_frames(states, placement, tag, fps, calibration)
+    _write_video(path, images, fourcc, fps, (placement.width, placement.height))
+    camera_file, truth_file = _beside(path, "camera.yaml"), _beside(path, "truth.csv")
+    calibration.save(camera_file)
+    write_truth(truth_file, states)
+    return Film(path, camera_file, truth_file, tag.tag_id, tag.size, float(np.median([s.height for s in states])),
+                len(states), sum(s.visible for s in states), fps, rendered_by)
+
+
+def _check_request(model, frames, path: Path, fps: float) -> None:
+    if path.suffix.lower() not in CODECS:
+        raise HexbotError(f"video {path}: use a .mp4, .avi or .mkv file")
+    if not path.parent.is_dir():
+        raise HexbotError(f"video {path}: no such directory {path.parent}")
+    if not fps > 0:
+        raise HexbotError(f"video frame rate {fps}: must be positive")
+    if len(frames) == 0:
+        raise HexbotError("no frames to film: record (t, qpos) at the video's rate during the run")
+    if any(len(q) != model.nq for _, q in frames):
+        raise HexbotError(f"a frame's qpos does not have the model's {model.nq} values")
+    steps = np.diff([t for t, _ in frames])
+    if steps.size and (np.any(steps <= 0) or abs(float(np.median(steps)) * fps - 1) > 0.01):
+        # The video's frames are 1/fps apart: frames taken at another rate would play too fast or slow.
+        raise HexbotError(f"frames must be sampled every 1/{fps:g} s in time order (median step "
+                          f"{float(np.median(steps)):.4f} s)")
+
+
+def _mujoco_frames(model, frames, placement: CameraPlacement) -> tuple[Iterator[np.ndarray] | None, str]:
+    """MuJoCo's frames (BGR) and the renderer's name, or None and why there is no OpenGL context."""
+    mujoco = _import_mujoco()
+    backend = os.environ.get("MUJOCO_GL", "")
+    film_model = copy.deepcopy(model)
+    film_model.vis.global_.fovy = math.degrees(placement.fovy)
+    # The offscreen buffer's size is fixed in the model (640x480 unless declared): make room for ours.
+    film_model.vis.global_.offwidth = max(film_model.vis.global_.offwidth, placement.width)
+    film_model.vis.global_.offheight = max(film_model.vis.global_.offheight, placement.height)
+    _expose(film_model)
+    data = mujoco.MjData(film_model)
+    try:
+        # The backends fail in many ways (ImportError, mujoco.FatalError, NullFunctionError,
+        # AttributeError, RuntimeError), and GLFW warns on stderr as it goes: one reason is enough.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            renderer = mujoco.Renderer(film_model, placement.height, placement.width)
+            data.qpos[:] = frames[0][1]
+            mujoco.mj_forward(film_model, data)
+            renderer.update_scene(data, placement.mjv_camera(mujoco))
+            first = renderer.render()
+    except Exception as e:  # noqa: BLE001 - any failure to get a GL context means: no MuJoCo rendering
+        why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        return None, f"{FALLBACK}: no OpenGL context (MUJOCO_GL={backend or 'unset'}: {why[:160]})"
+    return _rendered(mujoco, renderer, film_model, data, frames, placement, first), \
+        f"{MUJOCO_RENDERER} ({(backend or 'glfw').upper()})"
+
+
+def _expose(model) -> None:
+    """Dim the lights so that a white surface lit by all of them is not clipped at 255, as a camera's exposure would.
+
+    MuJoCo's defaults (a light's diffuse 0.7 plus the headlight's 0.4 and 0.1 ambient) light a white
+    surface at 1.2 of full scale: the tag's white border clips, its edge pixels are too bright, and the
+    black square is seen ~0.2 px smaller, so every distance the tracker measures is ~1 % short at 30 px
+    (measured on a 2.3 m walk; 0.01 % of that is left after this).
+    """
+    head = model.vis.headlight
+    on = np.asarray(model.light_active, dtype=bool)
+    total = (head.ambient + head.diffuse) * bool(head.active) + (model.light_ambient[on] + model.light_diffuse[on]).sum(axis=0)
+    scale = EXPOSURE / float(np.max(total)) if np.max(total) > EXPOSURE else 1.0
+    for colours in (head.ambient, head.diffuse, head.specular, model.light_ambient, model.light_diffuse,
+                    model.light_specular):
+        colours *= scale
+
+
+def _rendered(mujoco, renderer, model, data, frames, placement: CameraPlacement, first: np.ndarray
+              ) -> Iterator[np.ndarray]:
+    import cv2
+
+    camera = placement.mjv_camera(mujoco)
+    try:
+        yield cv2.cvtColor(first, cv2.COLOR_RGB2BGR)
+        for _, qpos in frames[1:]:
+            data.qpos[:] = qpos
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera)
+            yield cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
+    finally:
+        renderer.close()
+
+
+def _synthetic_frames(states: Sequence[TagState], placement: CameraPlacement, tag: SimTag, fps: float,
+                      calibration: CameraCalibration) -> Iterator[np.ndarray]:
+    import cv2
+
+    from hexbot.vision.synthetic import Imaging, SyntheticCamera, TagOnRobot
+
+    camera = SyntheticCamera(calibration, StatePoses(states), fps=fps, duration=len(states) / fps,
+                             mount=placement.mount(), tag=TagOnRobot(tag.tag_id, tag.size), imaging=Imaging())
+    for frame in camera:
+        yield cv2.cvtColor(frame.image, cv2.COLOR_GRAY2BGR)
+
+
+def _write_video(path: Path, images: Iterable[np.ndarray], fourcc: str, fps: float, size: tuple[int, int]) -> None:
+    import cv2
+
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, size, True)
+    if not writer.isOpened():
+        raise HexbotError(f"video {path}: OpenCV cannot write it with codec {fourcc}")
+    try:
+        for image in images:
+            writer.write(image)
+    finally:
+        writer.release()
+
+
+def write_truth(path: Path, states: Sequence[TagState]) -> None:
+    """The truth CSV: hexbot.vision.synthetic's columns (t, x, y, yaw, visible), then the tag's height."""
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["t", "x", "y", "yaw", "visible", "height"])
+        writer.writerows([repr(s.t), repr(s.x), repr(s.y), repr(s.yaw), int(s.visible), repr(s.height)] for s in states)
+
+
+def _beside(path: Path, suffix: str) -> Path:
+    return path.with_name(f"{path.name}.{suffix}")
