@@ -45,20 +45,14 @@ import numpy as np
 
 from hexbot.errors import HexbotError
 from hexbot.fakes.run_video import CODECS
+from hexbot.sim import import_mujoco
+from hexbot.sim.model import TAG_ID, TAG_SIZE
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.synthetic import BodyPose, CameraMount, tag_corners_local
 
 MUJOCO_RENDERER = "MuJoCo offscreen"
 FALLBACK = "synthetic camera"
 EXPOSURE = 0.8  # the brightest a white surface may be lit, of full scale: room for specular glints
-
-
-def _import_mujoco():
-    # EGL renders without a display; MUJOCO_GL is read once, when mujoco is first imported.
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    import mujoco
-
-    return mujoco
 
 
 # ---------------------------------------------------------------------------------------------
@@ -130,13 +124,14 @@ class CameraPlacement:
 class SimTag:
     """The AprilTag 36h11 in the model: the geom carrying its texture, its id and black-square side (m).
 
-    The texture is taken to lie on the geom's top face (+z), the marker's top edge towards the
-    geom's +y: where MuJoCo puts a 2-D texture on a box.
+    The defaults are hexbot.sim.model's. The texture is taken to lie on the geom's top face (+z),
+    the marker's top edge towards the geom's +y: where MuJoCo puts a 2-D texture on a box (the
+    model turns the geom so that this is the trunk's front).
     """
 
     geom: str = "tag"
-    tag_id: int = 0
-    size: float = 0.08
+    tag_id: int = TAG_ID
+    size: float = TAG_SIZE
 
 
 @dataclass(frozen=True)
@@ -156,7 +151,7 @@ class TagState:
 def tag_states(model, frames: Sequence[tuple[float, np.ndarray]], tag: SimTag, placement: CameraPlacement,
                fps: float) -> list[TagState]:
     """Where the tag is in every frame, from the model's kinematics at each qpos (no physics, no GL)."""
-    mujoco = _import_mujoco()
+    mujoco = import_mujoco()
     geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, tag.geom)
     if geom < 0:
         raise HexbotError(f"the model has no geom named {tag.geom!r} to carry the tag")
@@ -247,25 +242,28 @@ class Film:
         out = [f"video {self.video}: {self.frames} frames at {self.fps:g} fps, tag in view in {self.frames_in_view}, "
                f"rendered by {self.rendered_by}; truth {self.truth_file}, camera {self.camera_file}"]
         if self.fell_back:
-            out.append(f"no OpenGL rendering here ({self.rendered_by.split(': ', 1)[1]}): the tag alone was drawn "
-                       "from the simulated poses, not the robot")
+            out.append(f"no MuJoCo rendering here ({self.rendered_by.split(': ', 1)[1]}): the synthetic camera "
+                       "drew the tag alone from the simulated poses, not the robot")
         out.append(f"track it: {self.track_command()}")
         return out
 
 
 def render_walk(model, frames: Sequence[tuple[float, np.ndarray]], path: Path | str,
-                placement: CameraPlacement = CameraPlacement(), fps: float = 25.0, *, tag: SimTag = SimTag()) -> Film:
+                placement: CameraPlacement = CameraPlacement(), fps: float = 25.0, *, tag: SimTag = SimTag(),
+                shadows: bool = False) -> Film:
     """Film the robot at each (t s, qpos) of `frames` (sampled every 1/fps s) into `path` (.mp4, .avi, .mkv).
 
     Writes PATH.camera.yaml and PATH.truth.csv beside it. MuJoCo renders when an OpenGL context
     can be made; otherwise the synthetic camera draws the tag (`Film.rendered_by` says which).
+    `shadows` renders the robot's shadows: ~3x the time a frame (the shadow map is 4096 px square,
+    drawn by the CPU under llvmpipe), and the tag on top of the robot is never in one.
     """
     path = Path(path)
     _check_request(model, frames, path, fps)
     states = tag_states(model, frames, tag, placement, fps)
     calibration = placement.calibration()
     fourcc = CODECS[path.suffix.lower()]
-    images, rendered_by = _mujoco_frames(model, frames, placement)
+    images, rendered_by = _mujoco_frames(model, frames, placement, shadows)
     if images is None:
         images = _synthetic_frames(states, placement, tag, fps, calibration)
     _write_video(path, images, fourcc, fps, (placement.width, placement.height))
@@ -294,10 +292,11 @@ def _check_request(model, frames, path: Path, fps: float) -> None:
                           f"{float(np.median(steps)):.4f} s)")
 
 
-def _mujoco_frames(model, frames, placement: CameraPlacement) -> tuple[Iterator[np.ndarray] | None, str]:
+def _mujoco_frames(model, frames, placement: CameraPlacement, shadows: bool = False
+                   ) -> tuple[Iterator[np.ndarray] | None, str]:
     """MuJoCo's frames (BGR) and the renderer's name, or None and why there is no OpenGL context."""
-    mujoco = _import_mujoco()
-    backend = os.environ.get("MUJOCO_GL", "")
+    mujoco = import_mujoco()
+    backend = _gl_backend(mujoco)
     film_model = copy.deepcopy(model)
     film_model.vis.global_.fovy = math.degrees(placement.fovy)
     # The offscreen buffer's size is fixed in the model (640x480 unless declared): make room for ours.
@@ -311,15 +310,29 @@ def _mujoco_frames(model, frames, placement: CameraPlacement) -> tuple[Iterator[
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             renderer = mujoco.Renderer(film_model, placement.height, placement.width)
-            data.qpos[:] = frames[0][1]
-            mujoco.mj_forward(film_model, data)
-            renderer.update_scene(data, placement.mjv_camera(mujoco))
-            first = renderer.render()
+            first = _render(mujoco, renderer, film_model, data, frames[0][1], placement.mjv_camera(mujoco), shadows)
     except Exception as e:  # noqa: BLE001 - any failure to get a GL context means: no MuJoCo rendering
         why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        return None, f"{FALLBACK}: no OpenGL context (MUJOCO_GL={backend or 'unset'}: {why[:160]})"
-    return _rendered(mujoco, renderer, film_model, data, frames, placement, first), \
-        f"{MUJOCO_RENDERER} ({(backend or 'glfw').upper()})"
+        return None, f"{FALLBACK}: no OpenGL context with MuJoCo's {backend} backend{_late_hint(backend)} ({why[:160]})"
+    return _rendered(mujoco, renderer, film_model, data, frames, placement, shadows, first), \
+        f"{MUJOCO_RENDERER} ({backend.upper()})"
+
+
+def _gl_backend(mujoco) -> str:
+    """The OpenGL backend MuJoCo chose when it was imported ("egl", "glfw", "osmesa"; "none" if disabled).
+
+    Not MUJOCO_GL as it is now: MuJoCo read it once, at its import, and it may have been set since.
+    """
+    context = getattr(mujoco, "GLContext", None)
+    return context.__module__.rsplit(".", 1)[-1] if context is not None else "none"
+
+
+def _late_hint(backend: str) -> str:
+    # The usual way to end up with GLFW on a headless machine: mujoco imported before hexbot.sim set EGL.
+    wanted = os.environ.get("MUJOCO_GL", "").lower()
+    if wanted and wanted != backend and backend != "none":
+        return f", not MUJOCO_GL={wanted}: mujoco was imported before it was set (import hexbot.sim first)"
+    return ""
 
 
 def _expose(model) -> None:
@@ -339,7 +352,16 @@ def _expose(model) -> None:
         colours *= scale
 
 
-def _rendered(mujoco, renderer, model, data, frames, placement: CameraPlacement, first: np.ndarray
+def _render(mujoco, renderer, model, data, qpos: np.ndarray, camera, shadows: bool) -> np.ndarray:
+    """One RGB frame of the model at `qpos`."""
+    data.qpos[:] = qpos
+    mujoco.mj_forward(model, data)
+    renderer.update_scene(data, camera)
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+    return renderer.render()
+
+
+def _rendered(mujoco, renderer, model, data, frames, placement: CameraPlacement, shadows: bool, first: np.ndarray
               ) -> Iterator[np.ndarray]:
     import cv2
 
@@ -347,10 +369,7 @@ def _rendered(mujoco, renderer, model, data, frames, placement: CameraPlacement,
     try:
         yield cv2.cvtColor(first, cv2.COLOR_RGB2BGR)
         for _, qpos in frames[1:]:
-            data.qpos[:] = qpos
-            mujoco.mj_forward(model, data)
-            renderer.update_scene(data, camera)
-            yield cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2BGR)
+            yield cv2.cvtColor(_render(mujoco, renderer, model, data, qpos, camera, shadows), cv2.COLOR_RGB2BGR)
     finally:
         renderer.close()
 
