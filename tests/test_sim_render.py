@@ -110,6 +110,11 @@ def test_the_camera_file_is_the_camera_that_rendered_the_frames(film):
         offset = found[0].corners - expected
         assert np.all(np.abs(offset.mean(axis=0)) < 0.1), offset
         assert np.all(np.abs(offset) < 0.3), offset
+        # Nor is the tag seen smaller than it is: a clipped white border would shrink it by ~1 %,
+        # and every distance the tracker measures with it.
+        sides = np.linalg.norm(found[0].corners - found[0].corners[[1, 2, 3, 0]], axis=1)
+        assert np.mean(sides) == pytest.approx(np.mean(np.linalg.norm(expected - expected[[1, 2, 3, 0]], axis=1)),
+                                               rel=0.004)
     capture.release()
 
 
@@ -118,7 +123,8 @@ def test_the_film_says_how_to_track_it(film):
     assert command.startswith(f"hexbot track --source {film.video} --camera {film.camera_file} --tag-id {TAG_ID} ")
     assert float(command.split("--tag-height ")[1]) == pytest.approx(film.tag_height, abs=1e-4)
     lines = film.lines()
-    assert lines[-1] == f"track it: {command}" and f"{film.frames} frames" in lines[0] and "MuJoCo offscreen (EGL)" in lines[0]
+    assert lines[-1] == f"track it: {command}" and len(lines) == 2
+    assert f"{film.frames} frames" in lines[0] and "rendered by MuJoCo offscreen (EGL);" in lines[0]
 
 
 def test_the_default_camera_sees_the_tag_over_the_whole_walk(tmp_path):
@@ -139,8 +145,17 @@ def test_the_default_camera_sees_the_tag_over_the_whole_walk(tmp_path):
     assert len(sides) == len(frames) and min(sides) > 28  # px: the tracker's margin for a measured walk
 
 
-def test_without_opengl_the_synthetic_camera_films_the_walk_and_says_so(tmp_path):
-    # MUJOCO_GL=disable: mujoco imports, but no OpenGL context can be made (as on a machine without EGL).
+def without_display() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+
+
+@pytest.mark.parametrize("backend, reason", [
+    # mujoco imports without any OpenGL backend.
+    ("disable", "MuJoCo has no OpenGL backend (MUJOCO_GL=disable)"),
+    # A backend that needs a display, without one: the Renderer raises (and GLFW warns, which must not show).
+    ("glfw", "no OpenGL context with MuJoCo's glfw backend ("),
+])
+def test_without_opengl_the_synthetic_camera_films_the_walk_and_says_so(tmp_path, backend, reason):
     video = tmp_path / "walk.avi"
     script = textwrap.dedent(f"""
         import json, math, sys
@@ -152,10 +167,10 @@ def test_without_opengl_the_synthetic_camera_films_the_walk_and_says_so(tmp_path
                               height=film.tag_height, in_view=film.frames_in_view)))
     """)
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
-                            env={**os.environ, "MUJOCO_GL": "disable"})
+                            env={**without_display(), "MUJOCO_GL": backend})
     assert result.returncode == 0 and result.stderr == "", result.stderr
     out = json.loads(result.stdout)
-    assert out["rendered_by"].startswith("synthetic camera: no OpenGL context with MuJoCo's none backend")
+    assert out["rendered_by"].startswith(f"synthetic camera: {reason}")
     assert [line for line in out["lines"] if line.startswith("no MuJoCo rendering here")]
     assert out["in_view"] == len(carried())
     speed, detected = tracked_speed(video, out["camera"], out["height"])

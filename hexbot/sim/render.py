@@ -25,6 +25,12 @@ Pixels: MuJoCo's image has the principal point at the image centre, which is (W 
 writes; tests/test_sim_render.py checks it by detecting the rendered tag's corners against the
 projection of the true ones.
 
+Measured here (Mesa llvmpipe through EGL, a 2-core machine under load; `python tools/sim_render.py`):
+9 frames/s at 1280x720 and 16 at 640x480 on hexbot.sim.model's robot, video writing included;
+MuJoCo's shadows, off by default, cost ~3x that (`render_walk(shadows=True)`). MuJoCo reads
+MUJOCO_GL once, when it is first imported: `import hexbot.sim` (which sets EGL) before anything
+imports mujoco, or it takes GLFW and finds no display.
+
 Frames: floor frame = MuJoCo's world (x, y on the floor, z up, m). The tag's yaw is the direction
 of the printed marker's top edge, as in hexbot.vision.synthetic.
 """
@@ -66,12 +72,13 @@ class CameraPlacement:
 
     The default films a 10 s walk along +x from the origin, as the paper's external camera does:
     fixed, to the right of the walk and high above it, looking down ~60 deg at the middle of the
-    walk. It holds the tag in view from 0.15 m behind the start to 2.4 m ahead (a walk of up to
-    ~2.2 m plus the start's +-0.05 m), ~0.15 m either side. Steep on purpose: the tracker finds
-    the floor from the tag's pose, which is the surer the less the tag is foreshortened (see
-    hexbot.fakes.run_video.camera_mount). 1280x720 because the tag must stay big enough over the
-    whole 2.5 m of view: ~30 px across at the far end, where 640x480 would give it ~15 px, too
-    few for the detector; tools/sim_render.py prints the tracking figures.
+    walk. It holds the whole tag in view from 0.15 m behind the start to 2.4 m ahead (a walk of
+    up to ~2.2 m plus the start's +-0.05 m) and 0.15 m either side of the line. Steep on purpose:
+    the tracker finds the floor from the tag's pose, which is the surer the less the tag is
+    foreshortened (see hexbot.fakes.run_video.camera_mount). 1280x720 because 2.5 m of walk must
+    fit across the image with the tag still big enough to measure: it is 32-36 px across
+    anywhere on the walk, where an image 640 px wide would give it 15-17 px. tools/sim_render.py
+    prints the tracker's figures from here.
     """
 
     position: tuple[float, float, float] = (1.1, -1.05, 2.1)
@@ -239,11 +246,12 @@ class Film:
 
     def lines(self) -> list[str]:
         """What was written and how to track it, for the user."""
+        renderer, _, why = self.rendered_by.partition(": ")
         out = [f"video {self.video}: {self.frames} frames at {self.fps:g} fps, tag in view in {self.frames_in_view}, "
-               f"rendered by {self.rendered_by}; truth {self.truth_file}, camera {self.camera_file}"]
+               f"rendered by {renderer}; truth {self.truth_file}, camera {self.camera_file}"]
         if self.fell_back:
-            out.append(f"no MuJoCo rendering here ({self.rendered_by.split(': ', 1)[1]}): the synthetic camera "
-                       "drew the tag alone from the simulated poses, not the robot")
+            out.append(f"no MuJoCo rendering here, so the synthetic camera drew the tag alone from the simulated "
+                       f"poses, not the robot: {why}")
         out.append(f"track it: {self.track_command()}")
         return out
 
@@ -312,6 +320,8 @@ def _mujoco_frames(model, frames, placement: CameraPlacement, shadows: bool = Fa
             renderer = mujoco.Renderer(film_model, placement.height, placement.width)
             first = _render(mujoco, renderer, film_model, data, frames[0][1], placement.mjv_camera(mujoco), shadows)
     except Exception as e:  # noqa: BLE001 - any failure to get a GL context means: no MuJoCo rendering
+        if backend == "none":
+            return None, f"{FALLBACK}: MuJoCo has no OpenGL backend (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')})"
         why = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         return None, f"{FALLBACK}: no OpenGL context with MuJoCo's {backend} backend{_late_hint(backend)} ({why[:160]})"
     return _rendered(mujoco, renderer, film_model, data, frames, placement, shadows, first), \
@@ -330,7 +340,7 @@ def _gl_backend(mujoco) -> str:
 def _late_hint(backend: str) -> str:
     # The usual way to end up with GLFW on a headless machine: mujoco imported before hexbot.sim set EGL.
     wanted = os.environ.get("MUJOCO_GL", "").lower()
-    if wanted and wanted != backend and backend != "none":
+    if wanted and wanted != backend:
         return f", not MUJOCO_GL={wanted}: mujoco was imported before it was set (import hexbot.sim first)"
     return ""
 
@@ -338,14 +348,18 @@ def _late_hint(backend: str) -> str:
 def _expose(model) -> None:
     """Dim the lights so that a white surface lit by all of them is not clipped at 255, as a camera's exposure would.
 
-    MuJoCo's defaults (a light's diffuse 0.7 plus the headlight's 0.4 and 0.1 ambient) light a white
-    surface at 1.2 of full scale: the tag's white border clips, its edge pixels are too bright, and the
-    black square is seen ~0.2 px smaller, so every distance the tracker measures is ~1 % short at 30 px
-    (measured on a 2.3 m walk; 0.01 % of that is left after this).
+    A light's diffuse 0.8 plus MuJoCo's headlight (0.4 diffuse, 0.1 ambient) light a white surface
+    at 1.3 of full scale, and clipping makes the pixels along the tag's edges too bright. How much
+    that moves the corners depends on the card: on one with a one-cell white border (20 texture
+    px a cell) the black square was seen ~0.3 px small at 33 px across (corner error 0.17 px RMS,
+    0.06 px exposed), the tracked speed 1.1 % high on a 2.3 m walk (0.5 % exposed); on
+    hexbot.sim.model's two-cell card, 0.01 px RMS either way. Measured with the corner check of
+    tests/test_sim_render.py at the default placement.
     """
     head = model.vis.headlight
     on = np.asarray(model.light_active, dtype=bool)
-    total = (head.ambient + head.diffuse) * bool(head.active) + (model.light_ambient[on] + model.light_diffuse[on]).sum(axis=0)
+    total = ((head.ambient + head.diffuse) * bool(head.active)
+             + (model.light_ambient[on] + model.light_diffuse[on]).sum(axis=0))
     scale = EXPOSURE / float(np.max(total)) if np.max(total) > EXPOSURE else 1.0
     for colours in (head.ambient, head.diffuse, head.specular, model.light_ambient, model.light_diffuse,
                     model.light_specular):
