@@ -27,7 +27,7 @@ projection of the true ones.
 
 Measured here (Mesa llvmpipe through EGL, a 2-core machine under load; `python tools/sim_render.py`):
 9 frames/s at 1280x720 and 16 at 640x480 on hexbot.sim.model's robot, video writing included;
-MuJoCo's shadows, off by default, cost ~3x that (`render_walk(shadows=True)`). MuJoCo reads
+MuJoCo's shadows, off by default, cost 3-4x that (`render_walk(shadows=True)`). MuJoCo reads
 MUJOCO_GL once, when it is first imported: `import hexbot.sim` (which sets EGL) before anything
 imports mujoco, or it takes GLFW and finds no display.
 
@@ -91,7 +91,7 @@ class CameraPlacement:
         if self.width <= 0 or self.height <= 0:
             raise HexbotError(f"camera image {self.width}x{self.height}: both sides must be positive")
         if not 0 < self.fovy < math.radians(170):
-            raise HexbotError(f"camera field of view {math.degrees(self.fovy):.1f} deg: give 0-170 deg (in rad)")
+            raise HexbotError(f"camera field of view {self.fovy} rad: give one between 0 and 170 deg, in rad")
         d = np.subtract(self.look_at, self.position)
         if np.linalg.norm(d) < 1e-6:
             raise HexbotError("the camera must look at a point other than where it stands")
@@ -143,8 +143,9 @@ class SimTag:
 
 @dataclass(frozen=True)
 class TagState:
-    """The truth of one frame: video time (s), the tag centre (m) and its yaw (rad), and whether the
-    whole tag is inside the image. `corners` are its 4 corners in the world, OpenCV's marker order."""
+    """The truth of one frame: video time (s), the printed face's centre (m; `height` is its z, the floor
+    being at z = 0) and yaw (rad), and whether the whole tag is inside the image. `corners` are its 4
+    corners in the world, in OpenCV's marker order."""
 
     t: float
     x: float
@@ -180,13 +181,10 @@ def tag_states(model, frames: Sequence[tuple[float, np.ndarray]], tag: SimTag, p
 
 
 def _top_surface(mujoco, model, geom: int) -> float:
-    # The texture is on the face at +z: half the box's thickness above its centre; a plane has none.
-    kind = model.geom_type[geom]
-    if kind == mujoco.mjtGeom.mjGEOM_BOX:
-        return float(model.geom_size[geom][2])
-    if kind == mujoco.mjtGeom.mjGEOM_PLANE:
-        return 0.0
-    raise HexbotError("the tag geom must be a box or a plane (its texture on the top face)")
+    # The printed face is the box's top: half its thickness above its centre.
+    if model.geom_type[geom] != mujoco.mjtGeom.mjGEOM_BOX:
+        raise HexbotError("the tag geom must be a box (a card, the texture on its top face)")
+    return float(model.geom_size[geom][2])
 
 
 def _inside(mount: CameraMount, calibration: CameraCalibration, corners: np.ndarray) -> bool:
@@ -263,7 +261,7 @@ def render_walk(model, frames: Sequence[tuple[float, np.ndarray]], path: Path | 
 
     Writes PATH.camera.yaml and PATH.truth.csv beside it. MuJoCo renders when an OpenGL context
     can be made; otherwise the synthetic camera draws the tag (`Film.rendered_by` says which).
-    `shadows` renders the robot's shadows: ~3x the time a frame (the shadow map is 4096 px square,
+    `shadows` renders the robot's shadows: 3-4x the time a frame (the shadow map is 4096 px square,
     drawn by the CPU under llvmpipe), and the tag on top of the robot is never in one.
     """
     path = Path(path)
