@@ -241,7 +241,6 @@ class SimBackend:
             from hexbot.sim.clock import SteppedClock
 
             ours, theirs = socket.socketpair()
-            stack.callback(ours.close)
             args += ["--clock-fd", str(theirs.fileno())]
             pass_fds = (theirs.fileno(),)
         try:
@@ -252,6 +251,7 @@ class SimBackend:
                 theirs.close()  # the child holds its own copy
         if spec.fast:
             self.clock = SteppedClock(ours)
+            stack.callback(ours.close)  # before the simulator is stopped: its stepping thread sees the end
         servos, imu = simulator.devices
         # Stepped, the MTi emulator's clock is the world's (its SampleTimeFine starts at 0 with the world).
         return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, device_clock=self.clock.now if self.clock else None)

@@ -125,6 +125,7 @@ def test_the_film_says_how_to_track_it(film):
     lines = film.lines()
     assert lines[-1] == f"track it: {command}" and len(lines) == 2
     assert f"{film.frames} frames" in lines[0] and "rendered by MuJoCo offscreen (EGL);" in lines[0]
+    assert not film.caveat
 
 
 def test_the_default_camera_sees_the_tag_over_the_whole_walk(tmp_path):

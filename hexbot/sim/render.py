@@ -41,7 +41,6 @@ import copy
 import csv
 import math
 import os
-import shlex
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -53,6 +52,7 @@ from hexbot.errors import HexbotError
 from hexbot.fakes.run_video import CODECS
 from hexbot.sim import import_mujoco
 from hexbot.sim.model import TAG_ID, TAG_SIZE
+from hexbot.vision.film import Film
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.synthetic import BodyPose, CameraMount, tag_corners_local
 
@@ -218,42 +218,6 @@ class StatePoses:
 # The film
 
 
-@dataclass(frozen=True)
-class Film:
-    """What render_walk wrote: the video, its camera file and truth, and what `hexbot track` needs."""
-
-    video: Path
-    camera_file: Path
-    truth_file: Path
-    tag_id: int
-    tag_size: float  # m, the black square's side
-    tag_height: float  # m above the floor, the median over the walk (for --tag-height)
-    frames: int
-    frames_in_view: int  # frames with the whole tag inside the image
-    fps: float
-    rendered_by: str  # "MuJoCo offscreen (EGL)" or "synthetic camera: <why GL was unavailable>"
-
-    @property
-    def fell_back(self) -> bool:
-        return self.rendered_by.startswith(FALLBACK)
-
-    def track_command(self) -> str:
-        """The `hexbot track` command that measures this video in floor mode."""
-        return (f"hexbot track --source {shlex.quote(str(self.video))} --camera {shlex.quote(str(self.camera_file))} "
-                f"--tag-id {self.tag_id} --tag-size {self.tag_size:g} --tag-height {self.tag_height:.4f}")
-
-    def lines(self) -> list[str]:
-        """What was written and how to track it, for the user."""
-        renderer, _, why = self.rendered_by.partition(": ")
-        out = [f"video {self.video}: {self.frames} frames at {self.fps:g} fps, tag in view in {self.frames_in_view}, "
-               f"rendered by {renderer}; truth {self.truth_file}, camera {self.camera_file}"]
-        if self.fell_back:
-            out.append(f"no MuJoCo rendering here, so the synthetic camera drew the tag alone from the simulated "
-                       f"poses, not the robot: {why}")
-        out.append(f"track it: {self.track_command()}")
-        return out
-
-
 def render_walk(model, frames: Sequence[tuple[float, np.ndarray]], path: Path | str,
                 placement: CameraPlacement = CameraPlacement(), fps: float = 25.0, *, tag: SimTag = SimTag(),
                 shadows: bool = False) -> Film:
@@ -276,8 +240,12 @@ def render_walk(model, frames: Sequence[tuple[float, np.ndarray]], path: Path | 
     camera_file, truth_file = _beside(path, "camera.yaml"), _beside(path, "truth.csv")
     calibration.save(camera_file)
     write_truth(truth_file, states)
+    caveat = None
+    if rendered_by.startswith(FALLBACK):
+        caveat = (f"no MuJoCo rendering here, so the synthetic camera drew the tag alone from the simulated poses, "
+                  f"not the robot: {rendered_by.partition(': ')[2]}")
     return Film(path, camera_file, truth_file, tag.tag_id, tag.size, float(np.median([s.height for s in states])),
-                len(states), sum(s.visible for s in states), fps, rendered_by)
+                len(states), sum(s.visible for s in states), fps, placement.width, placement.height, rendered_by, caveat)
 
 
 def _check_request(model, frames, path: Path, fps: float) -> None:

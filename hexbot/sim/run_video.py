@@ -10,7 +10,8 @@ with the synthetic camera, and says so).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from hexbot.errors import HexbotError
@@ -25,6 +26,7 @@ class SimVideo:
 
     path: Path
     camera: Path | None  # intrinsics to render with (None: the renderer's default camera)
+    fps: float = 25.0  # the rate the simulator records the states at: the paper's camera
 
     @classmethod
     def prepare(cls, path: Path | None, camera: Path | None) -> SimVideo:
@@ -54,9 +56,12 @@ class SimVideo:
         frames = [(t - walk["start"], q) for t, q in zip(times[inside], states[inside])]
         placement = CameraPlacement()
         if self.camera is not None:
+            # The renderer is an ideal pinhole: the file's size and vertical focal length, no distortion.
             from hexbot.vision.intrinsics import load_calibration
 
-            placement = placement.with_intrinsics(load_calibration(self.camera))
+            c = load_calibration(self.camera)
+            fovy = 2 * math.atan(c.height / 2 / c.camera_matrix[1, 1])
+            placement = replace(placement, width=c.width, height=c.height, fovy=fovy)
         model = build_model(robot, SimParams.draw(seed) if seed else SimParams())
-        film = render_walk(model, frames, self.path, placement)
+        film = render_walk(model, frames, self.path, placement, fps=self.fps)
         return film, film.lines()

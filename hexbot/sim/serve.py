@@ -163,7 +163,11 @@ class SimulatedRobot:
     def __exit__(self, *exc) -> None:
         self._stop.set()
         if self.channel:
-            self.channel.close()  # wakes the stepping thread out of its recv
+            try:
+                self.channel.shutdown(socket.SHUT_RDWR)  # wakes the stepping thread out of its recv
+            except OSError:
+                pass  # the run has closed its end already
+            self.channel.close()
         self._thread.join(timeout=5.0)
         self.imu.stop()
         self.servos.stop()

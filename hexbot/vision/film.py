@@ -27,7 +27,8 @@ class Film:
     fps: float
     width: int
     height: int
-    rendered_by: str  # e.g. "MuJoCo offscreen (EGL)" or "synthetic camera"
+    rendered_by: str  # e.g. "MuJoCo offscreen (EGL)", or "synthetic camera: <why>" where it stood in
+    caveat: str | None = None  # what the frames do not show, for the user (e.g. a stand-in renderer)
 
     def track_command(self) -> str:
         """The `hexbot track` command that measures this video."""
@@ -36,7 +37,9 @@ class Film:
                 f"--tag-size {self.tag_size:g} --tag-height {self.tag_height:.4f}")
 
     def lines(self) -> list[str]:
-        """What to tell the user once the film is written."""
+        """What to tell the user once the film is written: what it is, any caveat, how to track it."""
+        renderer = self.rendered_by.partition(": ")[0]
         return [f"video {self.video}: {self.frames} frames, {self.width}x{self.height} at {self.fps:g} fps, "
-                f"tag in view in {self.frames_in_view}, drawn by {self.rendered_by}; truth {self.truth_file}",
+                f"tag in view in {self.frames_in_view}, rendered by {renderer}; truth {self.truth_file}, "
+                f"camera {self.camera_file}", *([self.caveat] if self.caveat else []),
                 f"track it: {self.track_command()}"]
