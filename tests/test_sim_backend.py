@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from hexbot.assembly import SIM_IMU_BODY, FAKE_IMU_BODY
@@ -92,3 +93,31 @@ def test_fast_and_seed_need_the_sim_backend():
     for args in (["--fast"], ["--seed", "2"]):
         result = hexbot("run", "--backend", "fake", *args)
         assert result.returncode == 2 and "need --backend sim" in result.stderr
+
+
+def test_a_filmed_sim_walk_is_tracked_within_2_percent_of_the_simulators_truth(tmp_path):
+    import math
+
+    from hexbot.vision.intrinsics import CameraCalibration
+
+    # The default view at a smaller size (the same vertical field of view: 40 deg), to keep the test short.
+    camera = tmp_path / "small.yaml"
+    CameraCalibration.ideal(960, 540, 270 / math.tan(math.radians(20)), "small").save(camera)
+    video = tmp_path / "walk.avi"
+    report = run_sim(tmp_path, "filmed", "--fast", "--duration", "3", "--video", str(video), "--camera", str(camera))
+    assert (tmp_path / "walk.avi.sim" / "truth.csv").is_file()  # the simulator's records, beside the video
+    track = subprocess.run([*HEXBOT, "track", "--source", str(video), "--camera", f"{video}.camera.yaml",
+                            "--tag-id", "0", "--tag-size", "0.08", "--tag-height",
+                            str(report_tag_height(video)), "--json"], capture_output=True, text=True, timeout=120)
+    assert track.returncode == 0, track.stderr
+    tracked = json.loads(track.stdout)
+    assert tracked["detection_rate"] == 1.0
+    truth = report["sim"]["truth"]
+    # The tag rides on the trunk, so over the walk it travels as far as the trunk's origin does.
+    assert tracked["distance"] == pytest.approx(truth["distance_m"], rel=0.02)
+
+
+def report_tag_height(video: Path) -> float:
+    from hexbot.vision.synthetic import read_truth
+
+    return float(np.median([row["height"] for row in read_truth(f"{video}.truth.csv")]))
