@@ -194,12 +194,14 @@ class RunOutcome:
     film: Film | None = None  # the walk's video (--video)
 
 
-def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
+def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], None] | None = None) -> RunOutcome:
     """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.
 
     Every option a user can get wrong is refused before anything starts (one-line HexbotError);
     torque is off when this returns or raises. `warn` hears what the user should know at once
-    (a slow USB adapter).
+    (a slow USB adapter). `on_phase`, if given, is told "gait" and "stop" as those phases begin,
+    between two ticks, like a backend's (it must return at once): e.g. a live camera that
+    measures the walk only.
     """
     from hexbot.drivers.dynamixel import Ax12Bus
     from hexbot.hardware.ax12_joints import Ax12Joints
@@ -222,7 +224,7 @@ def run(spec: RunSpec, warn: Callable[[str], None]) -> RunOutcome:
         imu = _open_imu(ports.imu, spec, stack) if ports.imu else None
         stability = StabilityOverWalk(imu, ports.imu_body) if imu else None
         log = _open_log(spec, robot, gait, ports.servos, imu, stack) if spec.log else None
-        listeners = [listener for listener in (stability, backend.on_phase) if listener is not None]
+        listeners = [listener for listener in (stability, backend.on_phase, on_phase) if listener is not None]
 
         def on_phase(phase: str) -> None:
             for listener in listeners:
