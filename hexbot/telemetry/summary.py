@@ -102,13 +102,21 @@ def disagreements(log: RunLog) -> list[str]:
 
 def imu_figures(log: RunLog) -> dict | None:
     """The paper's stability indicators over the logged walk (the gait phase's ticks)."""
-    from hexbot.imu.sample import ImuSample
     from hexbot.imu.stability import stability
+
+    walk = walk_imu_samples(log)
+    return stability(walk).to_dict() if walk else None
+
+
+def walk_imu_samples(log: RunLog) -> list:
+    """The logged IMU samples of the walk (the gait phase's ticks) as ImuSamples, times in s on the
+    log's clock: what the stability indicators are computed from, for figures to draw the same samples."""
+    from hexbot.imu.sample import ImuSample
 
     gait = [m.log_time for m in log.topic(schemas.LOOP_TICKS) if m.msg.phase == "gait"]
     samples = log.topic(schemas.IMU_DATA)
     if not gait or not samples:
-        return None
+        return []
     free = {m.log_time: m.msg.vector for m in log.topic(schemas.IMU_FREE_ACCELERATION)}
     walk = []
     for m in samples:
@@ -118,4 +126,4 @@ def imu_figures(log: RunLog) -> dict | None:
         walk.append(ImuSample(packet_counter=m.sequence, time=m.log_time * 1e-9, quaternion=(q.w, q.x, q.y, q.z),
                               acceleration=(a.x, a.y, a.z),
                               free_acceleration=(f.x, f.y, f.z) if f is not None else None))
-    return stability(walk).to_dict() if walk else None
+    return walk
