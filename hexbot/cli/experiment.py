@@ -1,0 +1,150 @@
+"""`hexbot experiment`: the paper's Table 1 for this robot, every trial run, tracked and tabulated (hexbot.experiment)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_robot, positive_float, warn
+
+HELP = "run the paper's comparison (IK tripod vs CPG): trials, camera velocity, IMU stability, Table 1"
+DESCRIPTION = (
+    "Run every gait for --trials trials of --duration s, measure each walk's velocity with the camera's "
+    "AprilTag tracker and its stability with the trunk IMU (variances of the vertical acceleration, pitch "
+    "and roll), and print Table 1 of the paper for this robot with the paper's figures below each gait. "
+    "sim and fake film their own walk (--camera: that video's intrinsics) and measure the film against its "
+    "truth; on hardware the operator puts the robot at the start before each trial and the camera is "
+    "tracked live. Writes every trial's log, report, video and track, experiment.json and the figures into "
+    "--out (see docs/experiment.md). Ctrl-C stops safely and still prints the table of the trials run.")
+
+BACKEND_NAMES = ("sim", "fake", "hardware")  # hexbot.experiment.protocol.BACKEND_NAMES, named here for --help
+
+
+def register(commands) -> None:
+    parser = commands.add_parser("experiment", help=HELP, description=DESCRIPTION)
+    parser.add_argument("--gaits", default="ik,cpg", help="comma-separated gaits to compare (default: ik,cpg)")
+    parser.add_argument("--trials", type=int, default=10, help="trials per gait (default: 10, as the paper)")
+    parser.add_argument("--duration", type=positive_float, default=10.0,
+                        help="seconds of walking per trial, ramps not counted (default: 10, as the paper)")
+    parser.add_argument("--backend", choices=BACKEND_NAMES, default="sim",
+                        help="sim: the simulated robot; fake: the built-in fake robot; hardware: the robot on "
+                        "--port, watched by --camera-source (default: sim)")
+    parser.add_argument("--fast", action="store_true", help="sim: a simulated clock, faster than real time")
+    parser.add_argument("--jobs", type=int, help="trials run at once (default: every core with --fast, else 1: "
+                        "a real-time run needs its cores for its deadlines)")
+    parser.add_argument("--out", type=Path, default=Path("experiment"),
+                        help="directory for every trial's files, experiment.json and the figures (default: "
+                        "./experiment; files of an earlier experiment there are overwritten)")
+    parser.add_argument("--model", type=Path, help="--gaits cpg: the TorchScript CPG file (default: the shipped model)")
+    add_robot(parser)
+    parser.add_argument("--camera", type=Path, help="sim, fake: the video's camera intrinsics (default: the "
+                        "backend's camera); hardware: the camera's calibration (ROS camera_info YAML)")
+    parser.add_argument("--window", type=positive_float, default=0.5,
+                        help="velocity window of the tracker and the truth, s (default: 0.5)")
+    parser.add_argument("--no-plots", action="store_true", help="do not draw the figures (they need matplotlib)")
+    fake = parser.add_argument_group("the fake robot (--backend fake)")
+    fake.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                      help="inject a servo fault in every trial, e.g. silent:7@10 (see 'hexbot emulate servos --help')")
+    robot = parser.add_argument_group("the robot (--backend hardware)")
+    robot.add_argument("--port", help="serial port of the servo bus, e.g. /dev/ttyUSB0")
+    robot.add_argument("--imu-port", help="serial port of the XSens MTi, e.g. /dev/ttyUSB1 (the stability figures)")
+    robot.add_argument("--camera-source", help="the camera watching the walk: its index (0), or a video file or "
+                       "image folder replayed as if it were the camera (a rehearsal)")
+    robot.add_argument("--tag-id", type=int, help="id of the robot's AprilTag 36h11")
+    robot.add_argument("--tag-size", type=float, help="side of the tag's black square, m")
+    robot.add_argument("--tag-height", type=float, help="height of the tag above the floor, m (the tracker's floor "
+                       "mode, the precise one; without it the tag's pose alone)")
+    parser.set_defaults(handler=cmd_experiment)
+
+
+def cmd_experiment(args) -> int:
+    from hexbot.errors import HexbotError
+    from hexbot.experiment.protocol import OK, ExperimentSpec, LiveCamera
+    from hexbot.experiment.runner import run_experiment, write_json
+    from hexbot.experiment.table import ExperimentTable
+
+    if not args.no_plots:
+        _need_matplotlib()
+    spec = ExperimentSpec(gaits=tuple(g.strip() for g in args.gaits.split(",") if g.strip()), trials=args.trials,
+                          duration=args.duration, backend=args.backend, fast=args.fast, jobs=args.jobs, out=args.out,
+                          camera=args.camera if args.backend != "hardware" else None, model=args.model,
+                          robot=args.robot, faults=tuple(args.fault), port=args.port, imu_port=args.imu_port,
+                          live=_live_camera(args, LiveCamera, HexbotError), window=args.window)
+    spec.check()
+    result = run_experiment(spec, progress=_print_progress, operator=ConsoleOperator())
+    table = ExperimentTable.from_result(result)
+    print(table.text())
+    print()
+    json_path = spec.out / "experiment.json"
+    write_json(result, table, json_path)
+    print(f"experiment: {json_path}; each trial's log, report and track: {spec.out}/<gait>-<trial>.*")
+    if not args.no_plots:
+        from hexbot.experiment.plots import plot_experiment
+
+        for path in plot_experiment(result, spec.out):
+            print(f"figure: {path}")
+    return EXIT_OK if all(t.status in (OK, "fell", "stopped") for t in result.trials) else EXIT_FAULT
+
+
+def _live_camera(args, live_camera, error):
+    """The hardware's camera from its options; None when none of them was given."""
+    from hexbot.experiment.protocol import live_options_need_hardware
+
+    given = [v is not None for v in (args.camera_source, args.tag_id, args.tag_size, args.tag_height)]
+    if not any(given):
+        return None  # on hardware, ExperimentSpec.check says what the camera needs
+    if args.backend != "hardware":
+        raise error(live_options_need_hardware(args.backend))
+    missing = [option for option, value in (("--camera-source", args.camera_source), ("--camera", args.camera),
+                                            ("--tag-id", args.tag_id), ("--tag-size", args.tag_size))
+               if value is None]
+    if missing:
+        raise error(f"--backend hardware: the camera needs {', '.join(missing)} too (see docs/experiment.md)")
+    return live_camera(args.camera_source, args.camera, args.tag_id, args.tag_size, args.tag_height)
+
+
+def _need_matplotlib() -> None:
+    from importlib.util import find_spec
+
+    from hexbot.errors import HexbotError
+
+    if find_spec("matplotlib") is None:
+        raise HexbotError("hexbot experiment draws its figures with matplotlib: pip install 'hexbot[plot]' "
+                          "(or pass --no-plots)")
+
+
+def _print_progress(result, done: int, total: int) -> None:
+    line = f"[{done}/{total}] {result.name}: {result.status}"
+    if result.velocity is not None:
+        line += f", {result.velocity:.4f} m/s tracked"
+        if result.truth_velocity:
+            off = 100 * (result.velocity - result.truth_velocity) / result.truth_velocity
+            line += f" (truth {result.truth_velocity:.4f}, {off:+.2f} %)"
+        line += f", tag seen in {100 * result.detection_rate:.0f} % of the frames"
+    if result.acc_z_var is not None:
+        line += f", var acc_z {result.acc_z_var:.3g} m^2/s^4"
+    if result.reason:
+        line += f": {result.reason}"
+    print(line, file=sys.stderr, flush=True)
+    for message in result.warnings:
+        warn(f"{result.name}: {message}")
+
+
+class ConsoleOperator:
+    """The hardware experiment's question, put to the person at the keyboard (prompts on stderr,
+    so stdout keeps the table alone). End of input is the answer q."""
+
+    def ready(self, plan, trials: int) -> bool:
+        while True:
+            print(f"put the robot at the start for {plan.gait} trial {plan.trial} of {trials}: "
+                  "Enter to go, q to end the experiment ", end="", file=sys.stderr, flush=True)
+            try:
+                answer = input().strip().lower()
+            except EOFError:
+                print(file=sys.stderr)
+                return False
+            if answer == "":
+                return True
+            if answer in ("q", "quit"):
+                return False
+            print("  press Enter to go, or q then Enter to end the experiment", file=sys.stderr)

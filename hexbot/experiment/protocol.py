@@ -1,0 +1,270 @@
+"""What an experiment is: its options, its trials, and what one trial measured.
+
+No heavy import here (numpy, OpenCV, torch load in the modules that run trials), so the CLI and
+the table can use these types freely, and a worker process unpickles them cheaply.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from hexbot.errors import HexbotError
+
+FILMED_BACKENDS = ("sim", "fake")
+"""Backends that film their own walk: their trials are measured from the video and its truth."""
+BACKEND_NAMES = (*FILMED_BACKENDS, "hardware")
+"""What `hexbot experiment --backend` accepts; the run (hexbot.assembly) says whether it knows one."""
+
+
+@dataclass(frozen=True)
+class LiveCamera:
+    """The real camera that watches the robot on --backend hardware, and the tag it follows.
+
+    `source` is what hexbot.vision.sources.open_source opens: a camera index ("0") or, to rehearse
+    the procedure without a camera, a video file or a folder of images, replayed at its own frame
+    rate as if it were the camera (hexbot.experiment.hardware).
+    """
+
+    source: str
+    calibration: Path  # ROS camera_info YAML of that camera
+    tag_id: int
+    tag_size: float  # m, the black square's side
+    tag_height: float | None = None  # m above the floor: the tracker's floor mode (the precise one)
+
+
+def live_options_need_hardware(backend: str) -> str:
+    """What to tell a user who named a live camera on a backend that films itself."""
+    return ("--camera-source, --tag-id, --tag-size and --tag-height watch the real robot: they need "
+            f"--backend hardware (--backend {backend} films its own walk)")
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    """An experiment as the user asked for it: `hexbot experiment`'s options.
+
+    On the backends that film themselves (`FILMED_BACKENDS`) `camera` is the video's intrinsics
+    (None: the backend's default camera); on the hardware, `live` names the camera and the tag.
+    `jobs` None picks the default (`workers`).
+    """
+
+    gaits: tuple[str, ...] = ("ik", "cpg")
+    trials: int = 10  # per gait
+    duration: float = 10.0  # s of walking per trial, ramps not included
+    backend: str = "sim"
+    fast: bool = False  # sim: a simulated clock, several times faster than real time
+    jobs: int | None = None
+    out: Path = Path("experiment")
+    camera: Path | None = None
+    model: Path | None = None  # --gait cpg's TorchScript file (None: the shipped model)
+    robot: Path | None = None
+    faults: tuple[str, ...] = ()  # the fake robot's injected servo faults, in every trial
+    port: str | None = None  # hardware: the servo bus
+    imu_port: str | None = None  # hardware: the MTi
+    live: LiveCamera | None = None  # hardware: the camera
+    window: float = 0.5  # s, the velocity window, the tracker's and the truth's
+
+    @property
+    def filmed(self) -> bool:
+        """Whether the backend films its own walk (else: the robot, seen by a live camera)."""
+        return self.backend != "hardware"
+
+    def check(self) -> None:
+        """A one-line HexbotError for what the experiment itself cannot do; the run checks the rest
+        (hexbot.assembly refuses a backend's wrong options before anything moves)."""
+        from hexbot.gaits import GAITS
+
+        if not self.gaits:
+            raise HexbotError("--gaits: name at least one gait, e.g. --gaits ik,cpg")
+        for gait in self.gaits:
+            if gait not in GAITS:
+                raise HexbotError(f"--gaits: unknown gait {gait!r}; choose from: {', '.join(GAITS)}")
+        if len(set(self.gaits)) != len(self.gaits):
+            raise HexbotError(f"--gaits {','.join(self.gaits)}: a gait is named twice")
+        if self.trials < 1:
+            raise HexbotError(f"--trials {self.trials}: at least 1")
+        if not self.duration > 0:
+            raise HexbotError(f"--duration {self.duration}: must be positive")
+        if not self.window > 0:
+            raise HexbotError(f"--window {self.window}: must be positive")
+        if self.jobs is not None and self.jobs < 1:
+            raise HexbotError(f"--jobs {self.jobs}: at least 1")
+        if self.model is not None and not self.model.is_file():
+            raise HexbotError(f"--model {self.model}: no such file")
+        if self.filmed:
+            if self.live is not None:
+                raise HexbotError(live_options_need_hardware(self.backend))
+            return
+        if self.live is None:
+            raise HexbotError("--backend hardware needs the camera that watches the robot: --camera-source 0 "
+                              "--camera FILE.yaml --tag-id N --tag-size M (see docs/experiment.md)")
+        if self.jobs not in (None, 1):
+            raise HexbotError(f"--jobs {self.jobs}: there is one robot; its trials run one at a time")
+        if not self.live.tag_size > 0:
+            raise HexbotError(f"--tag-size {self.live.tag_size}: must be positive (the black square's side, m)")
+        if self.live.tag_height is not None and self.live.tag_height < 0:
+            raise HexbotError(f"--tag-height {self.live.tag_height}: must not be negative")
+
+    def workers(self) -> int:
+        """How many trials run at once: --jobs, else every core on a simulated clock and one in real
+        time (a real-time run needs its cores to keep its 50 Hz deadlines); never more than the trials."""
+        if self.jobs is not None:
+            jobs = self.jobs
+        elif self.fast:
+            jobs = os.cpu_count() or 1
+        else:
+            jobs = 1
+        return max(1, min(jobs, len(self.gaits) * self.trials))
+
+    def to_dict(self) -> dict:
+        return jsonable(asdict(self))
+
+
+@dataclass(frozen=True)
+class TrialFiles:
+    """Where one trial's files are, under the experiment's --out directory."""
+
+    log: Path  # the run's MCAP log (hexbot report / hexbot plot read it)
+    report: Path  # the run's JSON report, as `hexbot run --report` writes it
+    track: Path  # the tracker's per-frame CSV (t, x, y, yaw, vx, vy, speed, detected)
+    video: Path | None = None  # the backend's film of the walk (filmed backends)
+    truth: Path | None = None  # the film's per-frame truth CSV (filmed backends)
+
+    @classmethod
+    def for_trial(cls, out: Path, gait: str, trial: int, filmed: bool) -> TrialFiles:
+        stem = out / f"{gait}-{trial}"
+        video = stem.with_suffix(".avi") if filmed else None  # FFV1 in AVI: lossless, for the tracker
+        return cls(stem.with_suffix(".mcap"), stem.with_suffix(".json"), Path(f"{stem}.track.csv"), video)
+
+
+@dataclass(frozen=True)
+class TrialPlan:
+    """One trial to run: the gait, its number (1..trials), the simulated world's seed, its files."""
+
+    gait: str
+    trial: int
+    seed: int | None  # sim: the trial's number, so every trial is another draw and reruns are equal
+    files: TrialFiles
+
+    @property
+    def name(self) -> str:
+        return f"{self.gait} {self.trial}"
+
+
+def plan_trials(spec: ExperimentSpec) -> list[TrialPlan]:
+    """Every trial of the experiment in the order they run: trial 1 of every gait, then trial 2, ...
+
+    Interleaved rather than gait after gait, so that what drifts over an experiment on the robot
+    (the battery, the servos' temperature, the floor's wear) falls on every gait alike.
+    """
+    return [TrialPlan(gait, k, k if spec.backend == "sim" else None,
+                      TrialFiles.for_trial(spec.out, gait, k, spec.filmed))
+            for k in range(1, spec.trials + 1) for gait in spec.gaits]
+
+
+OK, FELL, FAILED, STOPPED = "ok", "fell", "failed", "stopped"
+"""A trial's status: measured; the robot fell (the simulator says so); the run ended on a fault, was
+refused, or its walk could not be tracked; stopped on request (Ctrl-C) before it ended."""
+
+
+@dataclass
+class TrialResult:
+    """What one trial measured. Velocities in m/s, variances in m^2/s^4 and rad^2; None when not measured.
+
+    `velocity` is the tracker's mean speed over the trial's frames and `velocity_std` its spread
+    within the trial; `truth_velocity` (filmed backends) is the film's truth measured the same way:
+    the same velocity window over the same frames. `sim` is the simulator's own report section
+    (its ground truth over the walk phase), when the backend is the simulator.
+    """
+
+    gait: str
+    trial: int
+    seed: int | None
+    status: str = FAILED
+    reason: str = ""  # why it failed or stopped, one line
+    refused: bool = False  # the run refused its options before anything started (the same for every trial)
+    ended: str | None = None  # the run's own word (RunReport.ended)
+    velocity: float | None = None
+    velocity_std: float | None = None
+    distance: float | None = None  # m, first to last position seen
+    detection_rate: float | None = None
+    truth_velocity: float | None = None
+    truth_velocity_std: float | None = None
+    truth_distance: float | None = None
+    sim: dict | None = None
+    acc_z_var: float | None = None
+    pitch_var: float | None = None
+    roll_var: float | None = None
+    imu_samples: int | None = None
+    imu_body: str | None = None  # what moved an emulated IMU (None: a real or simulated one)
+    missed_deadlines: int | None = None
+    walk: tuple[float, float] | None = None  # hardware: the walk's start and end, CLOCK_MONOTONIC s
+    files: TrialFiles | None = None
+    warnings: list[str] = field(default_factory=list)  # what the run wanted the user to know
+    detail: str = ""  # an internal error's traceback, for a bug report (the JSON only)
+
+    @property
+    def name(self) -> str:
+        return f"{self.gait} {self.trial}"
+
+    def take_run(self, outcome) -> None:
+        """Fill in what the run itself reports (hexbot.assembly.RunOutcome): how it ended, the IMU, the
+        simulator's truth; the status from those (the camera's part comes after)."""
+        report, summary = outcome.report, outcome.summary
+        self.ended = report.ended
+        self.missed_deadlines = report.missed_deadlines
+        self.warnings.extend(outcome.warnings)
+        imu = summary.get("imu") or {}
+        self.acc_z_var, self.pitch_var, self.roll_var = imu.get("acc_z_var"), imu.get("pitch_var"), imu.get("roll_var")
+        self.imu_samples, self.imu_body = imu.get("samples"), imu.get("body")
+        self.sim = summary.get("sim")
+        falls = ((self.sim or {}).get("truth") or {}).get("falls") or 0
+        if report.failed:
+            self.status, self.reason = FAILED, report.ended
+        elif report.ended != "completed":
+            self.status, self.reason = STOPPED, report.ended
+        elif falls:
+            self.status, self.reason = FELL, f"fell {falls} time{'s' if falls > 1 else ''} (the simulator's truth)"
+        else:
+            self.status = OK
+
+    def take_track(self, summary) -> None:
+        """Fill in the tracker's figures (hexbot.vision.trial.TrialSummary); a walk it could not
+        measure fails the trial (its IMU figures stay in the JSON)."""
+        self.velocity, self.velocity_std = summary.mean_speed, summary.speed_std
+        self.distance, self.detection_rate = summary.distance, summary.detection_rate
+        if summary.mean_speed is None and self.status == OK:
+            self.status, self.reason = FAILED, (f"not tracked: the tag was seen in {summary.detected} of "
+                                                f"{summary.frames} frames, too few for a velocity")
+
+    def not_tracked(self, why: str) -> None:
+        if self.status == OK:
+            self.status, self.reason = FAILED, f"not tracked: {why}"
+
+    def to_dict(self) -> dict:
+        return jsonable(asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrialResult:
+        """Read back a trial of experiment.json (the plots redraw an experiment from its files)."""
+        known = {f.name for f in fields(cls)}
+        values = {k: v for k, v in d.items() if k in known}
+        if values.get("files"):
+            values["files"] = TrialFiles(**{k: Path(v) if v is not None else None for k, v in values["files"].items()})
+        if values.get("walk"):
+            values["walk"] = tuple(values["walk"])
+        return cls(**values)
+
+
+def jsonable(value):
+    """A dataclass's asdict() made JSON-ready: paths as strings, tuples as lists, NaN as None."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and value != value:
+        return None  # JSON has no NaN
+    return value
