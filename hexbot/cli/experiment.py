@@ -141,8 +141,9 @@ class ConsoleOperator:
             try:
                 answer = input().strip().lower()
             except EOFError:
-                print(file=sys.stderr)
-                return False
+                answer = "q"
+            if not sys.stdin.isatty():
+                print(file=sys.stderr)  # a scripted answer is not echoed: end the prompt's line
             if answer == "":
                 return True
             if answer in ("q", "quit"):

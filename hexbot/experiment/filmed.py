@@ -28,9 +28,11 @@ def run_filmed_trial(spec: ExperimentSpec, plan: TrialPlan) -> TrialResult:
     from hexbot.vision.velocity import VelocityWindow
 
     result = TrialResult(plan.gait, plan.trial, plan.seed, files=plan.files)
+    # Every option goes to the run, the robot's ports too: the run refuses what its backend cannot use.
     run_spec = RunSpec(gait=plan.gait, model=spec.model if plan.gait == "cpg" else None, backend=spec.backend,
-                       robot=spec.robot, duration=spec.duration, log=plan.files.log, faults=spec.faults,
-                       video=plan.files.video, camera=spec.camera, fast=spec.fast, seed=plan.seed or 0)
+                       port=spec.port, imu_port=spec.imu_port, robot=spec.robot, duration=spec.duration,
+                       log=plan.files.log, faults=spec.faults, video=plan.files.video, camera=spec.camera,
+                       fast=spec.fast, seed=plan.seed or 0)
     outcome = run(run_spec, warn=result.warnings.append)  # a refused spec raises: the runner tells it
     write_report(plan.files.report, outcome.summary)
     result.take_run(outcome)
