@@ -134,8 +134,8 @@ def _notes(result) -> list[str]:
         if t.status != OK:
             notes.append(f"{t.name}: {t.status}: {t.reason}")
     bodies = {t.imu_body for t in result.trials if t.imu_body}
-    for body in sorted(bodies):
-        notes.append(f"IMU {body}: its variances test the pipeline, not the gait")
+    for body in sorted(bodies):  # what moved an emulated IMU, in the backend's words (the fake's: a script)
+        notes.append(f"IMU: {body}")
     if not result.spec.filmed:
         notes.append("truth: none on the robot; the camera's tracker is the measurement")
     if result.stopped:
