@@ -137,9 +137,11 @@ def test_two_gaits_on_the_fake_robot_give_the_table_the_json_and_the_figures(tmp
 
 
 def test_a_trial_that_ends_on_a_fault_shows_in_the_table(tmp_path, small_camera):
-    # Servo 7 goes silent 2.5 s after its emulator started: during the walk, after the start ramp.
-    result = hexbot("experiment", "--backend", "fake", "--gaits", "ik", "--trials", "1", "--duration", "3",
-                    "--camera", str(small_camera), "--out", str(tmp_path / "exp"), "--fault", "silent:7@2.5",
+    # Servo 7 goes silent 4 s after its emulator started: in the walk (it starts ~2 s in). Not sooner: on a
+    # loaded machine the run may take seconds to read its first pose, and a servo silent by then refuses the
+    # run before it starts, which stops the experiment with a one-line error instead (exit code 2).
+    result = hexbot("experiment", "--backend", "fake", "--gaits", "ik", "--trials", "1", "--duration", "4",
+                    "--camera", str(small_camera), "--out", str(tmp_path / "exp"), "--fault", "silent:7@4",
                     "--no-plots")
     assert result.returncode == 1, result.stderr  # a trial failed: the experiment says so to a script
     assert "Traceback" not in result.stderr
