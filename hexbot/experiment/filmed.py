@@ -46,6 +46,9 @@ def run_filmed_trial(spec: ExperimentSpec, plan: TrialPlan) -> TrialResult:
     result.files = replace(plan.files, truth=film.truth_file)
     truth = film_truth(film.truth_file, window)
     result.truth_velocity, result.truth_velocity_std, result.truth_distance = truth.velocity, truth.velocity_std, truth.distance
+    simulated = (result.sim or {}).get("truth")
+    if simulated:  # the simulator knows where the trunk really went: its truth, not the film's
+        result.truth_velocity, result.truth_distance = simulated["velocity_mps"], simulated["distance_m"]
     try:
         result.take_track(track_film(film, plan.files.track, window))
     except HexbotError as e:
@@ -75,16 +78,16 @@ def track_film(film, csv_path: Path, window):
 
 @dataclass(frozen=True)
 class FilmTruth:
-    """The truth of a film, measured as the tracker measures: m/s over the windowed frames, m."""
+    """The truth of a film, measured as the tracker measures: m/s, m."""
 
-    velocity: float | None
-    velocity_std: float | None  # sample std over the frames, as the tracker's speed_std
+    velocity: float | None  # distance over the time from the first to the last frame in view
+    velocity_std: float | None  # sample std of the windowed speed over the frames, as the tracker's speed_std
     distance: float | None  # first to last frame the tag was in view
 
 
 def film_truth(path: Path, window) -> FilmTruth:
-    """The film's truth CSV through the tracker's own velocity window, over the frames the tag was in
-    view (where the tracker could measure at all): what a perfect tracker would report."""
+    """The film's truth CSV over the frames the tag was in view (where the tracker could measure at
+    all), measured as the tracker measures: what a perfect tracker would report."""
     import numpy as np
 
     from hexbot.vision.synthetic import read_truth
@@ -99,7 +102,8 @@ def film_truth(path: Path, window) -> FilmTruth:
     speeds = np.hypot(vx, vy)
     speeds = speeds[np.isfinite(speeds)]
     seen = np.flatnonzero(visible)
-    distance = math.hypot(x[seen[-1]] - x[seen[0]], y[seen[-1]] - y[seen[0]]) if seen.size >= 2 else None
-    if not speeds.size:
-        return FilmTruth(None, None, distance)
-    return FilmTruth(float(speeds.mean()), float(speeds.std(ddof=1)) if speeds.size > 1 else 0.0, distance)
+    if seen.size < 2 or t[seen[-1]] <= t[seen[0]]:
+        return FilmTruth(None, None, None)
+    distance = math.hypot(x[seen[-1]] - x[seen[0]], y[seen[-1]] - y[seen[0]])
+    spread = float(speeds.std(ddof=1)) if speeds.size > 1 else None
+    return FilmTruth(distance / (t[seen[-1]] - t[seen[0]]), spread, distance)

@@ -172,10 +172,12 @@ refused, or its walk could not be tracked; stopped on request (Ctrl-C) before it
 class TrialResult:
     """What one trial measured. Velocities in m/s, variances in m^2/s^4 and rad^2; None when not measured.
 
-    `velocity` is the tracker's mean speed over the trial's frames and `velocity_std` its spread
-    within the trial; `truth_velocity` (filmed backends) is the film's truth measured the same way:
-    the same velocity window over the same frames. `sim` is the simulator's own report section
-    (its ground truth over the walk phase), when the backend is the simulator.
+    `velocity` is the tracked distance over the time from the first to the last frame the tag was
+    seen (how fast the robot got on; the tracker's mean speed is larger by the trunk's sway), and
+    `velocity_std` the spread of the windowed speed within the trial. `truth_velocity` is the
+    simulator's truth over the walk (the trunk's distance over the walk's time) on sim, the film's
+    truth measured as the tracker measures (its first to last frame in view) on fake. `sim` is
+    the simulator's own report section, when the backend is the simulator.
     """
 
     gait: str
@@ -232,9 +234,9 @@ class TrialResult:
     def take_track(self, summary) -> None:
         """Fill in the tracker's figures (hexbot.vision.trial.TrialSummary); a walk it could not
         measure fails the trial (its IMU figures stay in the JSON)."""
-        self.velocity, self.velocity_std = summary.mean_speed, summary.speed_std
+        self.velocity, self.velocity_std = summary.velocity, summary.speed_std
         self.distance, self.detection_rate = summary.distance, summary.detection_rate
-        if summary.mean_speed is None and self.status == OK:
+        if summary.velocity is None and self.status == OK:
             self.status, self.reason = FAILED, (f"not tracked: the tag was seen in {summary.detected} of "
                                                 f"{summary.frames} frames, too few for a velocity")
 

@@ -81,6 +81,9 @@ class TrialSummary:
     yaw_change: float | None
     gaps: list[Gap]
     rejected: dict[str, int]  # frames with the tag found but not used, by reason
+    # distance over the time from the first to the last position seen: how fast the robot got on.
+    # The mean speed is larger by the sway of a walking trunk (the speed of a swaying tag).
+    velocity: float | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -97,6 +100,9 @@ class TrialSummary:
         else:
             out.append("speed: not measured (no stretch of the track long enough for the velocity window)")
         if self.distance is not None:
+            if self.velocity is not None:
+                out.append(f"velocity {self.velocity:.4f} m/s (distance over the time from the first to the last "
+                           "position seen)")
             out.append(f"distance {self.distance:.4f} m, heading {math.degrees(self.heading):.1f} deg, "
                        f"lateral drift {self.lateral_drift * 1000:+.1f} mm, "
                        f"turned {math.degrees(self.yaw_change):+.1f} deg")
@@ -174,11 +180,12 @@ def summarize(observations: Sequence[Observation], rows: Sequence[TrackRow], mod
     for o in observations:
         if o.status not in ("ok", "not found"):
             rejected[o.status] = rejected.get(o.status, 0) + 1
-    heading = distance = drift = yaw_change = None
+    heading = distance = drift = yaw_change = velocity = None
     if len(seen) >= 2:
         first, last = seen[0], seen[-1]
         dx, dy = last.x - first.x, last.y - first.y
         distance, heading = math.hypot(dx, dy), math.atan2(dy, dx)
+        velocity = distance / (last.t - first.t) if last.t > first.t else None
         facing = _initial_yaw(seen, window.width)
         drift = -dx * math.sin(facing) + dy * math.cos(facing)
         yaw_change = _wrap(_circular_mean([r.yaw for r in seen[-5:]]) - facing)
@@ -190,7 +197,7 @@ def summarize(observations: Sequence[Observation], rows: Sequence[TrackRow], mod
         speed_std=float(speeds.std(ddof=1)) if speeds.size > 1 else (0.0 if speeds.size else None),
         velocity_coverage=speeds.size / frames if frames else 0.0,
         heading=heading, distance=distance, lateral_drift=drift, yaw_change=yaw_change,
-        gaps=find_gaps(observations, window.max_gap), rejected=rejected)
+        gaps=find_gaps(observations, window.max_gap), rejected=rejected, velocity=velocity)
 
 
 def _initial_yaw(seen: Sequence[TrackRow], span: float) -> float:
