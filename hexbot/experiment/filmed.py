@@ -1,9 +1,10 @@
 """One trial on a backend that films its own walk (fake, sim): the run, then its film tracked and checked.
 
 The backend films the walk phase into a video with the truth of every frame beside it
-(hexbot.vision.film.Film). The tracker then measures the video exactly as `hexbot track` would,
-and the truth is measured the same way (the same velocity window over the same frames), so the
-two velocities differ only by what the camera and the tracker get wrong.
+(hexbot.vision.film.Film). The tracker then measures the video exactly as `hexbot track` would.
+The truth beside it is the simulator's (where the trunk went over the walk) on sim, and the
+film's own truth measured as the tracker measures (first to last frame in view) on fake, so the
+two velocities differ by what the camera and the tracker get wrong.
 
 Runs in a worker process when trials run in parallel: `run_filmed_trial` is a top-level function
 of picklable arguments, and it must be called in its process's main thread (run() installs the
