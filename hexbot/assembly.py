@@ -62,7 +62,9 @@ class Ports:
     imu: str | None = None  # None: the run has no IMU
     imu_body: str | None = None  # what moves an emulated IMU, told beside its figures (None: a real IMU)
     clock: Clock | None = None  # the run's clock, if not the machine's (the simulator's stepped clock)
-    device_clock: Callable[[], float] | None = None  # reads the IMU's device time on the run's clock, if it can
+    # The run's clock time at which the IMU's device clock read 0, when the backend knows it (the
+    # simulator's stepped MTi counts the world's time: 0.0); None for a device with a clock of its own.
+    imu_zero: float | None = None
 
 
 class Backend(Protocol):
@@ -254,7 +256,7 @@ class SimBackend:
             stack.callback(ours.close)  # before the simulator is stopped: its stepping thread sees the end
         servos, imu = simulator.devices
         # Stepped, the MTi emulator's clock is the world's (its SampleTimeFine starts at 0 with the world).
-        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, device_clock=self.clock.now if self.clock else None)
+        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, imu_zero=0.0 if self.clock else None)
 
     def on_phase(self, phase: str) -> None:
         # On the clock the simulator stamps its records with: the stepped clock, or the wall's.
@@ -336,8 +338,11 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
         if slow:
             warn(slow)
         imu = _open_imu(ports.imu, spec, stack) if ports.imu else None
-        stability = StabilityOverWalk(imu, ports.imu_body, ports.device_clock) if imu else None
-        log = _open_log(spec, robot, gait, ports.servos, imu, stack) if spec.log else None
+        device_time = None
+        if ports.clock is not None and ports.imu_zero is not None:
+            device_time = lambda: ports.clock.now() - ports.imu_zero  # noqa: E731
+        stability = StabilityOverWalk(imu, ports.imu_body, device_time) if imu else None
+        log = _open_log(spec, robot, gait, ports, imu, stack) if spec.log else None
         listeners = [listener for listener in (stability, backend.on_phase, on_phase) if listener is not None]
 
         def on_phase(phase: str) -> None:
@@ -355,15 +360,14 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
     summary.update(backend=spec.backend, port=ports.servos, robot=robot.source, bus=asdict(bus.stats))
     if stability:
         summary["imu"] = stability.summary()
-    outcome = RunOutcome(report, summary)
+    after = backend.after_run()  # before the log closes: what it adds (the simulator's truth) is logged too
+    summary.update(after.summary)
+    outcome = RunOutcome(report, summary, after.lines, film=after.film)
     if log:
         log.close(summary)
         if log.stats.error or log.stats.dropped:
             outcome.warnings.append(f"the log {spec.log} is incomplete: "
                                     f"{log.stats.error or f'{log.stats.dropped} records dropped'}")
-    after = backend.after_run()
-    summary.update(after.summary)
-    outcome.lines, outcome.film = after.lines, after.film
     return outcome
 
 
@@ -387,12 +391,13 @@ def _open_imu(port: str, spec: RunSpec, stack: ExitStack):
     return imu
 
 
-def _open_log(spec: RunSpec, robot: Robot, gait: Gait, port: str, imu, stack: ExitStack):
-    """The run's MCAP log (hexbot.telemetry); run() closes it with the run's summary."""
+def _open_log(spec: RunSpec, robot: Robot, gait: Gait, ports: Ports, imu, stack: ExitStack):
+    """The run's MCAP log (hexbot.telemetry) on the run's clock; run() closes it with the run's summary."""
     from hexbot.telemetry.writer import open_run_log
 
-    log = open_run_log(spec.log, robot, spec.gait, gait, spec.model, rate_hz=spec.rate,
-                       duration_s=spec.duration, backend=spec.backend, port=port)
+    log = open_run_log(spec.log, robot, spec.gait, gait, spec.model, clock_now=ports.clock.now() if ports.clock else None,
+                       imu_zero=ports.imu_zero, rate_hz=spec.rate, duration_s=spec.duration, backend=spec.backend,
+                       port=ports.servos)
     # A run ended by an exception still leaves a closed, indexed log (without a run report).
     stack.push(lambda exc_type, *_: log.close() if exc_type else None)
     if imu:
@@ -407,31 +412,31 @@ class StabilityOverWalk:
     the indicators are computed in finish(), after the run.
     """
 
-    def __init__(self, imu, body: str | None = None, device_clock: Callable[[], float] | None = None):
+    def __init__(self, imu, body: str | None = None, device_time: Callable[[], float] | None = None):
         from hexbot.imu.stability import StabilityRecorder
 
         self.imu = imu
         self.recorder = StabilityRecorder(imu)
         self.body = body  # what moves an emulated IMU, told beside its figures (None: a real IMU)
-        # A run clock that reads the MTi's own time (the simulator's stepped clock: its MTi counts
-        # the world's time). With it the walk's samples are chosen by their device time, not by
-        # when they arrived, so a stepped run keeps exactly the same samples every time.
-        self.device_clock = device_clock
+        # The MTi's own time read off the run's clock, where the backend knows how (the simulator's
+        # stepped MTi counts the world's time). With it the walk's samples are chosen by their
+        # device time, not by when they arrived, so a stepped run keeps exactly the same samples.
+        self.device_time = device_time
         self.window: list[float] = []
         self.result = None
 
     def __call__(self, phase: str) -> None:
         if phase == "gait":
             self.recorder.start()
-        if self.device_clock is not None:
-            self.window.append(self.device_clock())
+        if self.device_time is not None:
+            self.window.append(self.device_time())
         elif phase != "gait" and self.recorder.running:
             self.recorder.halt()
 
     def finish(self) -> None:
         if not self.recorder.running:
             return
-        if self.device_clock is None:
+        if self.device_time is None:
             self.result = self.recorder.stop()
         elif len(self.window) == 2:
             self.recorder.wait_for_time(self.window[1], timeout=2.0)  # the walk's last samples, still on the way

@@ -121,3 +121,15 @@ def report_tag_height(video: Path) -> float:
     from hexbot.vision.synthetic import read_truth
 
     return float(np.median([row["height"] for row in read_truth(f"{video}.truth.csv")]))
+
+
+def test_a_fast_runs_log_puts_the_imu_and_the_ticks_on_one_simulated_timeline(tmp_path):
+    from hexbot.telemetry.reader import read_log
+    from hexbot.telemetry.summary import walk_imu_samples
+
+    log = tmp_path / "run.mcap"
+    report = run_sim(tmp_path, "logged", "--fast", "--duration", "2", "--log", str(log))
+    walk = walk_imu_samples(read_log(log))
+    # The ticks are stamped on the world's clock and so are the MTi's samples: the walk's 2 s hold
+    # its 100 Hz samples, as the run's own recorder counted them.
+    assert abs(len(walk) - report["imu"]["samples"]) <= 2

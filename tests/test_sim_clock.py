@@ -79,7 +79,7 @@ def stepped_run(tmp_path, duration=1.0, mounting=None):
         with Ax12Bus(simulated.devices[0], robot.baudrate, names=robot.servo_names) as bus, \
                 XsensMTi(simulated.devices[1], 115_200, queue_size=None) as imu:
             imu.connect(rate_hz=100)
-            stability = StabilityOverWalk(imu, device_clock=clock.now)
+            stability = StabilityOverWalk(imu, device_time=clock.now)
 
             def on_phase(phase):
                 phases[phase] = clock.now()

@@ -94,14 +94,16 @@ class ImuMessages:
     """IMU samples (hexbot.imu.sample.ImuSample) as /imu and /imu/free_acceleration.
 
     Stamps come from the device clock (SampleTimeFine), put on the log's time base by the offset
-    seen at the first sample; the MCAP sequence number is the device's PacketCounter, so lost
-    samples show as gaps. Samples go to the log in batches, so the offset may be late by up to
-    one batch (a tick): the spacing of the stamps is the device's, exactly.
+    seen at the first sample, or known beforehand (`device_zero`); the MCAP sequence number is the
+    device's PacketCounter, so lost samples show as gaps. Samples go to the log in batches, so a
+    seen offset may be late by up to one batch (a tick): the spacing of the stamps is the
+    device's, exactly.
     """
 
-    def __init__(self, time_base: TimeBase):
+    def __init__(self, time_base: TimeBase, device_zero: float | None = None):
         self.time_base = time_base
-        self.offset_ns: int | None = None
+        # Where the device's clock reads 0 on the run's clock, if the run knows (a simulated MTi).
+        self.offset_ns: int | None = None if device_zero is None else time_base.ns(device_zero)
 
     def __call__(self, sample) -> list[Message]:
         if sample.time is None:

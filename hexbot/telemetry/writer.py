@@ -72,9 +72,10 @@ class TelemetryLog:
     def __init__(self, path: str | Path, metadata: dict[str, str], *,
                  converters: dict[type, ConverterFactory] | None = None, attachments: dict[str, bytes] | None = None,
                  flush_interval: float = FLUSH_INTERVAL, pending_limit: int = PENDING_LIMIT, fsync: bool = True,
-                 never_wait: bool = True):
+                 never_wait: bool = True, clock_now: float | None = None, imu_zero: float | None = None):
         self.path = Path(path)
-        self.time_base = TimeBase.now()
+        # The log's time base is the run's clock: the machine's, or a simulated one read now.
+        self.time_base = TimeBase.now() if clock_now is None else TimeBase(time.time_ns(), clock_now)
         self.stats = LogStats()
         try:
             self.path.open("wb").close()  # a path that cannot be written is told now, in one line
@@ -82,7 +83,7 @@ class TelemetryLog:
             raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
         from hexbot.imu.sample import ImuSample
 
-        factories = {ImuSample: messages.ImuMessages, **(converters or {})}
+        factories = {ImuSample: partial(messages.ImuMessages, device_zero=imu_zero), **(converters or {})}
         # Its own session: a Ctrl-C at the terminal goes to the run, which closes the log itself.
         self._process = subprocess.Popen([sys.executable, "-c", "from hexbot.telemetry.writer import serve; serve()"],
                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
@@ -371,8 +372,12 @@ def _sha256(path: Path) -> str | None:
         return None
 
 
-def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **run) -> TelemetryLog:
-    """A TelemetryLog for `hexbot run`: the run's metadata, the robot file attached, ticks understood."""
+def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, *, clock_now: float | None = None,
+                 imu_zero: float | None = None, **run) -> TelemetryLog:
+    """A TelemetryLog for `hexbot run`: the run's metadata, the robot file attached, ticks understood.
+
+    clock_now: the run's clock now, if it is not the machine's (a simulated clock); imu_zero: the
+    run's clock time at which the IMU's device clock read 0, if known (else the first sample sets it)."""
     attachments = {}
     try:
         attachments[Path(robot.source).name] = Path(robot.source).read_bytes()
@@ -381,7 +386,8 @@ def open_run_log(path: str | Path, robot, gait_name: str, gait, model=None, **ru
     from hexbot.runtime import TickRecord
 
     return TelemetryLog(path, run_metadata(robot, gait_name, gait, model, **run), attachments=attachments,
-                        converters={TickRecord: partial(messages.TickMessages, robot)})
+                        converters={TickRecord: partial(messages.TickMessages, robot)}, clock_now=clock_now,
+                        imu_zero=imu_zero)
 
 
 def write_track_log(path: str | Path, result, config, **run) -> LogStats:
