@@ -133,3 +133,23 @@ def test_a_fast_runs_log_puts_the_imu_and_the_ticks_on_one_simulated_timeline(tm
     # The ticks are stamped on the world's clock and so are the MTi's samples: the walk's 2 s hold
     # its 100 Hz samples, as the run's own recorder counted them.
     assert abs(len(walk) - report["imu"]["samples"]) <= 2
+
+
+def test_a_servo_fault_stops_a_sim_run_safely_and_names_the_servo(tmp_path):
+    report = tmp_path / "fault.json"
+    result = hexbot("run", "--backend", "sim", "--fast", "--duration", "4", "--fault", "silent:7@3",
+                    "--report", str(report))
+    assert result.returncode == 1, result.stderr
+    summary = json.loads(report.read_text())
+    assert summary["failed"] and "servo 7" in summary["ended"]
+    # The silent servo cannot confirm its torque is off, and the report says so; the others did.
+    assert summary["torque_unconfirmed"] == [7]
+    assert "TORQUE NOT CONFIRMED OFF on servos [7]" in result.stdout
+
+
+def test_a_sim_robot_mounted_off_its_description_is_driven_through_that_mounting(tmp_path):
+    # Servo 15 (middle_left.femur) 40 ticks off and servo 5 mirrored: the runtime, believing the
+    # file, drives those joints wrongly, and the simulated robot walks (or not) accordingly.
+    straight = run_sim(tmp_path, "straight", "--fast", "--duration", "2")
+    mounted = run_sim(tmp_path, "mounted", "--fast", "--duration", "2", "--mounting", "15:+40,5:mirrored")
+    assert mounted["sim"]["truth"] != straight["sim"]["truth"]

@@ -23,7 +23,8 @@ from hexbot.hardware.ax12_joints import Ax12Joints
 from hexbot.robot import load_robot
 from hexbot.runtime import Runtime
 from hexbot.sim.clock import SteppedClock
-from hexbot.sim.recording import TruthRow, load_frames, read_truth_rows, walk_truth
+from hexbot.sim.recording import load_frames, read_truth_rows, walk_truth
+from hexbot.sim.world import BodyTruth
 from hexbot.sim.serve import Recorder, SimulatedRobot
 
 DT = 0.002
@@ -61,7 +62,7 @@ class KinematicWorld:
         return self.body.reading(self.time)
 
     def truth(self):
-        return types.SimpleNamespace(x=0.1 * self.time, y=0.0, z=0.1, roll=0.0, pitch=0.0, yaw=0.0, fallen=False)
+        return BodyTruth(self.time, 0.1 * self.time, 0.0, 0.1, 0.0, 0.0, 0.0, False)
 
     def qpos(self):
         return np.array([0.1 * self.time])
@@ -147,7 +148,7 @@ def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_
 
 def test_walk_truth_counts_falls_during_the_walk_not_lying_before_or_after_it():
     def rows(down):
-        return [TruthRow(t, 0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0, fallen) for t, fallen in enumerate(down)]
+        return [BodyTruth(t, 0.1 * t, 0.0, 0.1, 0.0, 0.0, 0.0, fallen) for t, fallen in enumerate(down)]
 
     # Lying (and flickering on the floor) before the walk, a fall in it, sitting down after it.
     truth = walk_truth(rows([True, False, True, False, False, True, False, False, True]), 3.0, 7.0)

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hexbot.errors import HexbotError
-from hexbot.vision.film import Film
+from hexbot.vision.film import CODECS, Film, check_video_option
 
 if TYPE_CHECKING:
     from hexbot.vision.intrinsics import CameraCalibration
@@ -32,7 +32,6 @@ TAG_ID, TAG_SIZE = 0, 0.08  # the tag's id and black-square side, m
 TAG_ABOVE_BODY = 0.03  # m from the body origin (the coxa axes' plane) up to the tag on the top plate
 FPS = 30.0
 DEFAULT_CAMERA = (1280, 720, 1000.0)  # width, height, focal length in px (about 65 deg across)
-CODECS = {".mp4": "mp4v", ".avi": "FFV1", ".mkv": "FFV1"}  # FFV1: lossless; mp4v: what most players read
 
 
 def camera_mount():
@@ -80,12 +79,7 @@ class RunVideo:
     @classmethod
     def prepare(cls, path: Path | None, camera: Path | None) -> RunVideo:
         """Check the options before anything moves; one-line HexbotErrors for what a user can fix."""
-        if path is None:
-            raise HexbotError("--camera applies to --video only")
-        if path.suffix.lower() not in CODECS:
-            raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
-        if not path.parent.is_dir():
-            raise HexbotError(f"--video {path}: no such directory {path.parent}")
+        path = check_video_option(path, camera)
         from hexbot.vision.intrinsics import CameraCalibration, load_calibration  # OpenCV: before the run
 
         if camera is not None:

@@ -1,13 +1,14 @@
 """What the simulator writes down about a run, and the truth of its walk read back from it.
 
 The simulator process records, on the run's clock (time.monotonic in real time, the simulated
-time with --fast), the trunk's pose at `TRUTH_RATE` Hz into a CSV that grows while it runs, and
+time with --fast), the trunk's pose (hexbot.sim.world.BodyTruth) at `TRUTH_RATE` Hz into a CSV that grows while it runs, and
 the whole state (MuJoCo's qpos) at the video's frame rate, saved when it stops, for rendering
 the walk afterwards. The run knows when its walk began and ended on the same clock, so
 `walk_truth` gives the simulator's ground truth over exactly the walk phase: what the camera and
 the IMU are measured against.
 
-No MuJoCo here: the run's side reads these files without loading the simulator.
+No MuJoCo here (hexbot.sim.world imports it only to build a world): the run's side reads these
+files without loading the simulator.
 """
 
 from __future__ import annotations
@@ -19,25 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from hexbot.sim.world import BodyTruth
+
 TRUTH_RATE = 100.0  # Hz
-FALLEN_TILT = math.radians(45.0)
 
 
-@dataclass(frozen=True)
-class TruthRow:
-    """The trunk at time t (the run's clock): position (m), z-y-x angles (rad), fallen or not."""
-
-    t: float
-    x: float
-    y: float
-    z: float
-    roll: float
-    pitch: float
-    yaw: float
-    fallen: bool
-
-
-TRUTH_FIELDS = tuple(f.name for f in fields(TruthRow))
+TRUTH_FIELDS = tuple(f.name for f in fields(BodyTruth))
 
 
 class TruthWriter:
@@ -49,7 +37,7 @@ class TruthWriter:
         self._writer = csv.writer(self._file)
         self._writer.writerow(TRUTH_FIELDS)
 
-    def write(self, row: TruthRow) -> None:
+    def write(self, row: BodyTruth) -> None:
         self._writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) for v in
                                (row.t, row.x, row.y, row.z, row.roll, row.pitch, row.yaw, row.fallen)])
 
@@ -57,9 +45,10 @@ class TruthWriter:
         self._file.close()
 
 
-def read_truth_rows(path: Path | str) -> list[TruthRow]:
+def read_truth_rows(path: Path | str) -> list[BodyTruth]:
+    """The truth CSV read back, a BodyTruth a row (t on the run's clock)."""
     with Path(path).open(newline="") as f:
-        return [TruthRow(*(float(r[k]) for k in TRUTH_FIELDS[:-1]), bool(int(r["fallen"]))) for r in csv.DictReader(f)]
+        return [BodyTruth(*(float(r[k]) for k in TRUTH_FIELDS[:-1]), bool(int(r["fallen"]))) for r in csv.DictReader(f)]
 
 
 def save_frames(path: Path | str, times: list[float], qpos: list[np.ndarray]) -> None:
@@ -92,7 +81,7 @@ class WalkTruth:
                 f"heading {self.heading_deg:+.1f} deg, yaw drift {self.yaw_drift_deg:+.1f} deg{fell}")
 
 
-def walk_truth(rows: list[TruthRow], start: float, end: float) -> WalkTruth:
+def walk_truth(rows: list[BodyTruth], start: float, end: float) -> WalkTruth:
     """The truth between the run-clock times `start` and `end` (the walk phase)."""
     t = np.array([r.t for r in rows])
     yaw = np.unwrap([r.yaw for r in rows])

@@ -49,10 +49,9 @@ from pathlib import Path
 import numpy as np
 
 from hexbot.errors import HexbotError
-from hexbot.fakes.run_video import CODECS
 from hexbot.sim import import_mujoco
 from hexbot.sim.model import TAG_ID, TAG_SIZE
-from hexbot.vision.film import Film
+from hexbot.vision.film import CODECS, Film
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.vision.synthetic import BodyPose, CameraMount, tag_corners_local
 

@@ -14,10 +14,8 @@ import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from hexbot.errors import HexbotError
-from hexbot.fakes.run_video import CODECS
 from hexbot.robot import Robot
-from hexbot.vision.film import Film
+from hexbot.vision.film import Film, check_video_option
 
 
 @dataclass(frozen=True)
@@ -30,12 +28,7 @@ class SimVideo:
 
     @classmethod
     def prepare(cls, path: Path | None, camera: Path | None) -> SimVideo:
-        if path is None:
-            raise HexbotError("--camera applies to --video only")
-        if path.suffix.lower() not in CODECS:
-            raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
-        if not path.parent.is_dir():
-            raise HexbotError(f"--video {path}: no such directory {path.parent}")
+        path = check_video_option(path, camera)
         if camera is not None:
             from hexbot.vision.intrinsics import load_calibration
 

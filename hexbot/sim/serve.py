@@ -28,12 +28,13 @@ import socket
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from hexbot.fakes.mounting import Mounting
 from hexbot.fakes.plant import JointState
 from hexbot.robot import Robot
-from hexbot.sim.recording import TRUTH_RATE, TruthRow, TruthWriter, save_frames
+from hexbot.sim.recording import TRUTH_RATE, TruthWriter, save_frames
 
 REAL_TIME_STEP = 0.001  # s between the physics thread's catch-ups with the wall clock
 
@@ -95,8 +96,7 @@ class Recorder:
     def record(self, world, sim_t: float, run_t: float) -> None:
         """Record what is due at `sim_t` (the world stands there), stamped `run_t`."""
         if self.truth and sim_t >= self._next_truth:
-            b = world.truth()
-            self.truth.write(TruthRow(run_t, b.x, b.y, b.z, b.roll, b.pitch, b.yaw, b.fallen))
+            self.truth.write(replace(world.truth(), t=run_t))
             self._next_truth = _next_on_grid(sim_t, 1.0 / TRUTH_RATE)
         if self.frames_path and sim_t >= self._next_frame:
             self.times.append(run_t)

@@ -11,6 +11,21 @@ import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
+from hexbot.errors import HexbotError
+
+CODECS = {".mp4": "mp4v", ".avi": "FFV1", ".mkv": "FFV1"}  # FFV1: lossless; mp4v: what most players read
+
+
+def check_video_option(path: Path | None, camera: Path | None) -> Path:
+    """`hexbot run --video PATH [--camera FILE]` checked before anything moves: the path to write."""
+    if path is None:
+        raise HexbotError("--camera applies to --video only")
+    if path.suffix.lower() not in CODECS:
+        raise HexbotError(f"--video {path}: use a .mp4, .avi or .mkv file")
+    if not path.parent.is_dir():
+        raise HexbotError(f"--video {path}: no such directory {path.parent}")
+    return path
+
 
 @dataclass(frozen=True)
 class Film:
