@@ -13,6 +13,7 @@ start or gait phase early; the stop phase always runs, and torque is disabled on
 
 from __future__ import annotations
 
+import gc
 import math
 import resource
 import signal
@@ -270,6 +271,11 @@ class Runtime:
         # to the interpreter's switch interval (5 ms) for the GIL. 0.5 ms keeps jitter low.
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(switch_interval, GIL_SWITCH_INTERVAL))
+        # What the process holds by now (numpy, torch, MuJoCo, the drivers) lives for the whole
+        # run; a full collection walking it takes tens of ms (33 ms with MuJoCo imported, ~75 ms
+        # with torch), a tick or more. Out of the collector's reach while the loop runs.
+        gc.collect()
+        gc.freeze()
         try:
             if self.stop_reason is None:
                 self._enable_torque(present)
@@ -280,6 +286,7 @@ class Runtime:
             report.ended, report.failed = f"error: {e}", True
         finally:
             sys.setswitchinterval(switch_interval)
+            gc.unfreeze()
             report.torque_unconfirmed = self.hardware.disable_torque()
             report.torque_off = not report.torque_unconfirmed
             report.cpu_s = round(time.process_time() - cpu0, 3)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 import subprocess
 import sys
 
@@ -159,4 +158,3 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
     angles = gait.angles(0.02)
     assert angles.shape == (18,) and np.isfinite(angles).all()
     assert gait.period == pytest.approx(0.94)
-    assert gc.get_freeze_count() > 0  # torch's objects out of the collector's reach (its pauses miss ticks)

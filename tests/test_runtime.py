@@ -105,6 +105,23 @@ def test_run_walks_for_the_duration_then_sits_and_disables_torque():
     assert (report.max_temperature_c, report.min_voltage_v) == (35.0, 12.0)
 
 
+def test_the_loop_runs_with_what_the_process_holds_out_of_the_collectors_reach():
+    # A full collection of torch's or MuJoCo's objects takes a tick or more: not while the loop runs.
+    import gc
+
+    frozen = []
+
+    class WatchedGait(SwayGait):
+        def angles(self, t):
+            frozen.append(gc.get_freeze_count())
+            return super().angles(t)
+
+    runtime, _, _ = make(gait=WatchedGait())
+    runtime.run(duration=0.2)
+    assert frozen and min(frozen) > 0
+    assert gc.get_freeze_count() == 0  # handed back once the run is over
+
+
 def test_stop_request_ends_the_gait_and_still_sits_down():
     runtime, hardware, clock = make()
     gait = runtime.gait

@@ -27,7 +27,6 @@ reason, before any motor moves. `CpgGait` steps the model at whatever rate the r
 """
 
 # No "from __future__ import annotations" here: TorchScript reads the class annotations below.
-import gc
 import json
 import warnings
 from pathlib import Path
@@ -165,11 +164,8 @@ class CpgGait:
         self._state = model.initial_state()
         self._step(max(1, int(model.warmup_steps)))
         self._steps_done = 0
-        # torch brings ~160k long-lived Python objects; one full garbage collection of them takes
-        # ~75 ms here, four 50 Hz ticks (measured: 4 missed deadlines a minute). Everything
-        # allocated so far lives for the whole run: move it out of the collector's reach.
-        gc.collect()
-        gc.freeze()
+        # torch brings ~160k long-lived Python objects, whose full collection takes ~75 ms: the
+        # runtime moves them out of the collector's reach before its loop starts (Runtime.run).
 
     def angles(self, t: float) -> np.ndarray:
         """Joint angles (18,) in radians at time t since the gait began."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import gc
 import math
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -40,8 +41,14 @@ REAL_TIME_STEP = 0.001  # s between the physics thread's catch-ups with the wall
 
 
 class LockedWorld:
-    """The world as the emulators see it: every call under one lock, servo angles through the
-    mounting (a servo mounted off the description moves its joint by another angle)."""
+    """The world as the emulators see it, servo angles through the mounting (a servo mounted off
+    the description moves its joint by another angle).
+
+    The MTi's readings and the physics' steps take one lock. The servos' reads and writes do not:
+    the host times a servo's reply out after 4 ms, and a real-time physics chunk can hold the lock
+    that long. What they touch is a few numpy scalars, each read or written whole under the GIL;
+    a read between a step's updates gives one step's value or the next's, as a real servo samples
+    its potentiometer whenever it is asked. On the stepped clock no step runs while they do."""
 
     def __init__(self, world, design: Robot, mounting: Mounting):
         self.world, self.lock, self.mounting = world, threading.Lock(), mounting
@@ -58,12 +65,10 @@ class LockedWorld:
 
     # The servo emulator's Plant (hexbot.fakes.plant).
     def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, **registers) -> None:
-        with self.lock:
-            self.world.command(servo_id, self._as_designed(servo_id, goal), speed, torque_on, now, **registers)
+        self.world.command(servo_id, self._as_designed(servo_id, goal), speed, torque_on, now, **registers)
 
     def state(self, servo_id: int, now: float) -> JointState:
-        with self.lock:
-            state = self.world.state(servo_id, now)
+        state = self.world.state(servo_id, now)
         # A mirrored servo turns (and feels its load) the other way round.
         sign = self.mounting.servos[servo_id].direction * self._design[servo_id].direction
         return state._replace(position=self._as_mounted(servo_id, state.position), velocity=sign * state.velocity,
@@ -151,6 +156,9 @@ class SimulatedRobot:
         # walk: long enough for a servo read to time out. Nothing made so far is garbage.
         gc.collect()
         gc.freeze()
+        # The emulators' threads wait for the GIL while physics steps: hand it over within 0.5 ms,
+        # not Python's default 5 ms, or a servo read can outwait its 4 ms timeout.
+        sys.setswitchinterval(0.0001)
         self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
         self.servos.start()
         self.imu.start()
@@ -188,6 +196,10 @@ class SimulatedRobot:
                 recorder.record(world, world.time, self.run_time(world.time))
             if self.channel:
                 self.imu.service(world.time)
+            else:
+                # Let a servo read waiting for the lock in: catching up with the wall clock, this
+                # thread would otherwise take the lock straight back, chunk after chunk.
+                time.sleep(0)
         return world.time
 
     def _serve_stepped(self) -> None:
