@@ -203,3 +203,31 @@ def test_a_hardware_experiment_tracks_the_camera_live_over_the_walk_and_asks_the
     with open(t["files"]["track"]) as f:
         times = [float(line.split(",")[0]) for line in f.readlines()[1:]]
     assert start <= times[0] < start + 0.1 and end - 0.1 < times[-1] <= end
+
+
+# ---------------------------------------------------------------------------------------------
+# On the simulated robot
+
+
+def test_the_simulated_robot_runs_the_protocol_against_the_simulators_truth(tmp_path):
+    import math
+
+    from hexbot.vision.intrinsics import CameraCalibration
+
+    camera = tmp_path / "sim_small.yaml"  # the simulator's default view (40 deg vertical), smaller
+    CameraCalibration.ideal(960, 540, 270 / math.tan(math.radians(20)), "small").save(camera)
+    out = tmp_path / "exp"
+    result = hexbot("experiment", "--backend", "sim", "--fast", "--gaits", "ik,cpg", "--trials", "1", "--duration", "2",
+                    "--camera", str(camera), "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("Table 1 on the sim backend, simulated clock")
+    assert "the MuJoCo trunk's own motion" in result.stdout
+    report = json.loads((out / "experiment.json").read_text())
+    for t in report["trials"]:
+        assert t["status"] == "ok", t
+        truth = t["sim"]["truth"]
+        assert t["truth_velocity"] == truth["velocity_mps"] and truth["falls"] == 0
+        assert t["velocity"] == pytest.approx(truth["velocity_mps"], rel=0.02)
+        assert t["imu_samples"] >= 200
+    for figure in ("paths.png", "speed.png", "imu.png"):
+        assert (out / figure).stat().st_size > 10_000

@@ -156,3 +156,11 @@ def test_walk_truth_counts_falls_during_the_walk_not_lying_before_or_after_it():
     assert truth.heading_deg == pytest.approx(0.0) and truth.yaw_drift_deg == 0.0
     assert walk_truth(rows([True, True, False, True]), 1.0, 3.0).falls == 2  # began down, then went down again
     assert walk_truth(rows([True, False, False, True]), 1.0, 2.0).falls == 0
+
+
+def test_walk_truth_gives_the_trunks_true_tilt_variances_over_the_walk():
+    rows = [BodyTruth(t, 0.0, 0.0, 0.1, 0.02 * (-1) ** t, 0.01 * (-1) ** t if t < 4 else 0.5, 0.0, False)
+            for t in range(6)]
+    truth = walk_truth(rows, 0.0, 3.0)  # (0, 3]: rows 1, 2, 3; row 4's pitch of 0.5 is after the walk
+    assert truth.roll_var == pytest.approx(0.02 ** 2 * 8 / 9)  # -0.02, 0.02, -0.02 about their mean
+    assert truth.pitch_var == pytest.approx(0.01 ** 2 * 8 / 9)

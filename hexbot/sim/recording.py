@@ -71,9 +71,11 @@ class WalkTruth:
     heading_deg: float  # direction of travel, from the robot's heading at the walk's start (0 = straight ahead)
     yaw_drift_deg: float  # change of the robot's heading over the walk
     falls: int  # times the trunk went down during the walk (touched the floor or tilted > 45 deg)
+    pitch_var: float  # rad^2, the trunk's true pitch over the walk, beside the IMU's (which adds its own error)
+    roll_var: float  # rad^2
 
     def to_dict(self) -> dict:
-        return {k: round(v, 5) if isinstance(v, float) else v for k, v in asdict(self).items()}
+        return {k: float(f"{v:.6g}") if isinstance(v, float) else v for k, v in asdict(self).items()}
 
     def line(self) -> str:
         fell = f", fell {self.falls} time{'s' if self.falls != 1 else ''}" if self.falls else ", no fall"
@@ -96,5 +98,8 @@ def walk_truth(rows: list[BodyTruth], start: float, end: float) -> WalkTruth:
     down = [r.fallen for r in rows if start <= r.t <= end]
     falls = int(bool(down) and down[0]) + sum(1 for before, after in zip(down, down[1:]) if after and not before)
     walk_s = end - start
+    walking = [r for r in rows if start < r.t <= end]
+    pitch_var, roll_var = (float(np.var([getattr(r, k) for r in walking])) if walking else 0.0 for k in ("pitch", "roll"))
     return WalkTruth(walk_s, distance, distance / walk_s if walk_s > 0 else 0.0,
-                     math.degrees(math.remainder(travel - yaw0, math.tau)), math.degrees(yaw1 - yaw0), falls)
+                     math.degrees(math.remainder(travel - yaw0, math.tau)), math.degrees(yaw1 - yaw0), falls,
+                     pitch_var, roll_var)
