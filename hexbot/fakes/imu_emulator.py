@@ -19,9 +19,9 @@ exercise skipping unknown outputs), baud-rate changes, and the device clock befo
 measurement: SampleTimeFine reads `start_ticks` when measurement first starts (so a test can put
 the daily wrap where it wants) and runs on from there.
 
-Readings come from a plant (`BodyPlant`). The servo plant (hexbot.fakes.plant) does not yet
-expose body motion, so the default is `StandingBody`: a body standing still under gravity,
-with small noise and an optional sway synchronised with the gait.
+Readings come from a plant (`BodyPlant`): by default `StandingBody`, a body standing still under
+gravity, with small noise and an optional sway synchronised with the gait (the fake robot's); the
+simulated robot's trunk (hexbot.sim.world.SimWorld) on `--backend sim`.
 
 Faults (`Faults`) hit streamed MTData2 frames only, so start-up stays deterministic; at most one
 per frame. `hexbot emulate imu` (hexbot/cli/emulate.py) serves it until SIGINT/SIGTERM, printing
