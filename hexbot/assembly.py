@@ -345,12 +345,12 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
         log = _open_log(spec, robot, gait, ports, imu, stack) if spec.log else None
         listeners = [listener for listener in (stability, backend.on_phase, on_phase) if listener is not None]
 
-        def on_phase(phase: str) -> None:
+        def tell_phase(phase: str) -> None:
             for listener in listeners:
                 listener(phase)
 
         runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate), clock=ports.clock,
-                          on_phase=on_phase, on_tick=log.put if log else None)
+                          on_phase=tell_phase, on_tick=log.put if log else None)
         with stop_on_signals(runtime):
             report = runtime.run(spec.duration, gait_name=spec.gait)
         if stability:
