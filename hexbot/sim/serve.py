@@ -156,9 +156,11 @@ class SimulatedRobot:
         # walk: long enough for a servo read to time out. Nothing made so far is garbage.
         gc.collect()
         gc.freeze()
-        # The emulators' threads wait for the GIL while physics steps: hand it over within 0.5 ms,
-        # not Python's default 5 ms, or a servo read can outwait its 4 ms timeout.
-        sys.setswitchinterval(0.0001)
+        if not self.channel:
+            # In real time the emulators' threads wait for the GIL while physics steps: hand it
+            # over within 0.1 ms, not Python's default 5 ms, or a servo read can outwait its 4 ms
+            # timeout. (Stepped, the physics runs only while the servos are quiet.)
+            sys.setswitchinterval(0.0001)
         self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
         self.servos.start()
         self.imu.start()
