@@ -20,48 +20,22 @@ from pathlib import Path
 
 import numpy as np
 
-from hexbot.errors import HexbotError
 from hexbot.experiment.protocol import FELL, OK, TrialResult
+from hexbot.telemetry.plots import pyplot, save_figure
 
 
 def plot_experiment(result, out: Path) -> list[Path]:
     """Write the figures the trials have data for into `out`; returns the files written."""
-    plt = _pyplot()
+    plt = pyplot("the experiment's figures need matplotlib (or pass --no-plots)")
     by_gait = {g: [t for t in result.trials if t.gait == g and t.status in (OK, FELL) and t.files]
                for g in result.spec.gaits}
     window = result.spec.window
     written = []
     for name, draw in (("paths.png", _paths_figure), ("speed.png", _speed_figure), ("imu.png", _imu_figure)):
         fig = draw(plt, by_gait, window)
-        if fig is None:
-            continue
-        path = out / name
-        try:
-            fig.savefig(path, bbox_inches="tight")
-        except OSError as e:
-            raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
-        finally:
-            plt.close(fig)
-        written.append(path)
+        if fig is not None:
+            written.append(save_figure(plt, fig, out / name))
     return written
-
-
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")  # no display on the robot's computer
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise HexbotError("the experiment's figures need matplotlib: pip install 'hexbot[plot]' "
-                          "(or pass --no-plots)") from None
-    plt.rcParams.update({"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
-                         "figure.dpi": 150, "axes.spines.top": False, "axes.spines.right": False})
-    return plt
-
-
-# ---------------------------------------------------------------------------------------------
-# The trials' files
 
 
 def read_track(path: Path) -> dict[str, np.ndarray] | None:

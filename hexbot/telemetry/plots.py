@@ -43,17 +43,35 @@ class Joints:
         return values
 
 
-def plot_log(log: RunLog, out: Path, window: float = 4.0) -> list[Path]:
-    """Write every figure the log has data for into `out`; returns the files written."""
+def pyplot(missing: str):
+    """matplotlib's pyplot drawing to files, in the project's figure style; `missing` is the
+    one-line error's start when matplotlib is not installed (e.g. "hexbot plot needs matplotlib")."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")  # no display on the robot's computer
         import matplotlib.pyplot as plt
     except ImportError:
-        raise HexbotError("hexbot plot needs matplotlib: pip install 'hexbot[plot]' (or pip install matplotlib)") from None
+        raise HexbotError(f"{missing}: pip install 'hexbot[plot]' (or pip install matplotlib)") from None
     plt.rcParams.update({"font.size": 9, "axes.titlesize": 10, "axes.labelsize": 9, "legend.fontsize": 8,
                          "figure.dpi": 150, "axes.spines.top": False, "axes.spines.right": False})
+    return plt
+
+
+def save_figure(plt, fig, path: Path) -> Path:
+    """Write the figure and close it; a path that cannot be written is a one-line error."""
+    try:
+        fig.savefig(path, bbox_inches="tight")
+    except OSError as e:
+        raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
+    finally:
+        plt.close(fig)
+    return path
+
+
+def plot_log(log: RunLog, out: Path, window: float = 4.0) -> list[Path]:
+    """Write every figure the log has data for into `out`; returns the files written."""
+    plt = pyplot("hexbot plot needs matplotlib")
     origin, phases = _walk_origin(log)
     written = []
     joints = _joints(log, origin)
@@ -70,15 +88,7 @@ def plot_log(log: RunLog, out: Path, window: float = 4.0) -> list[Path]:
     if not figures:
         raise HexbotError(f"{log.path}: no messages to draw (channels: {', '.join(sorted(log.counts)) or 'none'})")
     for name, draw in figures:
-        fig = draw()
-        path = out / name
-        try:
-            fig.savefig(path, bbox_inches="tight")
-        except OSError as e:
-            raise HexbotError(f"{path}: cannot write it ({e.strerror or e})") from None
-        finally:
-            plt.close(fig)
-        written.append(path)
+        written.append(save_figure(plt, draw(), out / name))
     return written
 
 
