@@ -119,6 +119,16 @@ class HardwareBackend:
         return AfterRun()
 
 
+def _check_emulated(spec: RunSpec) -> None:
+    """What a backend of emulated devices (fake, sim) refuses before anything starts, in one line."""
+    if spec.port or spec.imu_port:
+        raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
+    from hexbot.fakes.servos.faults import parse_fault
+
+    for fault in spec.faults:
+        parse_fault(fault)
+
+
 def _refuse_sim_options(spec: RunSpec, backend: str) -> None:
     if spec.fast or spec.seed:
         raise HexbotError(f"--fast and --seed drive the simulated robot: they need --backend sim, not {backend}")
@@ -135,12 +145,7 @@ class FakeBackend:
     name = "fake"
 
     def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
-        if spec.port or spec.imu_port:
-            raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
-        from hexbot.fakes.servos.faults import parse_fault
-
-        for fault in spec.faults:
-            parse_fault(fault)  # a bad spec is told here, in one line, before anything starts
+        _check_emulated(spec)
         _refuse_sim_options(spec, "fake")
         self.spec = spec
         self.gait = gait
@@ -192,23 +197,17 @@ class SimBackend:
     and, with --video, renders the walk from the states it recorded."""
 
     name = "sim"
-    FPS = 25.0  # the paper's camera rate
 
     def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
         import tempfile
 
         from hexbot.sim import import_mujoco
 
-        if spec.port or spec.imu_port:
-            raise HexbotError("--port and --imu-port name the real robot's devices: they need --backend hardware")
+        _check_emulated(spec)
         import_mujoco()  # a missing sim extra is one line, before anything starts
         if robot.mass is None:
             raise HexbotError(f"{robot.source}: --backend sim needs the robot's masses: add a [mass] section "
                               "(see calibration/phantomx.toml)")
-        from hexbot.fakes.servos.faults import parse_fault
-
-        for fault in spec.faults:
-            parse_fault(fault)
         self.spec, self.robot = spec, robot
         self.video = None
         if spec.video or spec.camera:
@@ -230,7 +229,7 @@ class SimBackend:
         from hexbot.fakes.process import EmulatorProcess
 
         spec = self.spec
-        args = ["--seed", str(spec.seed), "--record", str(self.records), "--fps", f"{self.FPS:g}",
+        args = ["--seed", str(spec.seed), "--record", str(self.records),
                 "--imu-baudrate", str(spec.imu_baudrate), "--imu-rate", str(spec.imu_rate)]
         args += [f"--fault={fault}" for fault in spec.faults]
         args += ["--wire-time"] if spec.wire_time else []
@@ -438,9 +437,10 @@ class StabilityOverWalk:
             return
         if self.device_time is None:
             self.result = self.recorder.stop()
-        elif len(self.window) == 2:
-            self.recorder.wait_for_time(self.window[1], timeout=2.0)  # the walk's last samples, still on the way
-            self.result = self.recorder.stop(window=(self.window[0], self.window[1]))
+            return
+        start, end = self.window  # the walk's (gait, stop): the stop phase always follows the walk
+        self.recorder.wait_for_time(end, timeout=2.0)  # the walk's last samples, still on the way
+        self.result = self.recorder.stop(window=(start, end))
 
     def summary(self) -> dict | None:
         """The report's `imu` section; None when the run stopped before it walked."""

@@ -72,7 +72,7 @@ def stepped_run(tmp_path, duration=1.0, mounting=None):
     robot = load_robot()
     world = KinematicWorld(robot)
     ours, theirs = socket.socketpair()
-    recorder = Recorder(tmp_path / "truth.csv", tmp_path / "frames.npz", 25.0)
+    recorder = Recorder(tmp_path)
     simulated = SimulatedRobot(world, robot, mounting or Mounting.build(robot), clock_channel=theirs, recorder=recorder)
     phases = {}
     with simulated:
@@ -128,13 +128,13 @@ def test_the_records_are_on_the_runs_clock(tmp_path):
 
 def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_gives():
     from hexbot.drivers.ax12 import RAD_PER_TICK
-    from hexbot.sim.serve import LockedWorld
+    from hexbot.sim.serve import ServedWorld
 
     robot = load_robot()
     world = KinematicWorld(robot)
-    locked = LockedWorld(world, robot, Mounting.build(robot, {3: 25}, mirrored=[5]))
-    locked.command(3, 0.3, 1.0, True, 0.0)
-    locked.command(5, 0.3, 1.0, True, 0.0)
+    served = ServedWorld(world, robot, Mounting.build(robot, {3: 25}, mirrored=[5]))
+    served.command(3, 0.3, 1.0, True, 0.0)
+    served.command(5, 0.3, 1.0, True, 0.0)
     goals = {servo_id: goal for _, servo_id, goal in world.commands}
     # Horn 25 ticks on: the same servo angle turns the joint 25 ticks less than the description says.
     assert goals[3] == pytest.approx(0.3 - 25 * RAD_PER_TICK)
@@ -142,8 +142,8 @@ def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_
     # servo mounted as described reaches at -0.3.
     assert goals[5] == pytest.approx(-0.3)
     world.steps = 10_000  # long enough for both to get there
-    assert locked.state(3, 0.0).position == pytest.approx(0.3)
-    assert locked.state(5, 0.0).position == pytest.approx(0.3)
+    assert served.state(3, 0.0).position == pytest.approx(0.3)
+    assert served.state(5, 0.0).position == pytest.approx(0.3)
 
 
 def test_walk_truth_counts_falls_during_the_walk_not_lying_before_or_after_it():

@@ -73,7 +73,6 @@ def register(commands) -> None:
                      "inherited socket (hexbot run --fast); default: real time")
     sim.add_argument("--record", type=Path, metavar="DIR", help="write the truth (truth.csv), the states to render "
                      "(frames.npz) and the world's figures (world.json) into this directory")
-    sim.add_argument("--fps", type=float, default=25.0, help="rate of the recorded states to render (default 25)")
     sim.add_argument("--fault", metavar="SPEC", action="append", default=[],
                      help=f"inject a servo fault, repeatable: {FAULT_FORMS}")
     sim.add_argument("--wire-time", action="store_true", help="delay every servo answer as a 1 Mbps bus would")
@@ -166,17 +165,15 @@ def cmd_emulate_sim(args: argparse.Namespace) -> int:
     robot = load_robot(args.robot)
     schedule = [parse_fault(spec) for spec in args.fault]
     mounting = parse_mounting(args.mounting, robot) if args.mounting else Mounting.build(robot)
-    params = SimParams.draw(args.seed) if args.seed else SimParams()
+    params = SimParams.for_seed(args.seed, len(robot.joints))
     world = SimWorld(robot, params, seed=args.seed)
-    recorder = Recorder(None, None, args.fps)
     if args.record:
         if not args.record.is_dir():
             raise HexbotError(f"--record {args.record}: no such directory")
         (args.record / "world.json").write_text(json.dumps({"seed": args.seed, "params": asdict(params)}, indent=2,
                                                           default=lambda v: v.tolist()))  # numpy figures
-        recorder = Recorder(args.record / "truth.csv", args.record / "frames.npz", args.fps)
     channel = socket.socket(fileno=args.clock_fd) if args.clock_fd is not None else None
-    simulated = SimulatedRobot(world, robot, mounting, clock_channel=channel, recorder=recorder,
+    simulated = SimulatedRobot(world, robot, mounting, clock_channel=channel, recorder=Recorder(args.record),
                                servo_options=dict(wire_time=args.wire_time, schedule=schedule, seed=args.seed),
                                imu_options=dict(baudrate=args.imu_baudrate, rate=args.imu_rate, seed=args.seed))
 

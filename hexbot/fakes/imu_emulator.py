@@ -348,7 +348,7 @@ class ImuEmulator(PtyServer):
         with self._lock:
             self._tick(now)
 
-    def next_sample_due(self, now: float) -> float:
+    def next_sample_due(self) -> float:
         """When the stream's next sample is due (inf when it is not streaming), on the device clock."""
         with self._lock:
             if self.state != "measurement" or not self.stream_rate:

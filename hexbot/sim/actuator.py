@@ -69,7 +69,7 @@ class Ax12Actuators:
         self.figures = figures
         self.goal = np.array(position, float)
         self.setpoint = np.array(position, float)
-        self.speed_cap = np.zeros(n)  # rad/s, 0 = no speed control
+        self.speed_cap = np.full(n, np.inf)  # rad/s; no speed control (moving speed 0) is no cap
         self.torque_on = np.zeros(n, bool)
         self.torque_limit = np.ones(n)  # fraction of full drive
         self.cw_margin = np.zeros(n)  # rad
@@ -86,7 +86,8 @@ class Ax12Actuators:
                 compliance: Compliance = Compliance()) -> None:
         """Servo i's goal (rad), moving speed (rad/s, 0 = none), torque enable, torque limit (0..1)."""
         self.goal[i] = goal
-        self.speed_cap[i] = max(0.0, speed)
+        # Beyond the no-load speed a cap changes nothing: the motor itself is what limits the speed.
+        self.speed_cap[i] = speed if speed > 0 else np.inf
         self.torque_on[i] = torque_on and torque_limit > 0.0
         self.torque_limit[i] = min(1.0, max(0.0, torque_limit))
         self.set_compliance(i, compliance)
@@ -110,8 +111,7 @@ class Ax12Actuators:
         f = self.figures
         self._advance_setpoints(position, dt)
         drive = self.drive(self.setpoint - position)
-        raw = f.stall_torque * (drive - velocity / f.no_load_speed)
-        raw[~self.torque_on] = 0.0
+        raw = f.stall_torque * (drive - velocity / f.no_load_speed) * self.torque_on
         self.output = self._through_gears(raw, drive, velocity, dt)
         return self.output
 
@@ -126,11 +126,9 @@ class Ax12Actuators:
 
     def _advance_setpoints(self, position: np.ndarray, dt: float) -> None:
         # A limp servo's setpoint stays where it stands, so torque on starts from there.
-        self.setpoint[~self.torque_on] = position[~self.torque_on]
-        # Beyond the no-load speed a cap changes nothing: the motor itself is what limits the speed.
-        cap = np.where(self.speed_cap > 0, self.speed_cap, np.inf)
-        step = np.clip(self.goal - self.setpoint, -cap * dt, cap * dt)
-        self.setpoint += step
+        setpoint = np.where(self.torque_on, self.setpoint, position)
+        most = self.speed_cap * dt
+        self.setpoint = setpoint + np.minimum(np.maximum(self.goal - setpoint, -most), most)
 
     def _through_gears(self, raw: np.ndarray, drive: np.ndarray, velocity: np.ndarray, dt: float) -> np.ndarray:
         """The torque that reaches the output through the backlash, and the gap's new width."""

@@ -27,12 +27,12 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from hexbot.errors import HexbotError
+from hexbot.imu.sample import STANDARD_GRAVITY
 from hexbot.robot import Robot
 from hexbot.sim import import_mujoco
 from hexbot.sim.params import SimParams
 
 TIMESTEP = 0.002  # s of physics per step
-GRAVITY = 9.80665  # m/s^2, standard gravity (what the IMU code calls STANDARD_GRAVITY)
 
 TAG_ID = 0  # AprilTag 36h11 id on the robot's back
 TAG_SIZE = 0.08  # m, side of the black square
@@ -86,7 +86,7 @@ def model_xml(robot: Robot, params: SimParams = SimParams()) -> tuple[str, dict[
     xml = f"""
 <mujoco model={quoteattr(robot.name)}>
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP}" integrator="implicitfast" gravity="0 0 {-GRAVITY}"/>
+  <option timestep="{TIMESTEP}" integrator="implicitfast" gravity="0 0 {-STANDARD_GRAVITY}"/>
   <visual><global offwidth="1280" offheight="720"/></visual>
   <asset>
     <texture name="tag" type="2d" file="tag.png"/>

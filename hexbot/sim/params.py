@@ -71,6 +71,11 @@ class SimParams:
             start_yaw=b["start_yaw"].draw(rng),
         )
 
+    @classmethod
+    def for_seed(cls, seed: int, n_joints: int = N_JOINTS) -> SimParams:
+        """The world of a run's --seed: 0 is the nominal robot, any other seed a draw."""
+        return cls.draw(seed, n_joints) if seed else cls()
+
     def per_joint(self, name: str, n_joints: int) -> np.ndarray:
         """A per-servo figure (`stall_torque_scale` or `no_load_speed_scale`) as n_joints values."""
         value = getattr(self, name)

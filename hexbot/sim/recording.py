@@ -15,21 +15,22 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, astuple, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from hexbot.sim.world import BodyTruth
 
-TRUTH_RATE = 100.0  # Hz
+TRUTH_RATE = 100.0  # Hz of the trunk's truth
+FRAME_RATE = 25.0  # Hz of the states recorded to render: the paper's camera rate
 
 
 TRUTH_FIELDS = tuple(f.name for f in fields(BodyTruth))
 
 
 class TruthWriter:
-    """The truth CSV, written a row at a time and flushed, so a killed simulator leaves its rows."""
+    """The truth CSV, written a row at a time as the world reaches it."""
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
@@ -38,8 +39,7 @@ class TruthWriter:
         self._writer.writerow(TRUTH_FIELDS)
 
     def write(self, row: BodyTruth) -> None:
-        self._writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) for v in
-                               (row.t, row.x, row.y, row.z, row.roll, row.pitch, row.yaw, row.fallen)])
+        self._writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) for v in astuple(row)])
 
     def close(self) -> None:
         self._file.close()

@@ -24,7 +24,6 @@ class SimVideo:
 
     path: Path
     camera: Path | None  # intrinsics to render with (None: the renderer's default camera)
-    fps: float = 25.0  # the rate the simulator records the states at: the paper's camera
 
     @classmethod
     def prepare(cls, path: Path | None, camera: Path | None) -> SimVideo:
@@ -37,7 +36,7 @@ class SimVideo:
 
     def render(self, robot: Robot, seed: int, records: Path, walk: dict[str, float]) -> tuple[Film | None, list[str]]:
         """Render the walk phase of the recorded states; the Film and lines for the user."""
-        from hexbot.sim.recording import load_frames
+        from hexbot.sim.recording import FRAME_RATE, load_frames
         from hexbot.sim.render import CameraPlacement, render_walk
         from hexbot.sim.model import build_model
         from hexbot.sim.world import SimParams
@@ -55,6 +54,6 @@ class SimVideo:
             c = load_calibration(self.camera)
             fovy = 2 * math.atan(c.height / 2 / c.camera_matrix[1, 1])
             placement = replace(placement, width=c.width, height=c.height, fovy=fovy)
-        model = build_model(robot, SimParams.draw(seed) if seed else SimParams())
-        film = render_walk(model, frames, self.path, placement, fps=self.fps)
+        model = build_model(robot, SimParams.for_seed(seed, len(robot.joints)))
+        film = render_walk(model, frames, self.path, placement, fps=FRAME_RATE)
         return film, film.lines()

@@ -16,7 +16,7 @@ Time, two ways:
   as the world reaches each of them, so the same seed gives the same samples.
 
 Locks: the servo emulator, the MTi emulator and the physics thread each call into the world;
-`LockedWorld` serialises them (SimWorld itself is single-threaded). The physics thread never
+`ServedWorld` serialises what must be (SimWorld itself is single-threaded). The physics thread never
 holds the world's lock while it calls into an emulator, which may be waiting for it.
 """
 
@@ -35,12 +35,12 @@ from pathlib import Path
 from hexbot.fakes.mounting import Mounting
 from hexbot.fakes.plant import JointState
 from hexbot.robot import Robot
-from hexbot.sim.recording import TRUTH_RATE, TruthWriter, save_frames
+from hexbot.sim.recording import FRAME_RATE, TRUTH_RATE, TruthWriter, save_frames
 
 REAL_TIME_STEP = 0.001  # s between the physics thread's catch-ups with the wall clock
 
 
-class LockedWorld:
+class ServedWorld:
     """The world as the emulators see it, servo angles through the mounting (a servo mounted off
     the description moves its joint by another angle).
 
@@ -51,32 +51,29 @@ class LockedWorld:
     its potentiometer whenever it is asked. On the stepped clock no step runs while they do."""
 
     def __init__(self, world, design: Robot, mounting: Mounting):
-        self.world, self.lock, self.mounting = world, threading.Lock(), mounting
-        self._design = {j.servo_id: j for j in design.joints}
+        self.world, self.lock = world, threading.Lock()
+        # Both the mounting and the description say servo angle = direction * joint + offset, so
+        # the servo angle a robot built as described would have is mounted one, turned by `sign`
+        # about the two offsets (a mirrored servo turns, and feels its load, the other way round).
+        self._map = {j.servo_id: (mounting.servos[j.servo_id].direction * j.direction,
+                                  mounting.servos[j.servo_id].offset, j.offset) for j in design.joints}
 
     def _as_designed(self, servo_id: int, servo_angle: float) -> float:
-        """The servo angle that, on a robot built as described, gives this servo's joint angle."""
-        joint = self._design[servo_id]
-        return joint.direction * self.mounting.joint_angle(servo_id, servo_angle) + joint.offset
-
-    def _as_mounted(self, servo_id: int, designed_angle: float) -> float:
-        joint = self._design[servo_id]
-        return self.mounting.servo_angle(servo_id, (designed_angle - joint.offset) * joint.direction)
+        sign, mounted, designed = self._map[servo_id]
+        return sign * (servo_angle - mounted) + designed
 
     # The servo emulator's Plant (hexbot.fakes.plant).
     def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, **registers) -> None:
         self.world.command(servo_id, self._as_designed(servo_id, goal), speed, torque_on, now, **registers)
 
     def state(self, servo_id: int, now: float) -> JointState:
+        sign, mounted, designed = self._map[servo_id]
         state = self.world.state(servo_id, now)
-        # A mirrored servo turns (and feels its load) the other way round.
-        sign = self.mounting.servos[servo_id].direction * self._design[servo_id].direction
-        return state._replace(position=self._as_mounted(servo_id, state.position), velocity=sign * state.velocity,
+        return state._replace(position=sign * (state.position - designed) + mounted, velocity=sign * state.velocity,
                               load=sign * state.load)
 
     def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
-        with self.lock:
-            self.world.move_by_hand(servo_id, self._as_designed(servo_id, position), now)
+        self.world.move_by_hand(servo_id, self._as_designed(servo_id, position), now)
 
     # The MTi emulator's BodyPlant (hexbot.fakes.imu_emulator).
     def reading(self, t: float):
@@ -85,33 +82,35 @@ class LockedWorld:
 
 
 class Recorder:
-    """The truth at TRUTH_RATE and the states to render at `fps`, on the run's clock."""
+    """The truth at TRUTH_RATE (truth.csv) and the states to render at FRAME_RATE (frames.npz) in
+    `directory`, on the run's clock; None records nothing."""
 
-    def __init__(self, truth_path: Path | None, frames_path: Path | None, fps: float):
-        self.truth = TruthWriter(truth_path) if truth_path else None
-        self.frames_path, self.fps = frames_path, fps
+    def __init__(self, directory: Path | None = None):
+        self.truth = TruthWriter(directory / "truth.csv") if directory else None
+        self.frames_path = directory / "frames.npz" if directory else None
         self.times: list[float] = []
         self.states: list = []
         self._next_truth = self._next_frame = -math.inf
 
-    def due(self, sim_t: float) -> float:
+    def due(self) -> float:
         """The next simulated time at which something must be recorded."""
-        return min(self._next_truth if self.truth else math.inf, self._next_frame if self.frames_path else math.inf)
+        return min(self._next_truth, self._next_frame) if self.truth else math.inf
 
     def record(self, world, sim_t: float, run_t: float) -> None:
         """Record what is due at `sim_t` (the world stands there), stamped `run_t`."""
-        if self.truth and sim_t >= self._next_truth:
+        if not self.truth:
+            return
+        if sim_t >= self._next_truth:
             self.truth.write(replace(world.truth(), t=run_t))
             self._next_truth = _next_on_grid(sim_t, 1.0 / TRUTH_RATE)
-        if self.frames_path and sim_t >= self._next_frame:
+        if sim_t >= self._next_frame:
             self.times.append(run_t)
             self.states.append(world.qpos())
-            self._next_frame = _next_on_grid(sim_t, 1.0 / self.fps)
+            self._next_frame = _next_on_grid(sim_t, 1.0 / FRAME_RATE)
 
     def close(self) -> None:
         if self.truth:
             self.truth.close()
-        if self.frames_path:
             save_frames(self.frames_path, self.times, self.states)
 
 
@@ -132,16 +131,18 @@ class SimulatedRobot:
         from hexbot.fakes.servos.server import ServoEmulator
 
         self.world = world
-        self.plant = LockedWorld(world, design, mounting)
+        self.plant = ServedWorld(world, design, mounting)
         self.channel = clock_channel
-        self.recorder = recorder or Recorder(None, None, 25.0)
+        self.recorder = recorder or Recorder()
         stepped = clock_channel is not None
         sim_now: Callable[[], float] = lambda: world.time  # noqa: E731 (read without the lock: a float)
-        # On the run's clock: the simulated time when stepped; the wall clock in real time.
-        self._t0 = time.monotonic()
+        # The records' clock is the run's: the simulated time when stepped, the wall clock in real
+        # time (the world's time 0 is `_t0` on time.monotonic, set as serving starts).
+        self._t0 = 0.0
         self.run_time: Callable[[float], float] = (lambda t: t) if stepped else (lambda t: self._t0 + t)
+        # No busy polling (`poll`): the emulator shares its process, and the GIL, with the physics.
         self.servos = ServoEmulator(design.servo_ids, self.plant, clock=sim_now if stepped else time.monotonic,
-                                    mounting=mounting, poll=not stepped, **(servo_options or {}))
+                                    mounting=mounting, **(servo_options or {}))
         self.imu = ImuEmulator(self.plant, clock=sim_now if stepped else time.perf_counter, paced=not stepped,
                                **(imu_options or {}))
         self._stop = threading.Event()
@@ -161,10 +162,10 @@ class SimulatedRobot:
             # over within 0.1 ms, not Python's default 5 ms, or a servo read can outwait its 4 ms
             # timeout. (Stepped, the physics runs only while the servos are quiet.)
             sys.setswitchinterval(0.0001)
+        self._t0 = time.monotonic() - self.world.time
         self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
         self.servos.start()
         self.imu.start()
-        self._t0 = time.monotonic() - self.world.time
         target = self._serve_stepped if self.channel else self._serve_real_time
         self._thread = threading.Thread(target=target, name="physics", daemon=True)
         self._thread.start()
@@ -187,9 +188,9 @@ class SimulatedRobot:
         """Step the world to `target` (simulated s), recording and sampling the MTi on the way."""
         world, recorder = self.world, self.recorder
         while world.time < target - 1e-9 and not self._stop.is_set():
-            stop_at = min(target, recorder.due(world.time))
+            stop_at = min(target, recorder.due())
             if self.channel:
-                stop_at = min(stop_at, self.imu.next_sample_due(world.time))
+                stop_at = min(stop_at, self.imu.next_sample_due())
             with self.plant.lock:
                 before = world.time
                 world.step_to(stop_at)
@@ -199,8 +200,8 @@ class SimulatedRobot:
             if self.channel:
                 self.imu.service(world.time)
             else:
-                # Let a servo read waiting for the lock in: catching up with the wall clock, this
-                # thread would otherwise take the lock straight back, chunk after chunk.
+                # Hand the GIL to an emulator thread waiting for it now, not at the next switch
+                # interval: catching up with the wall clock, this thread steps chunk after chunk.
                 time.sleep(0)
         return world.time
 

@@ -25,12 +25,12 @@ import numpy as np
 from hexbot.fakes.imu_emulator import ImuReading
 from hexbot.fakes.plant import Compliance, JointState
 from hexbot.hardware.joint_map import JointMap
-from hexbot.imu.sample import euler_to_quat, quat_rotate, quat_to_euler
+from hexbot.imu.sample import STANDARD_GRAVITY, euler_to_quat, quat_rotate, quat_to_euler
 from hexbot.kinematics import body_ik, standing_feet
 from hexbot.robot import Robot
 from hexbot.sim import import_mujoco
 from hexbot.sim.actuator import Ax12Actuators, ServoFigures
-from hexbot.sim.model import GRAVITY, TIMESTEP, TRUNK_HALF, build_model
+from hexbot.sim.model import TIMESTEP, TRUNK_HALF, build_model
 from hexbot.sim.params import SimParams
 
 __all__ = ["BodyTruth", "ImuNoise", "SimParams", "SimWorld"]
@@ -53,7 +53,7 @@ class ImuNoise:
     sample to sample. Yaw gets no error.
     """
 
-    acceleration_density: float = 60e-6 * GRAVITY  # m/s^2/sqrt(Hz): 60 ug/sqrt(Hz)
+    acceleration_density: float = 60e-6 * STANDARD_GRAVITY  # m/s^2/sqrt(Hz): 60 ug/sqrt(Hz)
     rate_density: float = math.radians(0.01)  # rad/s/sqrt(Hz): 0.01 deg/s/sqrt(Hz)
     roll_pitch: float = math.radians(0.2)  # rad RMS
     orientation_time: float = 1.0  # s
@@ -138,9 +138,8 @@ class SimWorld:
 
     def _step(self) -> None:
         d = self._map.direction
-        position = d * self.data.qpos[self._qpos] + self._map.offset
         velocity = d * self.data.qvel[self._qvel]
-        self.data.qfrc_applied[self._qvel] = d * self.servos.torque(position, velocity, TIMESTEP)
+        self.data.qfrc_applied[self._qvel] = d * self.servos.torque(self._servo_positions(), velocity, TIMESTEP)
         self._mj_step(self.model, self.data)
         self._steps += 1
 
@@ -191,7 +190,7 @@ class SimWorld:
         specific_force = tuple(float(v) for v in specific)
         # The device removes gravity with its own orientation estimate, error and all.
         up = quat_rotate(q, specific_force)
-        free = (up[0], up[1], up[2] - GRAVITY)
+        free = (up[0], up[1], up[2] - STANDARD_GRAVITY)
         return ImuReading(orientation=q, acceleration=specific_force, free_acceleration=free,
                           rate_of_turn=tuple(float(v) for v in rate))
 
