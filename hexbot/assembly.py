@@ -308,6 +308,12 @@ class RunOutcome:
     warnings: list[str] = field(default_factory=list)  # e.g. a log that could not keep up
     film: Film | None = None  # the walk's video (--video)
 
+    def save_report(self, path: Path) -> None:
+        """The JSON report (`hexbot run --report`)."""
+        import json
+
+        path.write_text(json.dumps(self.summary, indent=2) + "\n")
+
 
 def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], None] | None = None) -> RunOutcome:
     """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.

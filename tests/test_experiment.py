@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -89,7 +90,7 @@ def test_trials_interleave_the_gaits_and_only_the_simulator_gets_seeds(tmp_path)
     assert sim[0].files.video == tmp_path / "ik-1.avi" and sim[3].files.log == tmp_path / "cpg-2.mcap"
     fake = plan_trials(ExperimentSpec(gaits=("ik",), trials=1, backend="fake", out=tmp_path))
     assert fake[0].seed is None
-    assert ExperimentSpec(backend="sim", fast=True, trials=10).workers() >= 1
+    assert ExperimentSpec(backend="sim", fast=True, gaits=("ik", "cpg"), trials=10).workers() == min(os.cpu_count() or 1, 20)
     assert ExperimentSpec(backend="fake", trials=10).workers() == 1  # real time: one run at a time
     assert ExperimentSpec(backend="sim", fast=True, jobs=8, gaits=("ik",), trials=3).workers() == 3
 
@@ -146,7 +147,7 @@ def test_a_trial_that_ends_on_a_fault_shows_in_the_table(tmp_path, small_camera)
     assert result.returncode == 1, result.stderr  # a trial failed: the experiment says so to a script
     assert "Traceback" not in result.stderr
     row = next(line for line in result.stdout.splitlines() if line.startswith("ik "))
-    assert "1/0/1" in row and " - " in row  # no figures from a failed trial
+    assert "1/0/1" in row and " - " in row  # the failed trial gives the table no figure
     assert "ik 1: failed:" in result.stdout and "servo 7" in result.stdout
     assert "[1/1] ik 1: failed" in result.stderr
 
@@ -210,10 +211,6 @@ def test_a_hardware_experiment_tracks_the_camera_live_over_the_walk_and_asks_the
 
 
 def test_the_simulated_robot_runs_the_protocol_against_the_simulators_truth(tmp_path):
-    import math
-
-    from hexbot.vision.intrinsics import CameraCalibration
-
     camera = tmp_path / "sim_small.yaml"  # the simulator's default view (40 deg vertical), smaller
     CameraCalibration.ideal(960, 540, 270 / math.tan(math.radians(20)), "small").save(camera)
     out = tmp_path / "exp"

@@ -188,3 +188,20 @@ def test_what_a_caller_can_get_wrong_is_one_line(tmp_path):
         render_walk(MODEL, carried(0.2), tmp_path / "walk.avi", SMALL, FPS, tag=SimTag(geom="card"))
     with pytest.raises(HexbotError, match="straight up or down"):
         CameraPlacement(position=(0.0, 0.0, 2.0), look_at=(0.0, 0.0, 0.0))
+
+
+def test_a_turned_robots_truth_is_its_heading_and_where_the_rendered_tag_is(tmp_path):
+    # Turned by 0.3 rad: a yaw of the wrong sign, or corners that do not turn with the body, would show.
+    frames = carried(duration=0.4, yaw=0.3)
+    film = render_walk(MODEL, frames, tmp_path / "turned.avi", SMALL, fps=FPS)
+    assert all(r["yaw"] == pytest.approx(0.3, abs=1e-9) for r in read_truth(film.truth_file))
+    capture = cv2.VideoCapture(str(film.video))
+    calibration = load_calibration(film.camera_file)
+    for state in tag_states(MODEL, frames, SimTag(), SMALL, FPS):
+        ok, image = capture.read()
+        assert ok
+        camera = SMALL.mount().floor_to_camera(state.corners)
+        expected = (camera @ calibration.camera_matrix.T)[:, :2] / camera[:, 2:3]
+        found = [d for d in TagDetector().detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)) if d.tag_id == TAG_ID]
+        assert len(found) == 1 and np.all(np.abs(found[0].corners - expected) < 0.5)
+    capture.release()

@@ -253,6 +253,8 @@ def test_imu_at_rest_feels_gravity_up_and_reads_level():
     from hexbot.imu.sample import quat_to_euler
     roll_pitch = np.array([quat_to_euler(r.orientation)[:2] for r in readings])
     assert np.abs(roll_pitch).max() < math.radians(1.5)
+    # The filter's own error wanders (0.2 deg, a second's correlation): not a perfect orientation either.
+    assert np.ptp(roll_pitch, axis=0).min() > math.radians(0.02)
 
 
 def test_sim_params_draw_is_deterministic_and_within_bounds():
@@ -280,9 +282,12 @@ def test_same_seed_and_commands_give_the_same_trajectory():
         stand_up(world, seconds=1.2)
         return world.qpos(), world.reading(0.0)
 
-    (q1, r1), (q2, r2), (_, r3) = run(1), run(1), run(2)
+    (q1, r1), (q2, r2), (q3, r3) = run(1), run(1), run(2)
     np.testing.assert_array_equal(q1, q2)
-    assert r1 == r2 and r1 != r3
+    assert r1 == r2
+    # The seed is the IMU's noise alone: the same commands move the body the same way whatever it is.
+    np.testing.assert_array_equal(q1, q3)
+    assert r1.acceleration != r3.acceleration
 
 
 def test_weak_servos_cannot_hold_the_body_up():
@@ -318,10 +323,11 @@ def test_emulated_servo_gives_the_plant_its_torque_registers_and_reports_load_an
     servo = Servo(1, plant, 0.0, Counts())
     # Margins 3, 4 and slopes 16, 64 in one write from address 26, then torque limit 512.
     servo.execute(Packet(1, WRITE, bytes([REGISTERS["cw_compliance_margin"].address, 3, 4, 16, 64]), True), 0.0)
+    servo.execute(Packet(1, WRITE, bytes([REGISTERS["punch"].address]) + (50).to_bytes(2, "little"), True), 0.0)
     servo.execute(Packet(1, WRITE, bytes([REGISTERS["torque_limit"].address]) + (512).to_bytes(2, "little"), True), 0.0)
     torque_limit, compliance = plant.commands[-1]
     assert torque_limit == pytest.approx(512 / 1023)
-    assert compliance == Compliance(cw_margin=3, ccw_margin=4, cw_slope=16, ccw_slope=64, punch=32)
+    assert compliance == Compliance(cw_margin=3, ccw_margin=4, cw_slope=16, ccw_slope=64, punch=50)
     servo.refresh_feedback(0.0)
     assert ax12.signed_from_word(servo.get("present_load")) == round(-0.25 * ax12.LOAD_FULL_SCALE)
     assert servo.get("present_voltage") == 114

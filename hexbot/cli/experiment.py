@@ -5,7 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_robot, positive_float, warn
+from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_robot, non_negative_float, positive_float, warn
+from hexbot.experiment.protocol import BACKEND_NAMES  # no heavy import there: --help stays fast
 
 HELP = "run the paper's comparison (IK tripod vs CPG): trials, camera velocity, IMU stability, Table 1"
 DESCRIPTION = (
@@ -16,9 +17,6 @@ DESCRIPTION = (
     "truth; on hardware the operator puts the robot at the start before each trial and the camera is "
     "tracked live. Writes every trial's log, report, video and track, experiment.json and the figures into "
     "--out (see docs/experiment.md). Ctrl-C stops safely and still prints the table of the trials run.")
-
-BACKEND_NAMES = ("sim", "fake", "hardware")  # hexbot.experiment.protocol.BACKEND_NAMES, named here for --help
-
 
 def register(commands) -> None:
     parser = commands.add_parser("experiment", help=HELP, description=DESCRIPTION)
@@ -51,26 +49,26 @@ def register(commands) -> None:
     robot.add_argument("--camera-source", help="the camera watching the walk: its index (0), or a video file or "
                        "image folder replayed as if it were the camera (a rehearsal)")
     robot.add_argument("--tag-id", type=int, help="id of the robot's AprilTag 36h11")
-    robot.add_argument("--tag-size", type=float, help="side of the tag's black square, m")
-    robot.add_argument("--tag-height", type=float, help="height of the tag above the floor, m (the tracker's floor "
+    robot.add_argument("--tag-size", type=positive_float, help="side of the tag's black square, m")
+    robot.add_argument("--tag-height", type=non_negative_float, help="height of the tag above the floor, m (the tracker's floor "
                        "mode, the precise one; without it the tag's pose alone)")
     parser.set_defaults(handler=cmd_experiment)
 
 
 def cmd_experiment(args) -> int:
-    from hexbot.errors import HexbotError
-    from hexbot.experiment.protocol import OK, ExperimentSpec, LiveCamera
+    from hexbot.experiment.protocol import FELL, OK, STOPPED, ExperimentSpec
     from hexbot.experiment.runner import run_experiment, write_json
     from hexbot.experiment.table import ExperimentTable
 
-    if not args.no_plots:
-        _need_matplotlib()
+    if not args.no_plots:  # told now, not after hours of trials
+        from hexbot.telemetry.plots import pyplot
+
+        pyplot("hexbot experiment draws its figures with matplotlib (or pass --no-plots)")
     spec = ExperimentSpec(gaits=tuple(g.strip() for g in args.gaits.split(",") if g.strip()), trials=args.trials,
                           duration=args.duration, backend=args.backend, fast=args.fast, jobs=args.jobs, out=args.out,
                           camera=args.camera if args.backend != "hardware" else None, model=args.model,
                           robot=args.robot, faults=tuple(args.fault), port=args.port, imu_port=args.imu_port,
-                          live=_live_camera(args, LiveCamera, HexbotError), window=args.window)
-    spec.check()
+                          live=_live_camera(args), window=args.window)
     result = run_experiment(spec, progress=_print_progress, operator=ConsoleOperator())
     table = ExperimentTable.from_result(result)
     print(table.text())
@@ -83,34 +81,25 @@ def cmd_experiment(args) -> int:
 
         for path in plot_experiment(result, spec.out):
             print(f"figure: {path}")
-    return EXIT_OK if all(t.status in (OK, "fell", "stopped") for t in result.trials) else EXIT_FAULT
+    return EXIT_OK if all(t.status in (OK, FELL, STOPPED) for t in result.trials) else EXIT_FAULT
 
 
-def _live_camera(args, live_camera, error):
+def _live_camera(args):
     """The hardware's camera from its options; None when none of them was given."""
-    from hexbot.experiment.protocol import live_options_need_hardware
+    from hexbot.errors import HexbotError
+    from hexbot.experiment.protocol import LiveCamera, live_options_need_hardware
 
     given = [v is not None for v in (args.camera_source, args.tag_id, args.tag_size, args.tag_height)]
     if not any(given):
         return None  # on hardware, ExperimentSpec.check says what the camera needs
     if args.backend != "hardware":
-        raise error(live_options_need_hardware(args.backend))
+        raise HexbotError(live_options_need_hardware(args.backend))
     missing = [option for option, value in (("--camera-source", args.camera_source), ("--camera", args.camera),
                                             ("--tag-id", args.tag_id), ("--tag-size", args.tag_size))
                if value is None]
     if missing:
-        raise error(f"--backend hardware: the camera needs {', '.join(missing)} too (see docs/experiment.md)")
-    return live_camera(args.camera_source, args.camera, args.tag_id, args.tag_size, args.tag_height)
-
-
-def _need_matplotlib() -> None:
-    from importlib.util import find_spec
-
-    from hexbot.errors import HexbotError
-
-    if find_spec("matplotlib") is None:
-        raise HexbotError("hexbot experiment draws its figures with matplotlib: pip install 'hexbot[plot]' "
-                          "(or pass --no-plots)")
+        raise HexbotError(f"--backend hardware: the camera needs {', '.join(missing)} too (see docs/experiment.md)")
+    return LiveCamera(args.camera_source, args.camera, args.tag_id, args.tag_size, args.tag_height)
 
 
 def _print_progress(result, done: int, total: int) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_servo_bus, check_parent, positive_float, warn
@@ -70,7 +69,7 @@ def cmd_run(args) -> int:
     for message in outcome.warnings:
         warn(message)
     if args.report:
-        args.report.write_text(json.dumps(outcome.summary, indent=2) + "\n")
+        outcome.save_report(args.report)
     print(outcome.report.summary_line())
     if outcome.lines:
         print("\n".join(outcome.lines))

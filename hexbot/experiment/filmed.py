@@ -13,7 +13,6 @@ Ctrl-C handlers that stop a run safely).
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,17 +24,13 @@ from hexbot.experiment.protocol import FELL, OK, ExperimentSpec, TrialPlan, Tria
 def run_filmed_trial(spec: ExperimentSpec, plan: TrialPlan) -> TrialResult:
     """Run one trial, film it, track the film. A run that fails or a film that cannot be tracked is
     the result's status; a run refused before it started raises its HexbotError."""
-    from hexbot.assembly import RunSpec, run
+    from hexbot.assembly import run
     from hexbot.vision.velocity import VelocityWindow
 
     result = TrialResult(plan.gait, plan.trial, plan.seed, files=plan.files)
-    # Every option goes to the run, the robot's ports too: the run refuses what its backend cannot use.
-    run_spec = RunSpec(gait=plan.gait, model=spec.model if plan.gait == "cpg" else None, backend=spec.backend,
-                       port=spec.port, imu_port=spec.imu_port, robot=spec.robot, duration=spec.duration,
-                       log=plan.files.log, faults=spec.faults, video=plan.files.video, camera=spec.camera,
-                       fast=spec.fast, seed=plan.seed or 0)
+    run_spec = plan.run_spec(spec, video=plan.files.video, seed=plan.seed or 0)
     outcome = run(run_spec, warn=result.warnings.append)  # a refused spec raises: the runner tells it
-    write_report(plan.files.report, outcome.summary)
+    outcome.save_report(plan.files.report)
     result.take_run(outcome)
     if result.status not in (OK, FELL):
         return result  # a run that failed or was stopped: its film, if any, is not a trial's walk
@@ -55,11 +50,6 @@ def run_filmed_trial(spec: ExperimentSpec, plan: TrialPlan) -> TrialResult:
     except HexbotError as e:
         result.not_tracked(str(e))
     return result
-
-
-def write_report(path: Path, summary: dict) -> None:
-    """The run's JSON report, as `hexbot run --report` writes it."""
-    path.write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def track_film(film, csv_path: Path, window):

@@ -28,7 +28,6 @@ import signal
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -60,17 +59,13 @@ class HardwareTrials:
     def run_trial(self, plan: TrialPlan) -> TrialResult:
         """Run one trial with the camera tracked live; a refused run or a camera that cannot be
         opened raises its HexbotError, anything else is the result's status."""
-        from hexbot.assembly import RunSpec, run
-        from hexbot.experiment.filmed import write_report
+        from hexbot.assembly import run
 
         spec = self.spec
         result = TrialResult(plan.gait, plan.trial, plan.seed, files=plan.files)
-        run_spec = RunSpec(gait=plan.gait, model=spec.model if plan.gait == "cpg" else None, backend=spec.backend,
-                           port=spec.port, imu_port=spec.imu_port, robot=spec.robot, duration=spec.duration,
-                           log=plan.files.log, faults=spec.faults, camera=spec.camera, fast=spec.fast)
         with LiveTracker(spec.live, spec.window, plan.files.track) as camera:
-            outcome = run(run_spec, warn=result.warnings.append, on_phase=camera.on_phase)
-            write_report(plan.files.report, outcome.summary)
+            outcome = run(plan.run_spec(spec), warn=result.warnings.append, on_phase=camera.on_phase)
+            outcome.save_report(plan.files.report)
             result.take_run(outcome)
             try:
                 live = camera.finish()
@@ -79,18 +74,8 @@ class HardwareTrials:
                 live = None
         result.walk = camera.walk
         if live is not None and result.status in (OK, FELL):
-            result.take_track(live.summary)
+            result.take_track(live)
         return result
-
-
-@dataclass(frozen=True)
-class LiveTrack:
-    """What the camera's process measured over the walk: the summary, and the frames it used."""
-
-    summary: object  # hexbot.vision.trial.TrialSummary
-    frames: int  # frames of the walk fed to the tracker
-    first: float | None  # their first and last timestamps, CLOCK_MONOTONIC s
-    last: float | None
 
 
 class LiveTracker:
@@ -98,7 +83,7 @@ class LiveTracker:
 
         with LiveTracker(camera, window, csv) as tracker:   # returns once the camera gives frames
             run(spec, warn, on_phase=tracker.on_phase)     # the walk's start and end go to the process
-            live = tracker.finish()                         # its LiveTrack; HexbotError if it measured nothing
+            summary = tracker.finish()                      # the walk's TrialSummary; HexbotError if it measured nothing
 
     The process ignores Ctrl-C: the run stops on it, and the camera is stopped by finish() or,
     however the block ends, by leaving it.
@@ -149,8 +134,9 @@ class LiveTracker:
             self.walk_end = now
             self._control.put(("end", now))
 
-    def finish(self) -> LiveTrack:
-        """Stop the camera at the walk's end (now, if the run never got there) and return what it measured."""
+    def finish(self):
+        """Stop the camera at the walk's end (now, if the run never got there) and return what it
+        measured over the walk (hexbot.vision.trial.TrialSummary)."""
         if self.walk_end is None:
             self._control.put(("end", time.monotonic()))
         kind, payload = self._receive(self.finish_timeout, "tracking the walk")
@@ -184,7 +170,7 @@ class LiveTracker:
 
 def track_live(camera: LiveCamera, window: float, csv_path: Path, control, results) -> None:
     """The camera's process: open the source, track the walk's frames, send back ("ready",), then
-    ("done", LiveTrack) or ("error", message). Writes the per-frame CSV (CLOCK_MONOTONIC times)."""
+    ("done", TrialSummary) or ("error", message). Writes the per-frame CSV (CLOCK_MONOTONIC times)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's: the camera stops when told
     try:
         from hexbot.vision.intrinsics import load_calibration
@@ -199,7 +185,7 @@ def track_live(camera: LiveCamera, window: float, csv_path: Path, control, resul
                                 lambda: results.put(("ready", None)))
             tracked = track(frames, calibration, config, VelocityWindow(width=window))
         tracked.write_csv(csv_path)
-        results.put(("done", LiveTrack(tracked.summary, frames.count, frames.first, frames.last)))
+        results.put(("done", tracked.summary))
     except HexbotError as e:
         results.put(("error", str(e)))
     except Exception as e:  # noqa: BLE001 - the experiment reports it as the trial's failure
@@ -208,17 +194,11 @@ def track_live(camera: LiveCamera, window: float, csv_path: Path, control, resul
 
 class ReplayedAsCamera:
     """A recording (video file, image folder) handed over as a camera would: each frame at its own
-    time in the recording from the first one, stamped with time.monotonic() when it is handed over."""
-
-    is_live = True
+    time in the recording from the first one, stamped with that time on time.monotonic()."""
 
     def __init__(self, source):
         self.source = source
         self.name = f"{getattr(source, 'name', 'the recording')} (replayed as a camera)"
-
-    @property
-    def stats(self):
-        return self.source.stats
 
     def __iter__(self):
         from hexbot.vision.sources import Frame
@@ -251,8 +231,6 @@ class WalkFrames:
         self.start: float | None = None
         self.end: float | None = None
         self.count = 0
-        self.first: float | None = None
-        self.last: float | None = None
         self._indices: tuple[int, int] | None = None
 
     @property
@@ -299,8 +277,6 @@ class WalkFrames:
 
     def _take(self, frame):
         self.count += 1
-        self.first = frame.timestamp if self.first is None else self.first
-        self.last = frame.timestamp
         first_index = self._indices[0] if self._indices else frame.index
         self._indices = (first_index, frame.index)
         return frame

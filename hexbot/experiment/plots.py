@@ -30,9 +30,16 @@ def plot_experiment(result, out: Path) -> list[Path]:
     by_gait = {g: [t for t in result.trials if t.gait == g and t.status in (OK, FELL) and t.files]
                for g in result.spec.gaits}
     window = result.spec.window
+    # Each trial's track and truth, read once for the two figures drawn from them.
+    tracks = {g: [(t, read_track(t.files.track), read_film_truth(t.files.truth)) for t in trials]
+              for g, trials in by_gait.items()}
+    figures = [("imu.png", lambda: _imu_figure(plt, by_gait, window))]
+    if any(track is not None for trials in tracks.values() for _, track, _ in trials):
+        figures[:0] = [("paths.png", lambda: _paths_figure(plt, tracks, window)),
+                       ("speed.png", lambda: _speed_figure(plt, tracks, window))]
     written = []
-    for name, draw in (("paths.png", _paths_figure), ("speed.png", _speed_figure), ("imu.png", _imu_figure)):
-        fig = draw(plt, by_gait, window)
+    for name, draw in figures:
+        fig = draw()
         if fig is not None:
             written.append(save_figure(plt, fig, out / name))
     return written
@@ -93,11 +100,7 @@ def _panels(plt, gaits: list[str], rows: int = 1, height: float = 3.6):
     return fig, axes
 
 
-def _paths_figure(plt, by_gait: dict[str, list[TrialResult]], window: float):
-    tracks = {g: [(t, read_track(t.files.track), read_film_truth(t.files.truth)) for t in trials]
-              for g, trials in by_gait.items()}
-    if not any(track is not None for trials in tracks.values() for _, track, _ in trials):
-        return None
+def _paths_figure(plt, tracks: dict[str, list], window: float):
     fig, axes = _panels(plt, list(tracks))
     for ax, (gait, trials) in zip(axes[0], tracks.items()):
         for k, (trial, track, truth) in enumerate(trials):
@@ -118,11 +121,7 @@ def _paths_figure(plt, by_gait: dict[str, list[TrialResult]], window: float):
     return fig
 
 
-def _speed_figure(plt, by_gait: dict[str, list[TrialResult]], window: float):
-    tracks = {g: [(t, read_track(t.files.track), read_film_truth(t.files.truth)) for t in trials]
-              for g, trials in by_gait.items()}
-    if not any(track is not None for trials in tracks.values() for _, track, _ in trials):
-        return None
+def _speed_figure(plt, tracks: dict[str, list], window: float):
     fig, axes = _panels(plt, list(tracks))
     top = 0.0
     for ax, (gait, trials) in zip(axes[0], tracks.items()):

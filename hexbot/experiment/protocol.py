@@ -151,6 +151,15 @@ class TrialPlan:
     def name(self) -> str:
         return f"{self.gait} {self.trial}"
 
+    def run_spec(self, spec: ExperimentSpec, **backend_options):
+        """This trial's `hexbot run` (hexbot.assembly.RunSpec). Every option goes to the run, the
+        robot's ports too: the run refuses what its backend cannot use."""
+        from hexbot.assembly import RunSpec
+
+        return RunSpec(gait=self.gait, model=spec.model if self.gait == "cpg" else None, backend=spec.backend,
+                       port=spec.port, imu_port=spec.imu_port, robot=spec.robot, duration=spec.duration,
+                       log=self.files.log, faults=spec.faults, camera=spec.camera, fast=spec.fast, **backend_options)
+
 
 def plan_trials(spec: ExperimentSpec) -> list[TrialPlan]:
     """Every trial of the experiment in the order they run: trial 1 of every gait, then trial 2, ...
