@@ -114,6 +114,19 @@ class RuntimeConfig:
     min_ramp: float = 1.0  # s, the shortest start or stop ramp
 
 
+def ramp(start: np.ndarray, end: np.ndarray, config: RuntimeConfig) -> Callable[[float], np.ndarray | None]:
+    """The start and stop ramps: a smooth (cosine) move from start to end, at least min_ramp long,
+    gentle on big moves; the joint angles at tau s into it, None once it is over."""
+    length = max(config.min_ramp, float(np.max(np.abs(end - start))) / config.ramp_speed)
+
+    def motion(tau: float) -> np.ndarray | None:
+        if tau > length + 1e-9:
+            return None
+        return start + (end - start) * (0.5 - 0.5 * math.cos(math.pi * tau / length))
+
+    return motion
+
+
 @dataclass
 class FaultRecord:
     """One kind of fault seen on one servo during a run."""
@@ -300,7 +313,7 @@ class Runtime:
         self.safety.reset(present)
         try:
             first = self.gait.angles(0.0)
-            report.start_ticks = self._drive(loop, "start", self._ramp(self.safety.last, first), health)
+            report.start_ticks = self._drive(loop, "start", ramp(self.safety.last, first, self.config), health)
             if self.stop_reason is None:
                 self._phase("gait")
                 walk = lambda tau: self.gait.angles(tau - self.period) if tau - self.period < duration - 1e-9 else None
@@ -309,7 +322,7 @@ class Runtime:
             report.failed = self.stopped_on_fault
             # The stop ramp ignores further stop requests: sitting down is the safe way out.
             self._phase("stop")
-            report.stop_ticks = self._drive(loop, "stop", self._ramp(self.safety.last, self._rest()), health,
+            report.stop_ticks = self._drive(loop, "stop", ramp(self.safety.last, self._rest(), self.config), health,
                                             stoppable=False)
         finally:
             report.missed_deadlines = loop.missed
@@ -353,17 +366,6 @@ class Runtime:
     def _observe(self, record: TickRecord) -> None:
         if self.on_tick is not None:
             self.on_tick(record)
-
-    def _ramp(self, start: np.ndarray, end: np.ndarray) -> Callable[[float], np.ndarray | None]:
-        """A smooth (cosine) move from start to end, at least min_ramp long, gentle on big moves."""
-        length = max(self.config.min_ramp, float(np.max(np.abs(end - start))) / self.config.ramp_speed)
-
-        def motion(tau: float) -> np.ndarray | None:
-            if tau > length + 1e-9:
-                return None
-            return start + (end - start) * (0.5 - 0.5 * math.cos(math.pi * tau / length))
-
-        return motion
 
     def _tick(self, target: np.ndarray, woke: TickRecord, health: ServoHealth) -> TickRecord:
         """Send the goals and take this tick's feedback; returns what was done."""

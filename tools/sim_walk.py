@@ -32,7 +32,7 @@ from hexbot.imu.sample import ImuSample
 from hexbot.imu.stability import stability
 from hexbot.kinematics import rest_pose
 from hexbot.robot import load_robot
-from hexbot.runtime import RuntimeConfig
+from hexbot.runtime import RuntimeConfig, ramp as runtime_ramp
 from hexbot.safety import SafetyFilter
 from hexbot.sim.world import SimParams, SimWorld
 
@@ -91,12 +91,12 @@ class Driver:
 
 
 def ramp(start: np.ndarray, end: np.ndarray):
-    """The runtime's start and stop ramp: cosine, at least min_ramp long, ramp_speed on the largest move."""
-    length = max(CONFIG.min_ramp, float(np.max(np.abs(end - start))) / CONFIG.ramp_speed)
-    ticks = math.ceil(length * RATE - 1e-9)
-    for k in range(1, ticks + 1):
-        tau = min(1.0, k / RATE / length)
-        yield start + (end - start) * (0.5 - 0.5 * math.cos(math.pi * tau))
+    """The runtime's start and stop ramp (hexbot.runtime.ramp), tick by tick."""
+    motion = runtime_ramp(start, end, CONFIG)
+    k = 1
+    while (target := motion(k / RATE)) is not None:
+        yield target
+        k += 1
 
 
 def main() -> int:
