@@ -50,8 +50,10 @@ SAMPLE_RATE = 100.0
 
 
 @dataclass(frozen=True)
-class BodyState:
-    """The body on the floor at time t: origin (m), roll, pitch, yaw (rad, z-y-x), feet on the ground."""
+class FloorPose:
+    """The body on the floor at time t: origin (m; x, y on the floor, z above it), roll, pitch, yaw
+    (rad, z-y-x). The fake robot's odometry (BodyState) and the simulator's truth
+    (hexbot.sim.world.BodyTruth) each add what they know besides."""
 
     t: float
     x: float
@@ -60,6 +62,12 @@ class BodyState:
     roll: float
     pitch: float
     yaw: float
+
+
+@dataclass(frozen=True)
+class BodyState(FloorPose):
+    """The fake robot's body on the floor, and which feet are on the ground."""
+
     support: str  # one character per leg in robot.legs order: 1 on the ground, 0 in the air
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hexbot.fakes.body import FloorPose
 from hexbot.fakes.imu_emulator import ImuReading
 from hexbot.fakes.plant import Compliance, JointState
 from hexbot.hardware.joint_map import JointMap
@@ -69,21 +70,14 @@ class ImuNoise:
 
 
 @dataclass(frozen=True)
-class BodyTruth:
-    """Where the trunk really is, for judging a run (the IMU and the camera only estimate it).
+class BodyTruth(FloorPose):
+    """Where the trunk really is, for judging a run (the IMU and the camera only estimate it): its
+    pose in ENU (body -> ENU angles), and whether the robot is down.
 
-    x, y, z: m, body origin in ENU (z above the floor); roll, pitch, yaw: rad, Z-Y-X, body -> ENU.
     fallen: the trunk touches the floor, or tilts over FALLEN_TILT, or lies upside down. The robot
     lying on its belly before the start ramp lifts it reads fallen too: it is not standing.
     """
 
-    t: float
-    x: float
-    y: float
-    z: float
-    roll: float
-    pitch: float
-    yaw: float
     fallen: bool
 
 
