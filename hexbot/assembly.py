@@ -444,7 +444,8 @@ class StabilityOverWalk:
         if self.device_time is None:
             self.result = self.recorder.stop()
             return
-        start, end = self.window  # the walk's (gait, stop): the stop phase always follows the walk
+        # The walk's (gait, stop); a walk ended by a bus failure has no stop phase: it ended now.
+        start, end = self.window[0], self.window[1] if len(self.window) > 1 else self.device_time()
         self.recorder.wait_for_time(end, timeout=2.0)  # the walk's last samples, still on the way
         self.result = self.recorder.stop(window=(start, end))
 

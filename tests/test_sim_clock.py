@@ -15,6 +15,7 @@ import pytest
 from hexbot.assembly import StabilityOverWalk
 from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.drivers.xsens import XsensMTi
+from hexbot.errors import HexbotError
 from hexbot.fakes.imu_emulator import StandingBody
 from hexbot.fakes.mounting import Mounting
 from hexbot.fakes.plant import KinematicPlant
@@ -68,7 +69,7 @@ class KinematicWorld:
         return np.array([0.1 * self.time])
 
 
-def stepped_run(tmp_path, duration=1.0, mounting=None):
+def stepped_run(tmp_path, duration=1.0, mounting=None, hardware=Ax12Joints):
     robot = load_robot()
     world = KinematicWorld(robot)
     ours, theirs = socket.socketpair()
@@ -86,7 +87,7 @@ def stepped_run(tmp_path, duration=1.0, mounting=None):
                 phases[phase] = clock.now()
                 stability(phase)
 
-            report = Runtime(robot, make_gait("ik", robot), Ax12Joints(robot, bus), clock=clock,
+            report = Runtime(robot, make_gait("ik", robot), hardware(robot, bus), clock=clock,
                              on_phase=on_phase).run(duration, gait_name="ik")
             stability.finish()
             result = stability.result
@@ -113,6 +114,25 @@ def test_the_mti_samples_on_the_world_clock_at_its_rate_exactly_over_the_walk(tm
     assert stability.duration_s == pytest.approx(1.01, abs=1e-9)
     assert stability.sample_rate_hz == pytest.approx(100.0, rel=1e-6)
     assert stability.dropped_samples == 0
+
+
+class BusLostMidWalk(Ax12Joints):
+    """The servo bus gone after 80 cycles (30 of them walking): the run ends without a stop phase."""
+
+    cycles = 0
+
+    def cycle(self, goals):
+        self.cycles += 1
+        if self.cycles > 80:
+            raise HexbotError("the servo bus is gone")
+        return super().cycle(goals)
+
+
+def test_a_walk_ended_by_a_bus_failure_keeps_its_imu_figures_up_to_the_failure(tmp_path):
+    _, report, stability, phases, clock = stepped_run(tmp_path, hardware=BusLostMidWalk)
+    assert report.failed and "stop" not in phases
+    assert stability.duration_s == pytest.approx(clock.now() - phases["gait"], abs=0.011)
+    assert 0 < stability.samples < 102
 
 
 def test_the_records_are_on_the_runs_clock(tmp_path):
