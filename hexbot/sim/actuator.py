@@ -100,6 +100,8 @@ class Ax12Actuators:
         self.cw_slope[i] = max(1, compliance.cw_slope) * tick
         self.ccw_slope[i] = max(1, compliance.ccw_slope) * tick
         self.punch[i] = min(compliance.punch, MAX_PUNCH) / MAX_PUNCH
+        self._symmetric = bool(np.array_equal(self.cw_margin, self.ccw_margin)
+                               and np.array_equal(self.cw_slope, self.ccw_slope))
 
     @property
     def load(self) -> np.ndarray:
@@ -115,11 +117,17 @@ class Ax12Actuators:
         self.output = self._through_gears(raw, drive, velocity, dt)
         return self.output
 
+    # The law runs at every physics step on arrays of 18, where each numpy call costs about a
+    # microsecond whatever it computes: it is written in as few calls as give the same numbers.
+
     def drive(self, error: np.ndarray) -> np.ndarray:
         """Signed drive (fraction of full supply) for position errors (rad): compliance, punch, limit."""
-        ccw = error > 0
-        margin = np.where(ccw, self.ccw_margin, self.cw_margin)
-        slope = np.where(ccw, self.ccw_slope, self.cw_slope)
+        if self._symmetric:  # the same margin and slope both ways, as the factory sets them
+            margin, slope = self.cw_margin, self.cw_slope
+        else:
+            ccw = error > 0
+            margin = np.where(ccw, self.ccw_margin, self.cw_margin)
+            slope = np.where(ccw, self.ccw_slope, self.cw_slope)
         beyond = np.abs(error) - margin
         magnitude = np.minimum(self.torque_limit, np.maximum(self.punch, beyond / slope))
         return np.where(beyond > 0, np.copysign(magnitude, error), 0.0) * self.torque_on
@@ -135,9 +143,10 @@ class Ax12Actuators:
         half = self.figures.backlash / 2
         if half == 0.0:
             return raw
-        # Engaged: the motor side touches the output on the side it pushes toward.
-        engaged = ((self.gap >= half) & (raw > 0)) | ((self.gap <= -half) & (raw < 0))
+        # Engaged: the motor side touches the output on the side it pushes toward (the gap at
+        # +half pushing up, at -half pushing down; a motor that does not push is not engaged).
+        engaged = np.sign(raw) * self.gap >= half
         free_speed = drive * self.figures.no_load_speed
-        crossing = np.clip(self.gap + (free_speed - velocity) * dt, -half, half)
+        crossing = np.minimum(np.maximum(self.gap + (free_speed - velocity) * dt, -half), half)
         self.gap = np.where(engaged, self.gap, crossing)
         return np.where(engaged, raw, 0.0)
