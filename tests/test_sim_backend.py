@@ -68,6 +68,19 @@ def test_a_real_time_run_walks_too(tmp_path):
     assert report["sim"]["truth"]["falls"] == 0 and report["sim"]["truth"]["distance_m"] > 0.05
 
 
+def test_the_standalone_simulator_stops_on_sigterm_with_its_records_and_its_servo_process(tmp_path):
+    from hexbot.fakes.process import EmulatorProcess
+
+    with EmulatorProcess("sim", ["--record", str(tmp_path)], start_timeout=60.0, devices=2) as simulator:
+        servos = simulator.devices[0]
+        assert Path(servos).exists()
+    # Stopped by SIGTERM (the run's way, and kill's): cleanly, the states to render saved, the
+    # servo bus's own process gone with its pty.
+    assert simulator.returncode == 0
+    assert (tmp_path / "frames.npz").is_file() and (tmp_path / "truth.csv").is_file()
+    assert not Path(servos).exists()
+
+
 def test_a_robot_file_without_masses_is_one_line(tmp_path):
     text = default_robot_path().read_text()
     start = text.index("[mass]")

@@ -37,7 +37,8 @@ class KinematicWorld:
 
     def __init__(self, robot):
         self.steps = 0
-        self.plant = KinematicPlant(robot.servo_ids)
+        self.ids = robot.servo_ids
+        self.plant = KinematicPlant(self.ids)
         self.body = StandingBody(seed=1)
         self.model = types.SimpleNamespace(opt=types.SimpleNamespace(timestep=DT))
         self.commands: list[tuple[float, int, float]] = []
@@ -53,8 +54,16 @@ class KinematicWorld:
         self.commands.append((self.time, servo_id, goal))
         self.plant.command(servo_id, goal, speed, torque_on, self.time)
 
+    def command_servos(self, indices, registers):
+        for i, (goal, speed, torque_on, *_) in zip(indices, registers):
+            self.command(self.ids[i], goal, speed, bool(torque_on), self.time)
+
     def state(self, servo_id, now):
         return self.plant.state(servo_id, self.time)
+
+    def servo_states(self):
+        states = [self.plant.state(servo_id, self.time) for servo_id in self.ids]
+        return tuple(np.array(column) for column in zip(*states))
 
     def move_by_hand(self, *args):
         raise ValueError("cannot be moved by hand in the simulator")
@@ -148,11 +157,11 @@ def test_the_records_are_on_the_runs_clock(tmp_path):
 
 def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_gives():
     from hexbot.drivers.ax12 import RAD_PER_TICK
-    from hexbot.sim.serve import ServedWorld
+    from hexbot.sim.shared import MountedPlant
 
     robot = load_robot()
     world = KinematicWorld(robot)
-    served = ServedWorld(world, robot, Mounting.build(robot, {3: 25}, mirrored=[5]))
+    served = MountedPlant(world, robot, Mounting.build(robot, {3: 25}, mirrored=[5]))
     served.command(3, 0.3, 1.0, True, 0.0)
     served.command(5, 0.3, 1.0, True, 0.0)
     goals = {servo_id: goal for _, servo_id, goal in world.commands}
@@ -164,6 +173,37 @@ def test_the_world_is_told_the_joint_angles_a_servo_mounted_off_the_description_
     world.steps = 10_000  # long enough for both to get there
     assert served.state(3, 0.0).position == pytest.approx(0.3)
     assert served.state(5, 0.0).position == pytest.approx(0.3)
+
+
+def test_the_servos_commands_and_states_cross_the_shared_memory_whole_and_once():
+    from hexbot.fakes.plant import Compliance, JointState
+    from hexbot.sim.shared import SharedServos
+
+    ids = (1, 3, 5)
+    physics = SharedServos.create(ids)
+    emulator = SharedServos(ids, physics.path)  # the other process's map of the same file
+    physics.unlink()
+    told = []
+    world = types.SimpleNamespace(time=0.26, command_servos=lambda indices, rows: told.append((indices, rows.copy())),
+                                  servo_states=lambda: (np.array([0.1, 0.2, 0.3]), np.zeros(3), np.full(3, -0.5), 11.1))
+
+    emulator.command(3, 0.5, 1.2, True, 0.0, torque_limit=0.8, compliance=Compliance(2, 3, 16, 64, 50))
+    physics.take_commands(world)
+    physics.take_commands(world)  # nothing new: nothing told twice
+    assert len(told) == 1 and told[0][0].tolist() == [1]
+    assert told[0][1].tolist() == [[0.5, 1.2, 1.0, 0.8, 2, 3, 16, 64, 50]]
+    emulator.command(1, -0.1, 0.0, False, 0.0)
+    emulator.command(5, 0.2, 0.0, True, 0.0)
+    physics.take_commands(world)
+    assert told[1][0].tolist() == [0, 2]
+
+    physics.publish(world)
+    assert emulator.state(3, 0.0) == JointState(0.2, 0.0, -0.5, 11.1)
+    assert emulator.now() == 0.26
+    with pytest.raises(ValueError, match="by hand"):
+        emulator.move_by_hand(3, 0.0, 0.0)
+    emulator.close()
+    physics.close()
 
 
 def test_walk_truth_counts_falls_during_the_walk_not_lying_before_or_after_it():

@@ -6,6 +6,9 @@ torque law, and a world that stands in for the servos and the IMU.
     actuator.py  the AX-12A: compliance, punch, torque limit, torque-speed curve, speed cap, backlash
     world.py     `SimWorld`: steps the physics, serves the servo emulator's Plant and the IMU
                  emulator's BodyPlant protocols, tells the body's true pose; `SimParams`
+    serve.py     `SimulatedRobot`: the world behind the emulators, on the wall clock or stepped
+    shared.py    the servo emulator in a process of its own, joined to the world by shared memory
+    clock.py     `SteppedClock`: the run's clock with --fast
 
 MuJoCo is the optional extra `sim` (pip install -e '.[sim]'); nothing outside this package imports
 it, and `import_mujoco` turns its absence into a one-line error. docs/simulation.md has the model's

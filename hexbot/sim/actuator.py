@@ -60,7 +60,8 @@ class ServoFigures:
 class Ax12Actuators:
     """The registers that drive n servos, their internal state, and the torque law.
 
-    `command` sets one servo's registers (as the emulator's control table would); `torque`
+    `command` sets one servo's registers (as the emulator's control table would), `set_registers`
+    those of any number of servos at once; `torque`
     computes every servo's output torque for one step and advances the setpoints and the gears.
     """
 
@@ -79,27 +80,35 @@ class Ax12Actuators:
         self.punch = np.zeros(n)  # fraction of full drive
         self.gap = np.zeros(n)  # motor side minus output, within +-backlash / 2
         self.output = np.zeros(n)  # N m, the last step's output torque
-        for i in range(n):
-            self.set_compliance(i, Compliance())
+        self._symmetric = True
+        c = Compliance()
+        self.set_registers(slice(None), self.goal, 0.0, False, 1.0, c.cw_margin, c.ccw_margin, c.cw_slope, c.ccw_slope,
+                           c.punch)
 
     def command(self, i: int, goal: float, speed: float, torque_on: bool, torque_limit: float = 1.0,
                 compliance: Compliance = Compliance()) -> None:
         """Servo i's goal (rad), moving speed (rad/s, 0 = none), torque enable, torque limit (0..1)."""
+        c = compliance
+        self.set_registers(i, goal, speed, torque_on, torque_limit, c.cw_margin, c.ccw_margin, c.cw_slope, c.ccw_slope,
+                           c.punch)
+
+    def set_registers(self, i, goal, speed, torque_on, torque_limit, cw_margin, ccw_margin, cw_slope, ccw_slope,
+                      punch) -> None:
+        """The registers of servos `i` (an index, or an index array with a value array each): goal
+        (rad), moving speed (rad/s, 0 = none), torque enable, torque limit (0..1), and the
+        compliance margins, slopes and punch in the registers' own units (hexbot.fakes.plant.Compliance)."""
+        tick = ax12.RAD_PER_TICK
         self.goal[i] = goal
         # Beyond the no-load speed a cap changes nothing: the motor itself is what limits the speed.
-        self.speed_cap[i] = speed if speed > 0 else np.inf
-        self.torque_on[i] = torque_on and torque_limit > 0.0
-        self.torque_limit[i] = min(1.0, max(0.0, torque_limit))
-        self.set_compliance(i, compliance)
-
-    def set_compliance(self, i: int, compliance: Compliance) -> None:
-        tick = ax12.RAD_PER_TICK
-        self.cw_margin[i] = compliance.cw_margin * tick
-        self.ccw_margin[i] = compliance.ccw_margin * tick
+        self.speed_cap[i] = np.where(np.asarray(speed) > 0, speed, np.inf)
+        self.torque_on[i] = np.logical_and(torque_on, np.asarray(torque_limit) > 0.0)
+        self.torque_limit[i] = np.minimum(1.0, np.maximum(0.0, torque_limit))
+        self.cw_margin[i] = np.multiply(cw_margin, tick)
+        self.ccw_margin[i] = np.multiply(ccw_margin, tick)
         # A slope register of 0 would be a step from nothing to full drive: take it as one tick.
-        self.cw_slope[i] = max(1, compliance.cw_slope) * tick
-        self.ccw_slope[i] = max(1, compliance.ccw_slope) * tick
-        self.punch[i] = min(compliance.punch, MAX_PUNCH) / MAX_PUNCH
+        self.cw_slope[i] = np.maximum(1, cw_slope) * tick
+        self.ccw_slope[i] = np.maximum(1, ccw_slope) * tick
+        self.punch[i] = np.minimum(punch, MAX_PUNCH) / MAX_PUNCH
         self._symmetric = bool(np.array_equal(self.cw_margin, self.ccw_margin)
                                and np.array_equal(self.cw_slope, self.ccw_slope))
 

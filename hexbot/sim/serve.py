@@ -1,10 +1,11 @@
-"""The simulated robot served as a robot: one process holds the world and answers on two ptys.
+"""The simulated robot served as a robot: the world and its two devices, answering on two ptys.
 
 `hexbot emulate sim` (and `hexbot run --backend sim`, which starts it in a child process) builds
 a SimWorld (hexbot.sim.world) and puts the project's own emulators in front of it: the servo
-emulator (hexbot.fakes.servos) with the simulated joints as its plant, the MTi emulator
-(hexbot.fakes.imu_emulator) with the simulated trunk as its body. The run's real drivers open
-the two ptys exactly as they open the robot's serial ports.
+emulator (hexbot.fakes.servos) with the simulated joints as its plant, in a process of its own
+joined to the world by shared memory (hexbot.sim.shared), and the MTi emulator
+(hexbot.fakes.imu_emulator) with the simulated trunk as its body, beside the physics. The run's
+real drivers open the two ptys exactly as they open the robot's serial ports.
 
 Time, two ways:
 
@@ -13,11 +14,14 @@ Time, two ways:
   of the moment, the MTi streams on its own schedule as the device does.
 - stepped (--fast, with a clock channel from the run, hexbot.sim.clock): the world advances
   only when the run's loop sleeps, as fast as the machine allows; the MTi's samples are taken
-  as the world reaches each of them, so the same seed gives the same samples.
+  as the world reaches each of them, so the same seed gives the same samples. The servos
+  answer from the state published at the end of the last stretch: between two sleeps, all of
+  them read the world at the instant the tick was due.
 
-Locks: the servo emulator, the MTi emulator and the physics thread each call into the world;
-`ServedWorld` serialises what must be (SimWorld itself is single-threaded). The physics thread never
-holds the world's lock while it calls into an emulator, which may be waiting for it.
+The physics thread hands the world the servos' new commands before each stretch of steps and
+publishes their states after it. The MTi emulator reads the trunk under `lock`, which the steps
+also take (SimWorld itself is single-threaded); the physics thread never holds it while it calls
+into the emulator, which may be waiting for it.
 """
 
 from __future__ import annotations
@@ -33,49 +37,19 @@ from dataclasses import replace
 from pathlib import Path
 
 from hexbot.fakes.mounting import Mounting
-from hexbot.fakes.plant import JointState
 from hexbot.robot import Robot
 from hexbot.sim.recording import FRAME_RATE, TRUTH_RATE, TruthWriter, save_frames
+from hexbot.sim.shared import ServoProcess, SharedServos
 
 REAL_TIME_STEP = 0.001  # s between the physics thread's catch-ups with the wall clock
 
 
-class ServedWorld:
-    """The world as the emulators see it, servo angles through the mounting (a servo mounted off
-    the description moves its joint by another angle).
+class LockedBody:
+    """The world's trunk as the MTi emulator's BodyPlant, read under the lock the steps take."""
 
-    The MTi's readings and the physics' steps take one lock. The servos' reads and writes do not:
-    the host times a servo's reply out after 4 ms, and a real-time physics chunk can hold the lock
-    that long. What they touch is a few numpy scalars, each read or written whole under the GIL;
-    a read between a step's updates gives one step's value or the next's, as a real servo samples
-    its potentiometer whenever it is asked. On the stepped clock no step runs while they do."""
+    def __init__(self, world, lock: threading.Lock):
+        self.world, self.lock = world, lock
 
-    def __init__(self, world, design: Robot, mounting: Mounting):
-        self.world, self.lock = world, threading.Lock()
-        # Both the mounting and the description say servo angle = direction * joint + offset, so
-        # the servo angle a robot built as described would have is mounted one, turned by `sign`
-        # about the two offsets (a mirrored servo turns, and feels its load, the other way round).
-        self._map = {j.servo_id: (mounting.servos[j.servo_id].direction * j.direction,
-                                  mounting.servos[j.servo_id].offset, j.offset) for j in design.joints}
-
-    def _as_designed(self, servo_id: int, servo_angle: float) -> float:
-        sign, mounted, designed = self._map[servo_id]
-        return sign * (servo_angle - mounted) + designed
-
-    # The servo emulator's Plant (hexbot.fakes.plant).
-    def command(self, servo_id: int, goal: float, speed: float, torque_on: bool, now: float, **registers) -> None:
-        self.world.command(servo_id, self._as_designed(servo_id, goal), speed, torque_on, now, **registers)
-
-    def state(self, servo_id: int, now: float) -> JointState:
-        sign, mounted, designed = self._map[servo_id]
-        state = self.world.state(servo_id, now)
-        return state._replace(position=sign * (state.position - designed) + mounted, velocity=sign * state.velocity,
-                              load=sign * state.load)
-
-    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
-        self.world.move_by_hand(servo_id, self._as_designed(servo_id, position), now)
-
-    # The MTi emulator's BodyPlant (hexbot.fakes.imu_emulator).
     def reading(self, t: float):
         with self.lock:
             return self.world.reading(t)
@@ -128,23 +102,21 @@ class SimulatedRobot:
     def __init__(self, world, design: Robot, mounting: Mounting, *, clock_channel: socket.socket | None = None,
                  recorder: Recorder | None = None, servo_options: dict | None = None, imu_options: dict | None = None):
         from hexbot.fakes.imu_emulator import ImuEmulator
-        from hexbot.fakes.servos.server import ServoEmulator
 
         self.world = world
-        self.plant = ServedWorld(world, design, mounting)
+        self.lock = threading.Lock()
         self.channel = clock_channel
         self.recorder = recorder or Recorder()
         stepped = clock_channel is not None
-        sim_now: Callable[[], float] = lambda: world.time  # noqa: E731 (read without the lock: a float)
         # The records' clock is the run's: the simulated time when stepped, the wall clock in real
         # time (the world's time 0 is `_t0` on time.monotonic, set as serving starts).
         self._t0 = 0.0
         self.run_time: Callable[[float], float] = (lambda t: t) if stepped else (lambda t: self._t0 + t)
-        # No busy polling (`poll`): the emulator shares its process, and the GIL, with the physics.
-        self.servos = ServoEmulator(design.servo_ids, self.plant, clock=sim_now if stepped else time.monotonic,
-                                    mounting=mounting, **(servo_options or {}))
-        self.imu = ImuEmulator(self.plant, clock=sim_now if stepped else time.perf_counter, paced=not stepped,
-                               **(imu_options or {}))
+        self.shared = SharedServos.create(design.servo_ids)
+        self.servos = ServoProcess(self.shared, design, mounting, stepped=stepped, options=servo_options)
+        sim_now: Callable[[], float] = lambda: world.time  # noqa: E731 (read without the lock: a float)
+        self.imu = ImuEmulator(LockedBody(world, self.lock), clock=sim_now if stepped else time.perf_counter,
+                               paced=not stepped, **(imu_options or {}))
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -154,17 +126,20 @@ class SimulatedRobot:
 
     def __enter__(self) -> SimulatedRobot:
         # MuJoCo and numpy leave ~27k long-lived objects, which a full collection takes ~27 ms to
-        # walk: long enough for a servo read to time out. Nothing made so far is garbage.
+        # walk, a stall of the MTi's stream. Nothing made so far is garbage.
         gc.collect()
         gc.freeze()
         if not self.channel:
-            # In real time the emulators' threads wait for the GIL while physics steps: hand it
-            # over within 0.1 ms, not Python's default 5 ms, or a servo read can outwait its 4 ms
-            # timeout. (Stepped, the physics runs only while the servos are quiet.)
+            # In real time the MTi emulator's thread waits for the GIL while physics steps: hand
+            # it over within 0.1 ms, not Python's default 5 ms, so its samples go out on time.
             sys.setswitchinterval(0.0001)
         self._t0 = time.monotonic() - self.world.time
+        self.shared.publish(self.world)
         self.recorder.record(self.world, self.world.time, self.run_time(self.world.time))
-        self.servos.start()
+        try:
+            self.servos.__enter__()
+        finally:
+            self.shared.unlink()  # opened by both processes by now, or never to be
         self.imu.start()
         target = self._serve_stepped if self.channel else self._serve_real_time
         self._thread = threading.Thread(target=target, name="physics", daemon=True)
@@ -181,17 +156,19 @@ class SimulatedRobot:
             self.channel.close()
         self._thread.join(timeout=5.0)
         self.imu.stop()
-        self.servos.stop()
+        self.servos.__exit__()
         self.recorder.close()
+        self.shared.close()
 
     def advance(self, target: float) -> float:
         """Step the world to `target` (simulated s), recording and sampling the MTi on the way."""
         world, recorder = self.world, self.recorder
+        self.shared.take_commands(world)
         while world.time < target - 1e-9 and not self._stop.is_set():
             stop_at = min(target, recorder.due())
             if self.channel:
                 stop_at = min(stop_at, self.imu.next_sample_due())
-            with self.plant.lock:
+            with self.lock:
                 before = world.time
                 world.step_to(stop_at)
                 if world.time <= before:  # the event falls inside a timestep: take that step
@@ -200,9 +177,10 @@ class SimulatedRobot:
             if self.channel:
                 self.imu.service(world.time)
             else:
-                # Hand the GIL to an emulator thread waiting for it now, not at the next switch
+                # Hand the GIL to the MTi's thread if it waits for it now, not at the next switch
                 # interval: catching up with the wall clock, this thread steps chunk after chunk.
                 time.sleep(0)
+        self.shared.publish(world)
         return world.time
 
     def _serve_stepped(self) -> None:

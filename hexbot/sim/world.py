@@ -144,16 +144,23 @@ class SimWorld:
         """The servo's goal (servo rad), moving speed (rad/s, 0 = none), torque, torque limit (0..1)."""
         self.servos.command(self._servo(servo_id), goal, speed, torque_on, torque_limit, compliance)
 
+    def command_servos(self, indices: np.ndarray, registers: np.ndarray) -> None:
+        """Many servos' commands at once: `indices` into the robot's servo order, a row of
+        `registers` each, with the arguments of Ax12Actuators.set_registers after the index as
+        its columns (compliance in register units)."""
+        self.servos.set_registers(indices, *registers.T)
+
     def state(self, servo_id: int, now: float) -> JointState:
         """The servo's present position and speed (servo frame), load and supply voltage."""
         i = self._servo(servo_id)
-        d = self._map.direction[i]
-        return JointState(
-            position=float(d * self.data.qpos[self._qpos][i] + self._map.offset[i]),
-            velocity=float(d * self.data.qvel[self._qvel][i]),
-            load=float(self.servos.load[i]),
-            voltage=self.params.supply_voltage,
-        )
+        position, velocity, load, voltage = self.servo_states()
+        return JointState(float(position[i]), float(velocity[i]), float(load[i]), voltage)
+
+    def servo_states(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """Every servo's position and speed (servo frame), load, and the supply voltage, in the
+        robot's servo order."""
+        velocity = self._map.direction * self.data.qvel[self._qvel]
+        return self._servo_positions(), velocity, self.servos.load, self.params.supply_voltage
 
     def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
         """Nobody's hand reaches into the physics: turning a joint would need a force on the body."""
