@@ -508,8 +508,9 @@ class ImuEmulator(PtyServer):
         ticks = self._stream_ticks + k * (TICKS_PER_SECOND // self.stream_rate)
         reading = self.plant.reading(ticks / TICKS_PER_SECOND)
         packets = []
+        rate = self.stream_rate
         for output in self.outputs:
-            if output.frequency != _EVERY_SAMPLE and k % (self.stream_rate // output.frequency):
+            if output.frequency != _EVERY_SAMPLE and k % (rate // output.frequency):
                 continue
             packets.append(_encode(output.data_id, reading, counter, ticks % DAY_TICKS))
         return b"".join(packets)
@@ -559,10 +560,10 @@ def _encode(identifier: int, reading: ImuReading, counter: int, ticks: int) -> b
         return xbus.encode_output(name, ticks)
     if name == "status_word":
         return xbus.encode_output(name, STATUS_OK)
-    q = xbus.orientation_from_enu(reading.orientation, frame)
     value = {
-        "quaternion": lambda: q,
-        "euler_angles": lambda: tuple(math.degrees(a) for a in quat_to_euler(q)),
+        "quaternion": lambda: xbus.orientation_from_enu(reading.orientation, frame),
+        "euler_angles": lambda: tuple(math.degrees(a) for a in
+                                      quat_to_euler(xbus.orientation_from_enu(reading.orientation, frame))),
         "rate_of_turn": lambda: xbus.body_to_sensor(reading.rate_of_turn, frame),
         "acceleration": lambda: xbus.body_to_sensor(reading.acceleration, frame),
         "free_acceleration": lambda: xbus.enu_to_local(reading.free_acceleration, frame),

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import asdict, astuple, dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,10 @@ class TruthWriter:
         self._writer.writerow(TRUTH_FIELDS)
 
     def write(self, row: BodyTruth) -> None:
-        self._writer.writerow([repr(float(v)) if isinstance(v, float) else int(v) for v in astuple(row)])
+        # Written at 100 Hz while a --fast run waits for the world: fields read directly, not by
+        # dataclasses.astuple (a deep copy, half the time of a row).
+        *numbers, fallen = (getattr(row, name) for name in TRUTH_FIELDS)
+        self._writer.writerow([*map(repr, map(float, numbers)), int(fallen)])
 
     def close(self) -> None:
         self._file.close()

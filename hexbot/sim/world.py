@@ -221,7 +221,9 @@ class SimWorld:
     def trunk_on_floor(self) -> bool:
         """Whether the trunk (not a foot) touched the floor in the last step."""
         contacts = self.data.contact.geom[:self.data.ncon]
-        return bool(np.any(np.all(np.sort(contacts, axis=1) == sorted((self._floor, self._trunk_geom)), axis=1)))
+        first, second = contacts[:, 0], contacts[:, 1]
+        floor, trunk = self._floor, self._trunk_geom
+        return bool((((first == floor) & (second == trunk)) | ((first == trunk) & (second == floor))).any())
 
     def qpos(self) -> np.ndarray:
         """A copy of MuJoCo's generalised positions (the free joint `root`, then the joints), for rendering."""
