@@ -9,6 +9,7 @@ Building these parsers imports the emulators' fault grammars only (no numpy, no 
 from __future__ import annotations
 
 import argparse
+import functools
 import signal
 import sys
 import time
@@ -82,6 +83,27 @@ def register(commands) -> None:
     sim.set_defaults(handler=cmd_emulate_sim)
 
 
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _stop_signals_blocked(command):
+    """Run `command` with SIGINT and SIGTERM blocked from its first line: before anything starts a
+    thread (numpy's import starts its BLAS threads, the emulators theirs), so that every thread
+    inherits the mask and a stop signal waits for _serve instead of killing the process in a thread
+    that does not block it (while it starts, or stops)."""
+
+    @functools.wraps(command)
+    def blocked(args: argparse.Namespace) -> int:
+        previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            return command(args)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+
+    return blocked
+
+
+@_stop_signals_blocked
 def cmd_emulate_servos(args: argparse.Namespace) -> int:
     from hexbot.errors import HexbotError
     from hexbot.fakes.mounting import Mounting, parse_mounting
@@ -119,6 +141,7 @@ def cmd_emulate_servos(args: argparse.Namespace) -> int:
     return _serve(emulator, describe, record)
 
 
+@_stop_signals_blocked
 def cmd_emulate_imu(args: argparse.Namespace) -> int:
     from hexbot.errors import HexbotError
     from hexbot.fakes.imu_emulator import MAX_RATE_HZ, PRODUCT_CODE, Faults, ImuEmulator, StandingBody, Sway
@@ -147,6 +170,7 @@ def cmd_emulate_imu(args: argparse.Namespace) -> int:
     return _serve(emulator, describe)
 
 
+@_stop_signals_blocked
 def cmd_emulate_sim(args: argparse.Namespace) -> int:
     import json
     import socket
@@ -187,25 +211,19 @@ def cmd_emulate_sim(args: argparse.Namespace) -> int:
 
 def _serve(emulator, describe, record=None) -> int:
     """Serve `emulator` until SIGINT or SIGTERM (or the run that started it ends): its device paths
-    first on stdout, what it emulates on stderr."""
+    first on stdout, what it emulates on stderr. The signals are blocked (_stop_signals_blocked)
+    and waited for here: no handler races with the start-up, and either ends the loop cleanly."""
     from hexbot.fakes.process import wait_for_stop
 
-    stop_signals = {signal.SIGINT, signal.SIGTERM}
-    # Blocked before the serving thread starts (it inherits the mask) and waited for here: no
-    # handler races with the start-up, and either signal ends the loop cleanly.
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, stop_signals)
-    try:
-        with ExitStack() as stack:
-            stack.enter_context(emulator)
-            if record:
-                record(stack)
-            # One path a line: the simulator serves two devices, the servo bus first.
-            print("\n".join(emulator.devices if hasattr(emulator, "devices") else [emulator.device]), flush=True)
-            for line in describe():
-                print(line, file=sys.stderr, flush=True)
-            wait_for_stop(stop_signals)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+    with ExitStack() as stack:
+        stack.enter_context(emulator)
+        if record:
+            record(stack)
+        # One path a line: the simulator serves two devices, the servo bus first.
+        print("\n".join(emulator.devices if hasattr(emulator, "devices") else [emulator.device]), flush=True)
+        for line in describe():
+            print(line, file=sys.stderr, flush=True)
+        wait_for_stop(STOP_SIGNALS)
     return EXIT_OK
 
 
