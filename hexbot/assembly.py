@@ -65,6 +65,10 @@ class Ports:
     # The run's clock time at which the IMU's device clock read 0, when the backend knows it (the
     # simulator's stepped MTi counts the world's time: 0.0); None for a device with a clock of its own.
     imu_zero: float | None = None
+    # Seconds a servo's reply may take before the run counts it lost; None: the bus's own (4 ms, as
+    # on the robot). On the stepped clock a reply late on the wall clock is the machine's hiccup,
+    # not the servo's: the world stood still meanwhile.
+    servo_timeout: float | None = None
 
 
 class Backend(Protocol):
@@ -188,6 +192,7 @@ class FakeBackend:
 
 
 SIM_IMU_BODY = "simulated: the MuJoCo trunk's own motion, with the MTi-30's noise figures"
+STEPPED_SERVO_TIMEOUT = 0.05  # s of wall time a stepped simulator's servo may take to answer (Ports.servo_timeout)
 
 
 class SimBackend:
@@ -255,7 +260,9 @@ class SimBackend:
             stack.callback(ours.close)  # before the simulator is stopped: its stepping thread sees the end
         servos, imu = simulator.devices
         # Stepped, the MTi emulator's clock is the world's (its SampleTimeFine starts at 0 with the world).
-        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, imu_zero=0.0 if self.clock else None)
+        stepped = self.clock is not None
+        return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, imu_zero=0.0 if stepped else None,
+                     servo_timeout=STEPPED_SERVO_TIMEOUT if stepped else None)
 
     def on_phase(self, phase: str) -> None:
         # On the clock the simulator stamps its records with: the stepped clock, or the wall's.
@@ -338,7 +345,9 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
 
     with ExitStack() as stack:
         ports = backend.start(stack)
-        bus = stack.enter_context(Ax12Bus(ports.servos, spec.baudrate or robot.baudrate, names=robot.servo_names))
+        timeout = {"timeout": ports.servo_timeout} if ports.servo_timeout else {}
+        bus = stack.enter_context(Ax12Bus(ports.servos, spec.baudrate or robot.baudrate, names=robot.servo_names,
+                                          **timeout))
         slow = slow_adapter_warning(bus)
         if slow:
             warn(slow)
