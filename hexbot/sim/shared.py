@@ -47,13 +47,31 @@ _STATE = ("position", "velocity", "load", "voltage")
 START_TIMEOUT = 30.0  # s for the child to import, open its pty and say where it is
 
 
-class SharedServos:
+class ServoOrder:
+    """The simulated robot's servos by id, in the robot's servo order, which no hand can turn:
+    what the world and the emulator's side of the shared memory say alike."""
+
+    def __init__(self, ids: Iterable[int]):
+        self.ids = tuple(ids)
+        self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
+
+    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
+        """Nobody's hand reaches into the physics: turning a joint would need a force on the body."""
+        raise ValueError(f"servo {servo_id} cannot be moved by hand in the simulator")
+
+    def _servo(self, servo_id: int) -> int:
+        try:
+            return self._index[servo_id]
+        except KeyError:
+            raise KeyError(f"no servo {servo_id} on the simulated robot") from None
+
+
+class SharedServos(ServoOrder):
     """The commands and the states of the servos `ids`, in the shared file `path` (see the module doc)."""
 
     def __init__(self, ids: Iterable[int], path: Path | str):
-        self.ids = tuple(ids)
+        super().__init__(ids)
         self.path = str(path)
-        self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         n = len(self.ids)
         sizes = (n * len(_COMMAND), n, n * len(_STATE), 1)  # float64 words: commands, sequence, states, time
         size = 8 * sum(sizes)
@@ -100,15 +118,6 @@ class SharedServos:
 
     def state(self, servo_id: int, now: float) -> JointState:
         return JointState(*self.states[self._servo(servo_id)].tolist())
-
-    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
-        raise ValueError(f"servo {servo_id} cannot be moved by hand in the simulator")
-
-    def _servo(self, servo_id: int) -> int:
-        try:
-            return self._index[servo_id]
-        except KeyError:
-            raise KeyError(f"no servo {servo_id} on the simulated robot") from None
 
     # --- the physics' side --------------------------------------------------------------------
 

@@ -33,6 +33,7 @@ from hexbot.sim import import_mujoco
 from hexbot.sim.actuator import Ax12Actuators, ServoFigures
 from hexbot.sim.model import TIMESTEP, TRUNK_HALF, build_model
 from hexbot.sim.params import SimParams
+from hexbot.sim.shared import ServoOrder
 
 __all__ = ["BodyTruth", "ImuNoise", "SimParams", "SimWorld"]
 
@@ -81,7 +82,7 @@ class BodyTruth(FloorPose):
     fallen: bool
 
 
-class SimWorld:
+class SimWorld(ServoOrder):
     """The robot of `robot` on a floor, with `params`' figures; `seed` seeds the IMU's noise.
 
     Servo methods take servo ids and servo angles (servo angle = direction * joint angle + offset,
@@ -100,7 +101,7 @@ class SimWorld:
         self.imu_noise = imu_noise
         self._rng = np.random.default_rng(seed)
         self._map = JointMap.from_robot(robot)
-        self._index = {servo_id: i for i, servo_id in enumerate(robot.servo_ids)}
+        super().__init__(robot.servo_ids)
         joint_ids = [self.model.joint(j.name).id for j in robot.joints]
         self._qpos = _index(self.model.jnt_qposadr[joint_ids])
         self._qvel = _index(self.model.jnt_dofadr[joint_ids])
@@ -161,16 +162,6 @@ class SimWorld:
         robot's servo order."""
         velocity = self._map.direction * self.data.qvel[self._qvel]
         return self._servo_positions(), velocity, self.servos.load, self.params.supply_voltage
-
-    def move_by_hand(self, servo_id: int, position: float, now: float) -> None:
-        """Nobody's hand reaches into the physics: turning a joint would need a force on the body."""
-        raise ValueError(f"servo {servo_id} cannot be moved by hand in the simulator")
-
-    def _servo(self, servo_id: int) -> int:
-        try:
-            return self._index[servo_id]
-        except KeyError:
-            raise KeyError(f"no servo {servo_id} on the simulated robot") from None
 
     # --- the IMU (hexbot.fakes.imu_emulator.BodyPlant) -----------------------------------------
 
