@@ -63,6 +63,13 @@ def register(commands) -> None:
     imu.add_argument("--fault", metavar="SPEC", action="append", default=[],
                      help=f"inject a fault, repeatable: {imu_emulator.FAULT_FORMS}")
     imu.add_argument("--seed", type=int, default=0, help="seed for faults and noise (default 0)")
+    imu.add_argument("--ack", choices=imu_emulator.ACK_MODES, default="device",
+                     help="how SetOutputConfiguration is acknowledged: device (what an MTi-30 applied, "
+                     "every-message outputs at 0xFFFF; the default), echo (the request byte for byte), "
+                     "zero (every-message outputs at 0)")
+    imu.add_argument("--max-output-rate", type=int, metavar="HZ", default=imu_emulator.MAX_RATE_HZ,
+                     help="the highest rate the device grants an output; faster requests are lowered to "
+                     f"a divisor of {imu_emulator.MAX_RATE_HZ} Hz at or below it (default {imu_emulator.MAX_RATE_HZ})")
     imu.set_defaults(handler=cmd_emulate_imu)
 
     sim = devices.add_parser("sim", help="the simulated robot (MuJoCo, the sim extra): its servo bus and its MTi "
@@ -158,14 +165,17 @@ def cmd_emulate_imu(args: argparse.Namespace) -> int:
         raise HexbotError(f"--sway must be a frequency >= 0 Hz, got {args.sway}")
     plant = StandingBody(sway=Sway(frequency_hz=args.sway) if args.sway > 0 else None, seed=args.seed)
     emulator = ImuEmulator(plant, args.baudrate, faults, measuring=not args.idle, rate=args.rate,
-                           start_ticks=args.start_ticks, seed=args.seed)
+                           start_ticks=args.start_ticks, seed=args.seed, ack=args.ack,
+                           max_output_rate=args.max_output_rate)
 
     def describe() -> list[str]:
         state = "in config mode" if args.idle else f"streaming {args.rate} Hz"
         motion = f"swaying at {args.sway:g} Hz" if args.sway else "standing still"
         faults_text = f", faults {' '.join(args.fault)}" if args.fault else ""
+        ack = "" if args.ack == "device" else f", acknowledging in {args.ack} mode"
+        cap = f", outputs capped at {args.max_output_rate} Hz" if args.max_output_rate != MAX_RATE_HZ else ""
         return [f"emulating an {PRODUCT_CODE} on {emulator.device} at {emulator.baudrate} baud, {state}, "
-                f"{motion}{faults_text}; Ctrl-C to stop"]
+                f"{motion}{faults_text}{ack}{cap}; Ctrl-C to stop"]
 
     return _serve(emulator, describe)
 

@@ -48,6 +48,12 @@ def cmd_imu(args: argparse.Namespace) -> int:
 def _text(result: dict) -> str:
     lines = [f"{result['product_code']} (device id {result['device_id']}, firmware {result['firmware']}) "
              f"on {result['port']} at {result['baudrate']} baud"]
+    output = result.get("output")
+    if output:
+        lines.append(f"  applied output configuration: {output['rate_hz']} Hz ({output['requested_hz']} Hz asked), "
+                     f"{output['precision']}, {output['frame']}")
+        lines.extend(f"    {entry}" for entry in output["outputs"])
+        lines.extend(f"  warning: {warning}" for warning in output["warnings"])
     stream = result.get("stream")
     if stream:
         lines.append(f"  {stream['samples']} samples in {stream['duration_s']:.2f} s of device time: "

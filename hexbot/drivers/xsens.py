@@ -32,7 +32,7 @@ import struct
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import serial
 
@@ -68,13 +68,18 @@ IDLE_FLUSH = 0.05
 """Seconds of silence after which a half-received candidate frame is given up (XbusParser.flush):
 longer than a USB adapter's 16 ms latency timer, shorter than any timeout here."""
 
-EVERY_SAMPLE = 0xFFFF  # a frequency that means "in every MTData2 message" (counters, time)
+EVERY_SAMPLE = 0xFFFF
+"""The frequency that asks for an output in every MTData2 message. Xsens's own example code
+configures the every-message outputs (PacketCounter, SampleTimeFine, StatusWord) this way, and
+an acknowledgement reports them so; some firmware reports 0 instead (docs/facts.md)."""
+EVERY_SAMPLE_CODES = (0, EVERY_SAMPLE)  # acknowledged frequencies that mean "with every sample"
 BITS_PER_BYTE = 10  # 8N1: start bit, 8 data bits, stop bit
 
 STREAM_OUTPUTS = ("packet_counter", "sample_time_fine", "quaternion", "rate_of_turn",
                   "acceleration", "free_acceleration", "status_word")
 """What `configure` asks for: what the stability figures and the runtime need."""
-_EVERY_SAMPLE_OUTPUTS = ("packet_counter", "sample_time_fine")
+EVERY_MESSAGE_OUTPUTS = ("packet_counter", "sample_time_fine", "status_word")
+"""Outputs with no rate of their own: they go with every MTData2 message, asked for at EVERY_SAMPLE."""
 
 DEVICE_ERRORS = {
     1: "no_bus",
@@ -165,30 +170,105 @@ def check_rate(rate_hz: float, baudrate: int, port: str, precision: Precision = 
 
 
 @dataclass(frozen=True)
-class DeviceInfo:
-    """What the MTi says it is."""
+class AppliedOutput:
+    """One output as the device acknowledged it, beside what was asked."""
 
-    device_id: int
-    product_code: str  # e.g. MTi-30-2A5G4
-    firmware: str  # e.g. 1.8.2 build 37
+    name: str  # hexbot's name of the output, or its data id in hex for one hexbot did not ask for
+    data_id: int
+    frequency: int  # as acknowledged: Hz, or 0 / 0xFFFF for "with every sample"
+    requested: int | None  # the frequency asked for; None for an output not asked for
 
-    def to_dict(self) -> dict:
-        return {"device_id": f"{self.device_id:08X}", "product_code": self.product_code,
-                "firmware": self.firmware}
+    @property
+    def every_sample(self) -> bool:
+        return self.frequency in EVERY_SAMPLE_CODES
+
+    def describe(self) -> str:
+        """E.g. 'quaternion 0x2010 @ 100 Hz' or 'status_word 0xE020 @ every sample'."""
+        rate = "every sample" if self.every_sample else f"{self.frequency} Hz"
+        return f"{self.name} 0x{self.data_id:04X} @ {rate}"
 
 
 @dataclass(frozen=True)
 class OutputConfig:
-    """The output configuration the device applied."""
+    """The output configuration the device applied, read from its acknowledgement.
+
+    rate_hz: samples per second of the stream as applied (the fastest output with a rate of its
+    own); requested_hz what was asked. warnings: one line for each way the applied configuration
+    differs from the request without being an error (a rate the device lowered, an output it
+    added); the CLI prints them.
+    """
 
     rate_hz: int
     precision: Precision
     frame: str
-    outputs: tuple[tuple[int, int], ...]  # (data id, frequency) pairs, as echoed
+    outputs: tuple[AppliedOutput, ...]
+    requested_hz: int = 0
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
-        return {"rate_hz": self.rate_hz, "precision": self.precision.name.lower(), "frame": self.frame,
-                "outputs": [f"{i:04X}@{'every' if f == EVERY_SAMPLE else f}" for i, f in self.outputs]}
+        return {"rate_hz": self.rate_hz, "requested_hz": self.requested_hz,
+                "precision": self.precision.name.lower(), "frame": self.frame,
+                "outputs": [o.describe() for o in self.outputs], "warnings": list(self.warnings)}
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What the MTi says it is, and (once configured) the output configuration it applied."""
+
+    device_id: int
+    product_code: str  # e.g. MTi-30-2A5G4
+    firmware: str  # e.g. 1.8.2 build 37
+    output: OutputConfig | None = None
+
+    def to_dict(self) -> dict:
+        out = {"device_id": f"{self.device_id:08X}", "product_code": self.product_code, "firmware": self.firmware}
+        if self.output is not None:
+            out["output"] = self.output.to_dict()
+        return out
+
+
+def read_acknowledgement(wanted: tuple[tuple[str, int, int], ...], ack: bytes, port: str) -> tuple[
+        tuple[AppliedOutput, ...], tuple[str, ...]]:
+    """The outputs a SetOutputConfiguration acknowledgement says were applied, read by meaning.
+
+    wanted: (name, data id, frequency) as asked. Per the Xsens documentation the acknowledgement
+    is the configuration the device now uses, which need not repeat the request byte for byte:
+    0 and 0xFFFF both mean "with every sample"; a rate may come back lowered (to a divisor of the
+    internal 400 Hz clock, or to what the device can produce), which is a warning, not an error;
+    outputs not asked for are kept and warned about (their MTData2 packets are skipped by size).
+    An asked-for output missing from the acknowledgement is a one-line HexbotError naming it:
+    without it the stream lacks what hexbot needs.
+    """
+    if len(ack) % 4:
+        raise BusError(f"{port}: the MTi's output configuration acknowledgement has {len(ack)} bytes, "
+                       "not a whole number of (data id, frequency) pairs")
+    applied = dict(struct.iter_unpack(">HH", ack))
+    missing = [(name, i) for name, i, _ in wanted if i not in applied]
+    if missing:
+        names = ", ".join(f"{name} (0x{i:04X})" for name, i in missing)
+        raise HexbotError(f"{port}: the MTi did not apply {names}: its acknowledgement lists "
+                          f"{_pairs(applied.items())}; does this model have that output?")
+    asked = {i: (name, f) for name, i, f in wanted}
+    outputs, warnings = [], []
+    for identifier, frequency in applied.items():
+        name, requested = asked.get(identifier, (f"0x{identifier:04X}", None))
+        output = AppliedOutput(name, identifier, frequency, requested)
+        outputs.append(output)
+        if requested is None:
+            warnings.append(f"the MTi also sends {output.describe()}, not asked for (skipped when decoding)")
+        elif not output.every_sample and requested not in EVERY_SAMPLE_CODES and frequency != requested:
+            verb = "lowered" if frequency < requested else "raised"
+            warnings.append(f"the MTi {verb} {name} from {requested} Hz to {frequency} Hz")
+        elif not output.every_sample and requested in EVERY_SAMPLE_CODES:
+            warnings.append(f"the MTi sends {name} at {frequency} Hz, not with every sample")
+    return tuple(outputs), tuple(warnings)
+
+
+def applied_rate(outputs: tuple[AppliedOutput, ...], requested: int) -> int:
+    """Samples per second of the stream the outputs make: the fastest output with a rate of its
+    own, or the requested rate when every output goes "with every sample"."""
+    rates = [o.frequency for o in outputs if not o.every_sample and o.requested is not None]
+    return max(rates, default=requested)
 
 
 @dataclass
@@ -398,8 +478,9 @@ class XsensMTi:
 
     def configure(self, rate_hz: float = 100, precision: str | Precision = "float32", frame: str = "ENU",
                   *, force: bool = False) -> OutputConfig:
-        """Ask for STREAM_OUTPUTS at `rate_hz` (packet counter and sample time in every message)
-        in a precision and frame; check the echo.
+        """Ask for STREAM_OUTPUTS at `rate_hz` (the EVERY_MESSAGE_OUTPUTS at EVERY_SAMPLE) in a
+        precision and frame, and return what the device applied (read_acknowledgement): a rate
+        it lowered is in the result's warnings, an output it left out a HexbotError.
 
         Refuses (HexbotError) a rate the MTi-30 does not support or, unless `force`, one the baud
         rate cannot carry, naming the highest that fits; `force` exists to test overflows.
@@ -417,15 +498,14 @@ class XsensMTi:
             rate = int(rate_hz)
         else:
             rate = check_rate(rate_hz, self.baudrate, self.port, precision)
-        wanted = tuple((data_id(name, precision, frame), EVERY_SAMPLE if name in _EVERY_SAMPLE_OUTPUTS else rate)
+        wanted = tuple((name, data_id(name, precision, frame), EVERY_SAMPLE if name in EVERY_MESSAGE_OUTPUTS else rate)
                        for name in STREAM_OUTPUTS)
-        payload = b"".join(struct.pack(">HH", i, f) for i, f in wanted)
-        echo = self.request(Mid.SET_OUTPUT_CONFIGURATION, payload).data
-        applied = tuple(struct.iter_unpack(">HH", echo[: len(echo) // 4 * 4]))
-        if applied != wanted:
-            raise BusError(f"{self.port}: the MTi applied another output configuration than asked: "
-                           f"{_pairs(applied)} instead of {_pairs(wanted)}")
-        self.config = OutputConfig(rate, precision, frame, applied)
+        payload = b"".join(struct.pack(">HH", i, f) for _, i, f in wanted)
+        ack = self.request(Mid.SET_OUTPUT_CONFIGURATION, payload).data
+        outputs, warnings = read_acknowledgement(wanted, ack, self.port)
+        self.config = OutputConfig(applied_rate(outputs, rate), precision, frame, outputs, rate, warnings)
+        if self.info is not None:
+            self.info = replace(self.info, output=self.config)
         return self.config
 
     def request(self, mid: int, data: bytes = b"") -> Frame:

@@ -1,12 +1,23 @@
 """An emulated XSens MTi-30 on a pseudo-terminal, speaking Xbus.
 
 The real driver (hexbot.drivers.xsens) opens the pty's path exactly as it opens /dev/ttyUSB1.
-The emulator has the device's two states: config (answers ReqDID, ReqProductCode, ReqFWRev,
-SetOutputConfiguration, GoToMeasurement) and measurement (streams MTData2 at the configured
-rate; only GoToConfig, Reset and WakeUpAck are obeyed, other messages ignored). Reset answers
+The emulator has the device's two states: config and measurement (streams MTData2 at the
+configured rate; only GoToConfig, Reset and WakeUpAck are obeyed, other messages ignored).
+In config state it serves what a client may send on opening, per Xsens's MT Low-Level
+Communication Protocol document (docs/facts.md, MTi-30 / Xbus): ReqDID, ReqProductCode (20
+bytes, space padded), ReqFWRev, ReqHardwareVersion, ReqConfiguration (the 118-byte
+Configuration message), SetBaudrate (without data: the code in use; with one: stored, used
+from the next reset), RunSelfTest, SetOutputConfiguration and GoToMeasurement. Reset answers
 ResetAck, then WakeUp; a WakeUpAck or GoToConfig within 500 ms keeps it in config mode,
 otherwise it goes back to measuring, as the MTi does. Unknown messages get Error
-invalid_message, bad output configurations Error invalid_parameter.
+invalid_message, configurations naming unknown outputs Error invalid_parameter.
+
+SetOutputConfiguration is applied as the device does: every-message outputs (PacketCounter,
+SampleTimeFine, StatusWord, ...) go with every sample whatever was asked, other rates become
+the highest divisor of 400 Hz at or below the request and `max_output_rate` (adjust_rate), and
+the acknowledgement is the applied configuration, every-message outputs at 0xFFFF. `ack` tells
+it to answer as other firmware might: "echo" repeats the request byte for byte, "zero" reports
+the every-message outputs at 0.
 
 Serial pacing: a pty moves bytes instantly, so the emulator delivers each frame when its last
 byte would have arrived over a line of `baudrate` bits/s (10 bits a byte). When the configured
@@ -15,7 +26,8 @@ counts them) and an Error data_overflow is sent at most once a second, as a real
 
 What is not emulated: the magnetometer and orientation filter (orientation comes straight from
 the plant), other outputs than those of hexbot.drivers.xbus plus Temperature (0x0810, there to
-exercise skipping unknown outputs), baud-rate changes, and the device clock before the first
+exercise skipping unknown outputs), the line speed itself (a pty has none: only the pacing
+follows a baud rate change), and the device clock before the first
 measurement: SampleTimeFine reads `start_ticks` when measurement first starts (so a test can put
 the daily wrap where it wants) and runs on from there.
 
@@ -62,6 +74,7 @@ PRODUCT_CODE = "MTi-30-2A5G4"
 FIRMWARE = (1, 8, 2, 37)  # major, minor, revision, build
 MAX_RATE_HZ = 400
 STATUS_OK = 0x00000003  # status word bits 0 (self test passed) and 1 (filter valid)
+CALIBRATION_DATE, CALIBRATION_TIME = b"20150521", b"12000000"  # ASCII, as the Configuration message carries them
 TEMPERATURE_ID = 0x0810  # an output hexbot does not decode: it must be skipped by size
 WAKE_UP_WINDOW = 0.5  # s the device waits for WakeUpAck after a reset
 BOOT_TIME = 0.02  # s from ResetAck to WakeUp
@@ -69,7 +82,24 @@ OUTPUT_BUFFER_BYTES = 2048  # backlog the device buffers before it drops samples
 STORED_OUTPUTS = ("packet_counter", "sample_time_fine", "quaternion", "rate_of_turn", "acceleration")
 """What the emulator streams at power-up, at its `rate` (100 Hz by default), float32 ENU."""
 
+HARDWARE_VERSION = (2, 0)  # major, minor
+SELF_TEST_PASSED = 0x01FF  # bits 0-8: accelerometers x y z, gyroscopes x y z, magnetometers x y z
+PRODUCT_CODE_BYTES = 20  # units send the product code space padded to this length
+CONFIGURATION_BYTES = 118
+LEGACY_CLOCK_HZ = 115_200  # the Configuration message's sampling period counts ticks of this clock
+BAUD_CODES = {0x80: 921_600, 0x0A: 921_600, 0x00: 460_800, 0x01: 230_400, 0x02: 115_200, 0x03: 76_800,
+              0x04: 57_600, 0x05: 38_400, 0x06: 28_800, 0x07: 19_200, 0x08: 14_400, 0x09: 9_600, 0x0B: 4_800,
+              0x0C: 2_000_000, 0x0D: 3_686_400}
+"""SetBaudrate codes of the MT low-level protocol (docs/facts.md)."""
+ACK_MODES = ("device", "echo", "zero")
+"""How the emulator acknowledges SetOutputConfiguration: "device" as an MTi-30 does (what it
+applied: every-message outputs at 0xFFFF, adjusted rates), "echo" the request byte for byte,
+"zero" like "device" but every-message outputs at 0."""
+EVERY_MESSAGE_BASES = (0x1020, 0x1060, 0xE020, 0x1070, 0xE010)
+"""PacketCounter, SampleTimeFine, StatusWord, SampleTimeCoarse, StatusByte: no rate of their own."""
+
 _ERROR_INVALID_MESSAGE = 4
+_ERROR_BAUDRATE_INVALID = 32
 _ERROR_INVALID_PARAMETER = 33
 _ERROR_DATA_OVERFLOW = 41
 _EVERY_SAMPLE = 0xFFFF
@@ -300,9 +330,17 @@ class ImuEmulator(PtyServer):
 
     def __init__(self, plant: BodyPlant | None = None, baudrate: int = 115_200, faults: Faults | None = None,
                  *, measuring: bool = True, rate: int = 100, start_ticks: int = 0, seed: int = 0,
-                 clock=time.perf_counter, paced: bool = True):
+                 clock=time.perf_counter, paced: bool = True, ack: str = "device",
+                 max_output_rate: int = MAX_RATE_HZ):
         if MAX_RATE_HZ % rate:
             raise ValueError(f"rate must divide {MAX_RATE_HZ} Hz, got {rate}")
+        if ack not in ACK_MODES:
+            raise HexbotError(f"unknown IMU acknowledgement mode {ack!r}; use one of {', '.join(ACK_MODES)}")
+        if not 1 <= max_output_rate <= MAX_RATE_HZ:
+            raise HexbotError(f"the IMU's highest output rate must be 1..{MAX_RATE_HZ} Hz, got {max_output_rate}")
+        self.ack = ack
+        self.max_output_rate = max_output_rate
+        self.requests: list[bytes] = []  # every SetOutputConfiguration's data, as received
         self.plant = plant if plant is not None else StandingBody()
         self.baudrate = baudrate
         self.faults = (faults if faults is not None else Faults()).validate()
@@ -311,6 +349,8 @@ class ImuEmulator(PtyServer):
         self.state = "measurement" if measuring else "config"
         self.outputs = [_Output(xbus.data_id(name), _EVERY_SAMPLE if name in ("packet_counter", "sample_time_fine")
                                 else rate) for name in STORED_OUTPUTS]
+        self._baud_code = next((c for c, b in BAUD_CODES.items() if b == baudrate), 0x02)
+        self._pending_baud_code: int | None = None  # set by SetBaudrate, used from the next reset
         self._clock, self.paced = clock, paced
         self._byte_time = 10.0 / baudrate if paced else 0.0
         self._rng = random.Random(seed)
@@ -423,6 +463,7 @@ class ImuEmulator(PtyServer):
             self._go_to_config(now)
         elif mid == Mid.RESET:
             self._send(Mid.RESET_ACK, b"", now)
+            self._apply_pending_baudrate()
             self.state, self._boot_at, self._wake_up_deadline = "booting", now + BOOT_TIME, None
         elif mid == Mid.WAKE_UP_ACK:
             if self._wake_up_deadline is not None:
@@ -435,12 +476,20 @@ class ImuEmulator(PtyServer):
         elif mid == Mid.REQ_DID:
             self._send(Mid.DEVICE_ID, DEVICE_ID.to_bytes(4, "big"), now)
         elif mid == Mid.REQ_PRODUCT_CODE:
-            self._send(Mid.PRODUCT_CODE, PRODUCT_CODE.encode("ascii"), now)
+            self._send(Mid.PRODUCT_CODE, PRODUCT_CODE.ljust(PRODUCT_CODE_BYTES).encode("ascii"), now)
         elif mid == Mid.REQ_FW_REV:
             major, minor, revision, build = FIRMWARE
             self._send(Mid.FIRMWARE_REV, bytes((major, minor, revision)) + struct.pack(">II", build, 0), now)
         elif mid == Mid.SET_OUTPUT_CONFIGURATION:
             self._set_output_configuration(frame.data, now)
+        elif mid == Mid.REQ_CONFIGURATION:
+            self._send(Mid.CONFIGURATION, self._configuration(), now)
+        elif mid == Mid.REQ_HARDWARE_VERSION:
+            self._send(Mid.HARDWARE_VERSION, bytes(HARDWARE_VERSION), now)
+        elif mid == Mid.SET_BAUDRATE:
+            self._set_baudrate(frame.data, now)
+        elif mid == Mid.RUN_SELF_TEST:
+            self._send(Mid.SELF_TEST_ACK, SELF_TEST_PASSED.to_bytes(2, "big"), now)
         else:
             self._send(Mid.ERROR, bytes((_ERROR_INVALID_MESSAGE,)), now)
 
@@ -453,23 +502,63 @@ class ImuEmulator(PtyServer):
         self._send(Mid.GO_TO_CONFIG_ACK, b"", now)
 
     def _set_output_configuration(self, data: bytes, now: float) -> None:
+        """Apply a requested configuration as the device does and acknowledge it (in `ack` mode).
+
+        Known outputs only (others: Error invalid_parameter). Every-message outputs go with every
+        sample whatever frequency was asked; an output asked at 0 or 0xFFFF runs at the highest
+        rate; any other rate becomes the highest divisor of 400 Hz at or below it and at or below
+        `max_output_rate` (adjust_rate).
+        """
         if not data:  # no data: a request for the present configuration
             self._send(Mid.OUTPUT_CONFIGURATION, self._config_bytes(), now)
             return
-        if len(data) % 4:
+        if len(data) % 4 or not all(_known(i) for i, _ in struct.iter_unpack(">HH", data)):
             self._send(Mid.ERROR, bytes((_ERROR_INVALID_PARAMETER,)), now)
             return
-        outputs = [_Output(i, f) for i, f in struct.iter_unpack(">HH", data)]
-        if not all(_known(o.data_id) and (o.frequency == _EVERY_SAMPLE or (0 < o.frequency <= MAX_RATE_HZ
-                                                                          and MAX_RATE_HZ % o.frequency == 0))
-                   for o in outputs):
-            self._send(Mid.ERROR, bytes((_ERROR_INVALID_PARAMETER,)), now)
-            return
-        self.outputs = outputs
-        self._send(Mid.OUTPUT_CONFIGURATION, self._config_bytes(), now)
+        self.requests.append(bytes(data))
+        self.outputs = [_Output(i, self._applied_frequency(i, f)) for i, f in struct.iter_unpack(">HH", data)]
+        self._send(Mid.OUTPUT_CONFIGURATION, data if self.ack == "echo" else self._config_bytes(), now)
+
+    def _applied_frequency(self, identifier: int, frequency: int) -> int:
+        if identifier & 0xFFF0 in EVERY_MESSAGE_BASES:
+            return _EVERY_SAMPLE
+        return adjust_rate(frequency, self.max_output_rate)
 
     def _config_bytes(self) -> bytes:
-        return b"".join(struct.pack(">HH", o.data_id, o.frequency) for o in self.outputs)
+        """The applied configuration as acknowledged: every-message outputs at 0xFFFF, or at 0
+        in the "zero" mode."""
+        every = 0 if self.ack == "zero" else _EVERY_SAMPLE
+        return b"".join(struct.pack(">HH", o.data_id, every if o.frequency == _EVERY_SAMPLE else o.frequency)
+                        for o in self.outputs)
+
+    def _configuration(self) -> bytes:
+        """The Configuration message (0x0D), in the MT low-level protocol's 118-byte layout."""
+        rate = self.stream_rate or MAX_RATE_HZ
+        stream = b"".join(_encode(o.data_id, self.plant.reading(0.0), 0, 0) for o in self.outputs)
+        data = struct.pack(">IHHHHI8s8s32x32xHIHHI8x", DEVICE_ID, LEGACY_CLOCK_HZ // rate, 0, 0, 0, 0,
+                           CALIBRATION_DATE, CALIBRATION_TIME, 1, DEVICE_ID, len(stream), 0, 0)
+        assert len(data) == CONFIGURATION_BYTES
+        return data
+
+    def _apply_pending_baudrate(self) -> None:
+        """A reset starts the line at the baud rate SetBaudrate stored (the pty does not care;
+        the pacing follows)."""
+        if self._pending_baud_code is None:
+            return
+        self._baud_code, self._pending_baud_code = self._pending_baud_code, None
+        self.baudrate = BAUD_CODES[self._baud_code]
+        if self.paced:
+            self._byte_time = 10.0 / self.baudrate
+
+    def _set_baudrate(self, data: bytes, now: float) -> None:
+        """No data: the baud rate code in use. One byte: a new code, used from the next reset."""
+        if not data:
+            self._send(Mid.BAUDRATE, bytes((self._baud_code,)), now)
+        elif len(data) == 1 and data[0] in BAUD_CODES:
+            self._pending_baud_code = data[0]
+            self._send(Mid.BAUDRATE, b"", now)
+        else:
+            self._send(Mid.ERROR, bytes((_ERROR_BAUDRATE_INVALID,)), now)
 
     # --- streaming ----------------------------------------------------------------------------
 
@@ -541,6 +630,13 @@ class ImuEmulator(PtyServer):
             self.stats.corrupted_lengths += 1
             data[3] = self._rng.choice([v for v in range(256) if v != data[3]])
         return bytes(data)
+
+
+def adjust_rate(frequency: int, max_rate: int = MAX_RATE_HZ) -> int:
+    """The rate an MTi-30 runs an output asked at `frequency`: the highest divisor of its 400 Hz
+    clock at or below both the request and `max_rate`; 0 and 0xFFFF ask for the highest."""
+    limit = max_rate if frequency in (0, _EVERY_SAMPLE) else min(frequency, max_rate)
+    return max(r for r in range(1, max(1, limit) + 1) if MAX_RATE_HZ % r == 0)
 
 
 def _known(identifier: int) -> bool:
