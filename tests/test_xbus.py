@@ -254,16 +254,25 @@ def sample_in(frame: str, **outputs) -> ImuSample:
 
 
 def test_ned_device_level_and_facing_north():
-    # In NED a level device facing north reads the identity, and its z axis points down.
-    s = sample_in("NED", quaternion=(1, 0, 0, 0), acceleration=(0, 0, -G), free_acceleration=(1, 2, 3),
-                  euler_angles=(0, 0, 0), rate_of_turn=(0.1, 0.2, 0.3))
+    # NED turns only the earth frame: the sensor frame keeps z up, so a level device facing north
+    # reads a half turn about x (roll 180 degrees) and feels gravity on its +z axis.
+    s = sample_in("NED", quaternion=(0, 1, 0, 0), acceleration=(0, 0, G), free_acceleration=(1, 2, 3),
+                  euler_angles=(180, 0, 0), rate_of_turn=(0.1, 0.2, 0.3))
     assert s.device_frame == "NED"
     roll, pitch, yaw = quat_to_euler(s.quaternion)
     assert (roll, pitch, math.degrees(yaw)) == pytest.approx((0, 0, 90))  # facing north = yaw 90 in ENU
     assert s.euler == pytest.approx((0, 0, math.pi / 2))
     assert s.acceleration == pytest.approx((0, 0, G))  # body z up feels gravity as +g
     assert s.free_acceleration == pytest.approx((2, 1, -3))  # north 1, east 2, down 3 -> E, N, U
-    assert s.rate_of_turn == pytest.approx((0.1, -0.2, -0.3))
+    assert s.rate_of_turn == pytest.approx((0.1, 0.2, 0.3))  # the sensor frame is the body frame
+
+
+def test_ned_device_reports_roll_180_when_level():
+    # What the emulator sends for a level body facing east, as the device would.
+    q = xbus.orientation_from_enu((1.0, 0.0, 0.0, 0.0), "NED")
+    roll, pitch, yaw = quat_to_euler(q)
+    assert abs(math.degrees(roll)) == pytest.approx(180) and pitch == pytest.approx(0, abs=1e-12)
+    assert xbus.body_to_sensor((0, 0, G), "NED") == (0, 0, G)
 
 
 def test_nwu_device_vectors():

@@ -24,12 +24,12 @@ x forward, y left, z up, orientation as the quaternion that takes body vectors t
 convention, `ImuSample` and the quaternion math are the IMU's domain (hexbot.imu.sample), which
 knows nothing of Xbus; what stays here is how the device's frame settings map onto it.
 
-Frame conventions assumed here (no public source we know states them outright; this is our
-reading of the MTi documentation and of users' reports of NED data, to be checked on a real
-device): with ENU or NWU selected the sensor frame is x forward, y left, z up; with NED it is
-x forward, y right, z down, so that a level device reads zero roll and pitch in every
-convention. Acceleration and RateOfTurn are sensor-frame vectors, FreeAcceleration is
-earth-fixed.
+Frame conventions, from Xsens's documents (docs/facts.md, "Orientation output in NED"): the
+ENU / NED / NWU choice changes the local earth-fixed frame L only (the MTi User Manual, MT0605P,
+does it with the RotLocal alignment matrix); the sensor frame S stays the one printed on the
+housing (x forward, y left, z up), whatever L is. The orientation output is the rotation from S
+to L, so a level device in NED reads roll 180 degrees, not zero; Acceleration and RateOfTurn are
+vectors in S in every convention, FreeAcceleration is in L.
 """
 
 from __future__ import annotations
@@ -448,11 +448,11 @@ _R = math.sqrt(0.5)
 # Earth-fixed vectors, device frame -> ENU, and back.
 _LOCAL_TO_ENU = {"ENU": lambda v: tuple(v), "NED": lambda v: (v[1], v[0], -v[2]), "NWU": lambda v: (-v[1], v[0], v[2])}
 _ENU_TO_LOCAL = {"ENU": lambda v: tuple(v), "NED": lambda v: (v[1], v[0], -v[2]), "NWU": lambda v: (v[1], -v[0], v[2])}
-# Body-fixed vectors: the NED convention's sensor frame is x forward, y right, z down.
-_SENSOR_TO_BODY = {"ENU": lambda v: tuple(v), "NWU": lambda v: tuple(v), "NED": lambda v: (v[0], -v[1], -v[2])}
+# Body-fixed vectors: the sensor frame does not turn with the earth frame (module doc).
+_SENSOR_TO_BODY = {"ENU": lambda v: tuple(v), "NWU": lambda v: tuple(v), "NED": lambda v: tuple(v)}
 # Rotations as quaternions (w, x, y, z): ENU <- device earth frame, and device sensor frame <- body.
 _Q_ENU_FROM_LOCAL = {"ENU": (1.0, 0.0, 0.0, 0.0), "NED": (0.0, _R, _R, 0.0), "NWU": (_R, 0.0, 0.0, _R)}
-_Q_SENSOR_FROM_BODY = {"ENU": (1.0, 0.0, 0.0, 0.0), "NWU": (1.0, 0.0, 0.0, 0.0), "NED": (0.0, 1.0, 0.0, 0.0)}
+_Q_SENSOR_FROM_BODY = {"ENU": (1.0, 0.0, 0.0, 0.0), "NWU": (1.0, 0.0, 0.0, 0.0), "NED": (1.0, 0.0, 0.0, 0.0)}
 
 
 def local_to_enu(v, frame: str) -> tuple[float, float, float]:
@@ -469,7 +469,7 @@ def sensor_to_body(v, frame: str) -> tuple[float, float, float]:
     return _SENSOR_TO_BODY[frame](v)
 
 
-body_to_sensor = sensor_to_body  # a half turn about x is its own inverse
+body_to_sensor = sensor_to_body  # the identity in every convention: its own inverse
 
 
 def orientation_to_enu(q, frame: str) -> tuple[float, float, float, float]:
