@@ -263,7 +263,8 @@ def test_serve_prints_the_device_first_and_exits_0_on_sigterm():
 def test_bad_options_are_one_line_errors(capsys):
     from hexbot.cli import main
 
-    for argv in (["--rate", "300"], ["--fault", "nope"], ["--sway", "-1"], ["--start-ticks", "-5"]):
+    for argv in (["--rate", "300"], ["--fault", "nope"], ["--sway", "-1"], ["--start-ticks", "-5"],
+                 ["--max-output-rate", "0"]):
         assert main(["emulate", "imu", *argv]) == 2  # refused before anything serves
         error = capsys.readouterr().err
         assert error.startswith("hexbot: ") and error.count("\n") == 1

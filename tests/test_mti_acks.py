@@ -18,6 +18,7 @@ from hexbot.drivers import xbus
 from hexbot.drivers.xbus import Mid
 from hexbot.drivers.xsens import XsensMTi, read_acknowledgement
 from hexbot.errors import HexbotError
+from hexbot.fakes.process import EmulatorProcess
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, ImuEmulator, adjust_rate
 
 from test_imu_emulator import Wire  # noqa: E402  (the raw Xbus wire the emulator tests use)
@@ -57,7 +58,8 @@ def test_a_rate_the_device_lowers_is_reported_and_used():
     with ImuEmulator(baudrate=FAST, max_output_rate=50) as emulator:
         config, _, samples = connect_and_read(emulator, rate=100)
     assert config.rate_hz == 50 and config.requested_hz == 100
-    assert "the MTi lowered quaternion from 100 Hz to 50 Hz" in config.warnings
+    assert config.warnings == ("the MTi lowered quaternion, rate_of_turn, acceleration, free_acceleration "
+                               "from 100 Hz to 50 Hz",)
     steps = [b.time - a.time for a, b in zip(samples, samples[1:])]
     assert steps == pytest.approx([0.02] * len(steps))  # the stream runs at what was applied
 
@@ -90,7 +92,8 @@ def test_hexbot_imu_prints_the_applied_configuration_and_the_lowered_rate(capsys
         result = json.loads(capsys.readouterr().out)
     assert "applied output configuration: 50 Hz (100 Hz asked)" in text
     assert "status_word 0xE020 @ every sample" in text
-    assert "warning: the MTi lowered quaternion from 100 Hz to 50 Hz" in text
+    assert "warning: the MTi lowered quaternion, rate_of_turn, acceleration, free_acceleration from 100 Hz to 50 Hz" \
+        in text
     assert result["output"]["rate_hz"] == 50
 
 
@@ -155,3 +158,14 @@ def test_an_unsupported_rate_is_adjusted_and_acknowledged_as_applied(wire):
     emulator, wire = wire
     wire.send(xbus.encode_frame(Mid.SET_OUTPUT_CONFIGURATION, struct.pack(">HHHH", 0x1020, 0, 0x2010, 300)))
     assert struct.unpack(">HHHH", wire.until(Mid.OUTPUT_CONFIGURATION).data) == (0x1020, 0xFFFF, 0x2010, 200)
+
+
+def test_hexbot_emulate_imu_ack_mode_and_lowered_rate_through_the_real_command():
+    with EmulatorProcess("imu", ["--idle", "--ack", "zero", "--max-output-rate", "20"]) as child:
+        wire = Wire(child.device)
+        wire.send(xbus.encode_frame(Mid.GO_TO_CONFIG))
+        assert wire.until(Mid.GO_TO_CONFIG_ACK) is not None
+        wire.send(xbus.encode_frame(Mid.SET_OUTPUT_CONFIGURATION, struct.pack(">HHHH", 0xE020, 0xFFFF, 0x2010, 100)))
+        ack = struct.unpack(">HHHH", wire.until(Mid.OUTPUT_CONFIGURATION).data)
+        wire.close()
+    assert ack == (0xE020, 0, 0x2010, 20)

@@ -249,18 +249,25 @@ def read_acknowledgement(wanted: tuple[tuple[str, int, int], ...], ack: bytes, p
         raise HexbotError(f"{port}: the MTi did not apply {names}: its acknowledgement lists "
                           f"{_pairs(applied.items())}; does this model have that output?")
     asked = {i: (name, f) for name, i, f in wanted}
-    outputs, warnings = [], []
+    outputs = []
+    changed: dict[tuple[int, int], list[str]] = {}  # (asked, applied) rate -> names, one warning each
+    extra, unrated = [], []
     for identifier, frequency in applied.items():
         name, requested = asked.get(identifier, (f"0x{identifier:04X}", None))
         output = AppliedOutput(name, identifier, frequency, requested)
         outputs.append(output)
         if requested is None:
-            warnings.append(f"the MTi also sends {output.describe()}, not asked for (skipped when decoding)")
+            extra.append(output.describe())
         elif not output.every_sample and requested not in EVERY_SAMPLE_CODES and frequency != requested:
-            verb = "lowered" if frequency < requested else "raised"
-            warnings.append(f"the MTi {verb} {name} from {requested} Hz to {frequency} Hz")
+            changed.setdefault((requested, frequency), []).append(name)
         elif not output.every_sample and requested in EVERY_SAMPLE_CODES:
-            warnings.append(f"the MTi sends {name} at {frequency} Hz, not with every sample")
+            unrated.append(f"{name} at {frequency} Hz")
+    warnings = [f"the MTi {'lowered' if got < want else 'raised'} {', '.join(names)} from {want} Hz to {got} Hz"
+                for (want, got), names in changed.items()]
+    if unrated:
+        warnings.append(f"the MTi sends {', '.join(unrated)}, not with every sample")
+    if extra:
+        warnings.append(f"the MTi also sends {', '.join(extra)}, not asked for (skipped when decoding)")
     return tuple(outputs), tuple(warnings)
 
 
