@@ -169,3 +169,18 @@ def test_hexbot_emulate_imu_ack_mode_and_lowered_rate_through_the_real_command()
         ack = struct.unpack(">HHHH", wire.until(Mid.OUTPUT_CONFIGURATION).data)
         wire.close()
     assert ack == (0xE020, 0, 0x2010, 20)
+
+
+def test_stored_settings_read_back_what_was_written(wire):
+    emulator, wire = wire
+    wire.send(xbus.encode_frame(0x84))  # SetLocationID without data: a request
+    assert wire.until(0x85).data == bytes(2)
+    wire.send(xbus.encode_frame(0x84, bytes((0, 7))))
+    assert wire.until(0x85).data == b""
+    wire.send(xbus.encode_frame(0x84))
+    assert wire.until(0x85).data == bytes((0, 7))
+    wire.send(xbus.encode_frame(0xEC, bytes((1,))))  # RotLocal
+    assert struct.unpack(">Bffff", wire.until(0xED).data) == (1, 1.0, 0.0, 0.0, 0.0)
+    wire.send(xbus.encode_frame(0x62))
+    profiles = wire.until(0x63).data
+    assert len(profiles) % 22 == 0 and b"general" in profiles

@@ -7,7 +7,9 @@ In config state it serves what a client may send on opening, per Xsens's MT Low-
 Communication Protocol document (docs/facts.md, MTi-30 / Xbus): ReqDID, ReqProductCode (20
 bytes, space padded), ReqFWRev, ReqHardwareVersion, ReqConfiguration (the 118-byte
 Configuration message), SetBaudrate (without data: the code in use; with one: stored, used
-from the next reset), RunSelfTest, SetOutputConfiguration and GoToMeasurement. Reset answers
+from the next reset), RunSelfTest, SetOutputConfiguration and GoToMeasurement; and, stored
+but without effect on the stream, the settings a configuration tool reads: LocationID,
+StringOutputType, LatLonAlt, the filter profile (and the list of them), AlignmentRotation. Reset answers
 ResetAck, then WakeUp; a WakeUpAck or GoToConfig within 500 ms keeps it in config mode,
 otherwise it goes back to measuring, as the MTi does. Unknown messages get Error
 invalid_message, configurations naming unknown outputs Error invalid_parameter.
@@ -91,6 +93,20 @@ BAUD_CODES = {0x80: 921_600, 0x0A: 921_600, 0x00: 460_800, 0x01: 230_400, 0x02: 
               0x04: 57_600, 0x05: 38_400, 0x06: 28_800, 0x07: 19_200, 0x08: 14_400, 0x09: 9_600, 0x0B: 4_800,
               0x0C: 2_000_000, 0x0D: 3_686_400}
 """SetBaudrate codes of the MT low-level protocol (docs/facts.md)."""
+FILTER_PROFILES = ((39, 1, "general"), (40, 1, "high_mag_dep"), (41, 1, "dynamic"), (42, 1, "low_mag_dep"),
+                   (43, 1, "vru_general"))
+"""(id, version, label) of the MTi-30's filter profiles, as ReqAvailableFilterProfiles lists them."""
+STORED_SETTINGS = {
+    0x84: struct.pack(">H", 0),  # SetLocationID: 2 bytes, arbitrary, 0 from the factory
+    0x8E: struct.pack(">H", 0),  # SetStringOutputType: 2 bytes, no NMEA string
+    0x6E: struct.pack(">ddd", 0.0, 0.0, 0.0),  # SetLatLonAlt: 3 float64, deg, deg, m
+    0x64: struct.pack(">BB", 1, 39),  # SetFilterProfile: version, id (general)
+}
+"""Settings read by sending their Set message without data and written by sending it with data
+of the same length: initial values (docs/facts.md)."""
+SET_ALIGNMENT_ROTATION = 0xEC  # 1 byte (0 RotSensor, 1 RotLocal) [+ 4 float32, the quaternion]
+REQ_AVAILABLE_FILTER_PROFILES, AVAILABLE_FILTER_PROFILES = 0x62, 0x63
+
 ACK_MODES = ("device", "echo", "zero")
 """How the emulator acknowledges SetOutputConfiguration: "device" as an MTi-30 does (what it
 applied: every-message outputs at 0xFFFF, adjusted rates), "echo" the request byte for byte,
@@ -351,6 +367,8 @@ class ImuEmulator(PtyServer):
                                 else rate) for name in STORED_OUTPUTS]
         self._baud_code = next((c for c, b in BAUD_CODES.items() if b == baudrate), 0x02)
         self._pending_baud_code: int | None = None  # set by SetBaudrate, used from the next reset
+        self.settings = dict(STORED_SETTINGS)  # MID -> stored bytes
+        self.alignment = {0: (1.0, 0.0, 0.0, 0.0), 1: (1.0, 0.0, 0.0, 0.0)}  # RotSensor, RotLocal
         self._clock, self.paced = clock, paced
         self._byte_time = 10.0 / baudrate if paced else 0.0
         self._rng = random.Random(seed)
@@ -490,6 +508,13 @@ class ImuEmulator(PtyServer):
             self._set_baudrate(frame.data, now)
         elif mid == Mid.RUN_SELF_TEST:
             self._send(Mid.SELF_TEST_ACK, SELF_TEST_PASSED.to_bytes(2, "big"), now)
+        elif mid in self.settings:
+            self._stored_setting(mid, frame.data, now)
+        elif mid == SET_ALIGNMENT_ROTATION:
+            self._alignment_rotation(frame.data, now)
+        elif mid == REQ_AVAILABLE_FILTER_PROFILES:
+            self._send(AVAILABLE_FILTER_PROFILES, b"".join(struct.pack(">BB20s", i, v, label.ljust(20).encode())
+                                                           for i, v, label in FILTER_PROFILES), now)
         else:
             self._send(Mid.ERROR, bytes((_ERROR_INVALID_MESSAGE,)), now)
 
@@ -539,6 +564,26 @@ class ImuEmulator(PtyServer):
                            CALIBRATION_DATE, CALIBRATION_TIME, 1, DEVICE_ID, len(stream), 0, 0)
         assert len(data) == CONFIGURATION_BYTES
         return data
+
+    def _stored_setting(self, mid: int, data: bytes, now: float) -> None:
+        """No data: the stored value; data of its length: the new value (acknowledged empty)."""
+        if not data:
+            self._send(mid + 1, self.settings[mid], now)
+        elif len(data) == len(self.settings[mid]):
+            self.settings[mid] = bytes(data)
+            self._send(mid + 1, b"", now)
+        else:
+            self._send(Mid.ERROR, bytes((_ERROR_INVALID_PARAMETER,)), now)
+
+    def _alignment_rotation(self, data: bytes, now: float) -> None:
+        """One byte (0 RotSensor, 1 RotLocal): that quaternion; with 4 float32 after it: set it."""
+        if not data or data[0] not in self.alignment or len(data) not in (1, 17):
+            self._send(Mid.ERROR, bytes((_ERROR_INVALID_PARAMETER,)), now)
+        elif len(data) == 1:
+            self._send(SET_ALIGNMENT_ROTATION + 1, struct.pack(">Bffff", data[0], *self.alignment[data[0]]), now)
+        else:
+            self.alignment[data[0]] = struct.unpack(">ffff", data[1:])
+            self._send(SET_ALIGNMENT_ROTATION + 1, b"", now)
 
     def _apply_pending_baudrate(self) -> None:
         """A reset starts the line at the baud rate SetBaudrate stored (the pty does not care;
