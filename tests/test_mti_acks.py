@@ -78,8 +78,8 @@ def test_zero_and_0xffff_both_mean_every_sample_and_extra_outputs_are_kept_with_
     ack = struct.pack(">HHHHHHHH", 0x1020, 0, 0x2010, 100, 0x4030, 100, 0x0810, 1)
     outputs, warnings = read_acknowledgement(WANTED, ack, "port")
     assert outputs[0].every_sample
-    assert [o.name for o in outputs] == ["packet_counter", "quaternion", "free_acceleration", "0x0810"]
-    assert warnings == ("the MTi also sends 0x0810 0x0810 @ 1 Hz, not asked for (skipped when decoding)",)
+    assert [o.name for o in outputs] == ["packet_counter", "quaternion", "free_acceleration", "unknown"]
+    assert warnings == ("the MTi also sends unknown 0x0810 @ 1 Hz, not asked for (skipped when decoding)",)
 
 
 def test_hexbot_imu_prints_the_applied_configuration_and_the_lowered_rate(capsys):

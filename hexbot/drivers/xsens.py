@@ -173,7 +173,7 @@ def check_rate(rate_hz: float, baudrate: int, port: str, precision: Precision = 
 class AppliedOutput:
     """One output as the device acknowledged it, beside what was asked."""
 
-    name: str  # hexbot's name of the output, or its data id in hex for one hexbot did not ask for
+    name: str  # hexbot's name of the output, or "unknown" for one hexbot did not ask for
     data_id: int
     frequency: int  # as acknowledged: Hz, or 0 / 0xFFFF for "with every sample"
     requested: int | None  # the frequency asked for; None for an output not asked for
@@ -253,7 +253,7 @@ def read_acknowledgement(wanted: tuple[tuple[str, int, int], ...], ack: bytes, p
     changed: dict[tuple[int, int], list[str]] = {}  # (asked, applied) rate -> names, one warning each
     extra, unrated = [], []
     for identifier, frequency in applied.items():
-        name, requested = asked.get(identifier, (f"0x{identifier:04X}", None))
+        name, requested = asked.get(identifier, ("unknown", None))
         output = AppliedOutput(name, identifier, frequency, requested)
         outputs.append(output)
         if requested is None:

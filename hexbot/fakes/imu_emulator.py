@@ -87,7 +87,7 @@ STORED_OUTPUTS = ("packet_counter", "sample_time_fine", "quaternion", "rate_of_t
 HARDWARE_VERSION = (2, 0)  # major, minor
 SELF_TEST_PASSED = 0x01FF  # bits 0-8: accelerometers x y z, gyroscopes x y z, magnetometers x y z
 PRODUCT_CODE_BYTES = 20  # units send the product code space padded to this length
-CONFIGURATION_BYTES = 118
+CONFIGURATION_LAYOUT = ">IHHHHI8s8s32x32xHIHHI8x"  # the Configuration message, 118 bytes (docs/facts.md)
 LEGACY_CLOCK_HZ = 115_200  # the Configuration message's sampling period counts ticks of this clock
 BAUD_CODES = {0x80: 921_600, 0x0A: 921_600, 0x00: 460_800, 0x01: 230_400, 0x02: 115_200, 0x03: 76_800,
               0x04: 57_600, 0x05: 38_400, 0x06: 28_800, 0x07: 19_200, 0x08: 14_400, 0x09: 9_600, 0x0B: 4_800,
@@ -560,10 +560,10 @@ class ImuEmulator(PtyServer):
         """The Configuration message (0x0D), in the MT low-level protocol's 118-byte layout."""
         rate = self.stream_rate or MAX_RATE_HZ
         stream = b"".join(_encode(o.data_id, self.plant.reading(0.0), 0, 0) for o in self.outputs)
-        data = struct.pack(">IHHHHI8s8s32x32xHIHHI8x", DEVICE_ID, LEGACY_CLOCK_HZ // rate, 0, 0, 0, 0,
+        # Master ID, period, skip factor, SyncIn mode, skip, offset, date, time, 2 x 32 reserved,
+        # devices, then the one device: ID, data length, output mode, settings, 8 reserved.
+        return struct.pack(CONFIGURATION_LAYOUT, DEVICE_ID, LEGACY_CLOCK_HZ // rate, 0, 0, 0, 0,
                            CALIBRATION_DATE, CALIBRATION_TIME, 1, DEVICE_ID, len(stream), 0, 0)
-        assert len(data) == CONFIGURATION_BYTES
-        return data
 
     def _stored_setting(self, mid: int, data: bytes, now: float) -> None:
         """No data: the stored value; data of its length: the new value (acknowledged empty)."""
