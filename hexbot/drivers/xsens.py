@@ -18,6 +18,10 @@ It guards against trouble users of existing drivers report (docs/facts.md, MTi-3
   after a bad preamble (hexbot.drivers.xbus says which driver skips the claimed length);
 - samples are stamped with the device's own clock (SampleTimeFine, unwrapped) and losses counted
   from PacketCounter, never from the time of arrival.
+- the SetOutputConfiguration acknowledgement is what the device applied, not an echo: the
+  every-message outputs are asked for at 0xFFFF as Xsens's examples do, and the answer is read
+  by meaning (read_acknowledgement): 0 or 0xFFFF for "every sample", a lowered rate reported in
+  OutputConfig.warnings, a missing output a one-line error.
 
 Bounded waits: `go_to_config` (and so `connect`) fails within `config_timeout` seconds (2 s by
 default) on a silent port; every other request within (retries + 1) * `reply_timeout`.

@@ -340,6 +340,11 @@ class ImuEmulator(PtyServer):
         clock that only moves when a simulator advances it: the stream then advances only in
         `service(now)`, which the simulator calls as its world reaches each sample, and the line
         is not paced (bytes go out at once; a simulated second has no wire time).
+    ack: how SetOutputConfiguration is acknowledged, one of ACK_MODES (default "device", as an
+        MTi-30 does); the configuration applied is the same in every mode.
+    max_output_rate: the highest rate the device grants an output (default 400 Hz): faster
+        requests are lowered to a divisor of 400 Hz at or below it, as a device that cannot
+        keep up would.
     """
 
     label = "IMU emulator"
