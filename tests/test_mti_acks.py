@@ -21,7 +21,7 @@ from hexbot.errors import HexbotError
 from hexbot.fakes.process import EmulatorProcess
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, ImuEmulator, adjust_rate
 
-from test_imu_emulator import Wire  # noqa: E402  (the raw Xbus wire the emulator tests use)
+from test_imu_emulator import Wire  # the raw Xbus wire of the emulator tests
 
 FAST = 921_600
 STATUS_WORD = 0xE020
