@@ -20,7 +20,7 @@ from importlib import import_module
 
 from hexbot.cli.options import EXIT_ABORTED, EXIT_FAULT, EXIT_USAGE, Parser
 
-COMMAND_MODULES = ("run", "experiment", "servo", "calibrate", "train", "imu", "camera", "logs", "emulate")
+COMMAND_MODULES = ("run", "experiment", "servo", "calibrate", "train", "imu", "camera", "logs", "doctor", "emulate")
 """The modules of hexbot.cli that declare commands, in the order `hexbot --help` lists them."""
 
 

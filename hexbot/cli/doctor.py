@@ -1,0 +1,69 @@
+"""`hexbot doctor`: check the robot's devices from the port up to the first walk, reading only.
+
+Each line a verdict (ok, warn, fail, skip), what was found, and the command that fixes it. Exits
+0 when nothing failed (warnings included), 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_baudrate, add_robot
+
+DESCRIPTION = (
+    "Check everything between plugging the robot in and its first walk, in order: the servo port (exists, "
+    "permission, not in use, the adapter's latency timer), the servos against the robot file (IDs, model, "
+    "firmware, two servos on one ID, EEPROM settings, supply voltage, temperatures, the time a round of reads "
+    "takes), the MTi (baud rate, identity, stored configuration, sample rate), the camera (it opens, its "
+    "calibration fits its resolution, a tag in view). Reads only: no EEPROM or RAM write, no torque, no goal. "
+    "Checks of a device not given are skipped. Exit code 0 when nothing fails, 1 otherwise.")
+
+
+def register(commands) -> None:
+    doctor = commands.add_parser("doctor", help="check the robot's devices before its first walk (reads only)",
+                                 description=DESCRIPTION)
+    doctor.add_argument("--port", help="serial port of the servo bus (default: /dev/hexbot-servos if the udev rule "
+                        "made it)")
+    add_baudrate(doctor)
+    add_robot(doctor, ", the servos and joint limits to expect")
+    doctor.add_argument("--imu-port", help="serial port of the MTi, e.g. /dev/ttyUSB1")
+    doctor.add_argument("--imu-baudrate", type=int, default=115_200,
+                        help="the MTi's baud rate (default 115200, its factory setting); if it does not answer, "
+                        "the others are tried")
+    doctor.add_argument("--camera-source", metavar="SRC", help="camera index (0), a video file or a folder of images")
+    doctor.add_argument("--camera", type=Path, metavar="FILE.yaml",
+                        help="the camera's calibration (ROS camera_info YAML), checked against its frames")
+    doctor.add_argument("--no-strangers", action="store_true",
+                        help="ping only the robot file's servo IDs, not the other 236 (saves ~1 s)")
+    doctor.add_argument("--json", action="store_true", help="print the verdicts as JSON")
+    doctor.set_defaults(handler=cmd_doctor)
+
+
+def cmd_doctor(args) -> int:
+    from hexbot.doctor import DoctorOptions, default_servo_port, failed, iter_checks
+    from hexbot.errors import HexbotError
+
+    if args.camera is not None and args.camera_source is None:
+        raise HexbotError("--camera FILE.yaml is checked against a camera's frames: give --camera-source too")
+    if args.imu_baudrate <= 0:
+        raise HexbotError(f"--imu-baudrate must be positive, got {args.imu_baudrate}")
+    options = DoctorOptions(port=args.port or default_servo_port(), baudrate=args.baudrate, robot=args.robot,
+                            imu_port=args.imu_port, imu_baudrate=args.imu_baudrate,
+                            camera_source=args.camera_source, camera=args.camera,
+                            strangers=not args.no_strangers)
+    if options.port is None and options.imu_port is None and options.camera_source is None:
+        raise HexbotError("nothing to check: give --port, --imu-port or --camera-source (see hexbot doctor --help)")
+    verdicts = []
+    for verdict in iter_checks(options):
+        verdicts.append(verdict)
+        if not args.json:
+            print("\n".join(verdict.lines()), flush=True)  # as it goes: a check may take a second
+    bad = failed(verdicts)
+    if args.json:
+        print(json.dumps({"ok": not bad, "verdicts": [v.to_dict() for v in verdicts]}, indent=2))
+    else:
+        fails = sum(v.failed for v in verdicts)
+        print(f"{fails} check{'s' if fails != 1 else ''} failed" if bad else "nothing failed: ready for a first walk")
+    return EXIT_FAULT if bad else EXIT_OK
+
