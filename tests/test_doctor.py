@@ -1,0 +1,268 @@
+"""`hexbot doctor` against the emulators: the fake robot passes, each planted problem is named with
+its fix and fails the command, and no check writes EEPROM or RAM or drives a servo."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import select
+import termios
+import tty
+
+import pytest
+
+from hexbot.calibrate.eeprom import apply_setup, plan_setup
+from hexbot.cli import main
+from hexbot.drivers import dynamixel
+from hexbot.drivers.dynamixel import Ax12Bus
+from hexbot.drivers.serial_port import open_exclusive
+from hexbot.errors import ServoTimeout
+from hexbot.fakes.imu_emulator import ImuEmulator
+from hexbot.fakes.pty import PtyServer
+from hexbot.fakes.servos.server import ServoEmulator
+from hexbot.robot import load_robot
+from hexbot.vision.intrinsics import CameraCalibration
+from hexbot.vision.synthetic import SyntheticCamera, StraightLine
+
+ROBOT = load_robot()
+WIDTH, HEIGHT = 640, 480
+
+
+def doctor(capsys, *args: str) -> tuple[int, dict[str, dict]]:
+    """Run `hexbot doctor --json ARGS`: its exit code and its verdicts by check name."""
+    code = main(["doctor", "--json", *args])
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] == (code == 0)
+    return code, {v["check"]: v for v in report["verdicts"]}
+
+
+def fails(verdicts: dict[str, dict]) -> list[str]:
+    return [name for name, v in verdicts.items() if v["status"] == "fail"]
+
+
+def set_up(emulator: ServoEmulator) -> None:
+    """What a new robot gets from `hexbot servo setup`: the EEPROM settings the runtime expects."""
+    with Ax12Bus(emulator.device) as bus:
+        apply_setup(bus, plan_setup(bus, ROBOT))
+
+
+def assert_nothing_written(emulator: ServoEmulator, before) -> None:
+    """No EEPROM or RAM write landed and no servo was driven since `before` (a copy of the counts)."""
+    assert emulator.counts.eeprom_writes == before.eeprom_writes
+    assert emulator.counts.ram_writes == before.ram_writes
+    assert emulator.counts.driven == before.driven
+
+
+@pytest.fixture
+def servos():
+    """The fake robot's 18 servos, set up as the runtime expects."""
+    with ServoEmulator(ROBOT.servo_ids) as emulator:
+        set_up(emulator)
+        yield emulator
+
+
+@pytest.fixture(scope="module")
+def video(tmp_path_factory):
+    """A second of a 640x480 camera watching the robot's tag walk by."""
+    folder = tmp_path_factory.mktemp("camera")
+    path = folder / "walk.mkv"
+    calibration = CameraCalibration.ideal(WIDTH, HEIGHT, 560.0)
+    SyntheticCamera(calibration, StraightLine(start=(-0.1, 0.0)), duration=1.0).write_video(path)
+    return path
+
+
+def calibration_file(folder, width: int, height: int):
+    path = folder / f"camera_{width}x{height}.yaml"
+    CameraCalibration.ideal(width, height, 560.0 * width / WIDTH).save(path)
+    return path
+
+
+def test_the_fake_robot_passes_and_nothing_is_written(servos, video, tmp_path, capsys):
+    before = copy.deepcopy(servos.counts)
+    with ImuEmulator() as imu:
+        code, verdicts = doctor(capsys, "--port", servos.device, "--imu-port", imu.device,
+                                "--camera-source", str(video), "--camera", str(calibration_file(tmp_path, WIDTH, HEIGHT)))
+    assert code == 0, fails(verdicts)
+    for check in ("servo ids", "return delay", "status return level", "angle limits", "supply voltage",
+                  "temperatures", "bus cycle", "imu baud rate", "imu identity", "imu sample rate",
+                  "camera calibration", "tag seen"):
+        assert verdicts[check]["status"] == "ok", verdicts[check]
+    assert "MTi-30" in verdicts["imu identity"]["found"]
+    assert "tag 0" in verdicts["tag seen"]["found"]
+    assert_nothing_written(servos, before)
+
+
+def test_the_text_report_gives_each_fix_under_its_verdict(capsys):
+    with ServoEmulator(ROBOT.servo_ids) as emulator:  # fresh from the factory: return delay 250
+        code = main(["doctor", "--port", emulator.device, "--no-strangers"])
+    lines = capsys.readouterr().out.splitlines()
+    assert code == 1
+    failed = next(i for i, line in enumerate(lines) if line.startswith("fail  return delay:"))
+    assert "250 (500 us) on all 18 servos" in lines[failed]
+    assert lines[failed + 1] == f"      fix: hexbot servo setup --port {emulator.device}"
+    assert lines[-1] == "1 check failed"
+
+
+def test_a_servo_with_the_factory_return_delay_is_named(servos, capsys):
+    with Ax12Bus(servos.device) as bus:
+        bus.write_register(3, "return_delay_time", 250)
+    before = copy.deepcopy(servos.counts)
+    code, verdicts = doctor(capsys, "--port", servos.device, "--no-strangers")
+    assert code == 1 and fails(verdicts) == ["return delay"]
+    assert "250 (500 us) on servo 3 (front_left.femur)" in verdicts["return delay"]["found"]
+    assert verdicts["return delay"]["fix"] == f"hexbot servo setup --port {servos.device}"
+    assert_nothing_written(servos, before)
+
+
+def test_a_missing_servo_is_named(servos, capsys):
+    servos.faults.silent.add(7)
+    before = copy.deepcopy(servos.counts)
+    code, verdicts = doctor(capsys, "--port", servos.device, "--no-strangers")
+    assert code == 1 and fails(verdicts) == ["servo ids"]
+    assert "no answer from servo 7 (rear_left.coxa)" in verdicts["servo ids"]["found"]
+    assert "check the power and the cable of servo 7" in verdicts["servo ids"]["fix"]
+    assert "17 AX-12A" in verdicts["servo models"]["found"]  # the others are still checked
+    assert_nothing_written(servos, before)
+
+
+def test_two_servos_on_one_id_are_named(servos, capsys):
+    with Ax12Bus(servos.device) as bus:
+        try:
+            bus.write_register(4, "id", 3)  # servo 4 now answers to 3 as well
+        except ServoTimeout:
+            pass  # it answers the write under its new ID, which the driver does not take for the reply
+    before = copy.deepcopy(servos.counts)
+    code, verdicts = doctor(capsys, "--port", servos.device, "--no-strangers")
+    assert code == 1 and "servo ids" in fails(verdicts)
+    found = verdicts["servo ids"]["found"]
+    assert "garbled answers (two servos on one ID) from servo 3 (front_left.femur)" in found
+    assert "no answer from servo 4" in found
+    assert verdicts["servo ids"]["fix"] == (f"connect only one of the servos answering to ID 3 and give it its own "
+                                            f"ID: hexbot servo set-id --port {servos.device} 3 NEW")
+    assert_nothing_written(servos, before)
+
+
+def test_a_servo_with_a_wrong_id_is_found_and_its_renumbering_given(servos, capsys):
+    with Ax12Bus(servos.device) as bus:
+        try:
+            bus.write_register(7, "id", 30)
+        except ServoTimeout:
+            pass
+    code, verdicts = doctor(capsys, "--port", servos.device)
+    assert code == 1
+    assert "answer at ID 30" in verdicts["servo ids"]["found"]
+    assert verdicts["servo ids"]["fix"] == f"hexbot servo set-id --port {servos.device} 30 7"
+
+
+class LineAtBaudrate(PtyServer):
+    """A serial line to a device that runs at `baudrate`: bytes pass when the host has set its
+    port to that rate; at any other rate the device hears nothing it can decode and the host
+    reads garbage, as two UARTs at different rates do. (A pseudo-terminal alone carries bytes at
+    any rate; its far end sees the rate the host set, in its termios.)"""
+
+    label = "serial line"
+
+    def __init__(self, device: str, baudrate: int):
+        super().__init__()
+        self.target = device
+        self.speed = getattr(termios, f"B{baudrate}")
+
+    def _on_start(self) -> None:
+        self._device = os.open(self.target, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self._device)
+
+    def _serve(self) -> None:
+        while True:
+            ready, _, _ = select.select([self._master, self._device, self._wake_read], [], [])
+            if self._wake_read in ready:
+                os.close(self._device)
+                return
+            matched = termios.tcgetattr(self._master)[4] == self.speed  # the host side's output speed
+            if self._master in ready:
+                data = _read(self._master)
+                if data and matched:
+                    _write(self._device, data)
+            if self._device in ready:
+                data = _read(self._device)
+                if data:
+                    _write(self._master, data if matched else bytes(b ^ 0x5A for b in data))
+
+
+def _read(fd: int) -> bytes:
+    try:
+        return os.read(fd, 4096)
+    except BlockingIOError:
+        return b""
+
+
+def _write(fd: int, data: bytes) -> None:
+    try:
+        os.write(fd, data)
+    except BlockingIOError:
+        pass  # nobody reads: lost, as on a wire
+
+
+def test_an_imu_at_another_baud_rate_is_found_and_its_rate_given(capsys):
+    with ImuEmulator(baudrate=921_600) as imu, LineAtBaudrate(imu.device, 921_600) as line:
+        code, verdicts = doctor(capsys, "--imu-port", line.device)
+        assert code == 1 and fails(verdicts) == ["imu baud rate"]
+        assert "no answer at 115200 baud; the MTi answers at 921600 baud" in verdicts["imu baud rate"]["found"]
+        assert verdicts["imu baud rate"]["fix"].startswith("pass --imu-baudrate 921600")
+        assert verdicts["imu identity"]["status"] == "ok"  # found at its rate, it is checked all the same
+
+        code, verdicts = doctor(capsys, "--imu-port", line.device, "--imu-baudrate", "921600")
+        assert code == 0, fails(verdicts)
+
+
+def test_an_imu_that_never_answers_is_told_which_rates_were_tried(capsys):
+    with ServoEmulator([1]) as silent:  # a serial port with no MTi behind it
+        silent.faults.silent.add(1)
+        code, verdicts = doctor(capsys, "--imu-port", silent.device)
+    assert code == 1
+    assert "nor at 921600, 460800" in verdicts["imu baud rate"]["found"]
+    assert verdicts["imu identity, imu configuration, imu sample rate"]["status"] == "skip"
+
+
+def test_a_camera_file_for_another_resolution_is_named(video, tmp_path, capsys):
+    wrong = calibration_file(tmp_path, 1280, 720)
+    code, verdicts = doctor(capsys, "--camera-source", str(video), "--camera", str(wrong))
+    assert code == 1 and fails(verdicts) == ["camera calibration"]
+    assert "is for 1280x720 frames, the camera gives 640x480" in verdicts["camera calibration"]["found"]
+    assert f"hexbot calibrate-camera --source {video} --out {wrong}" in verdicts["camera calibration"]["fix"]
+
+
+def test_a_slow_latency_timer_is_a_warning_with_the_udev_rule_as_fix(servos, tmp_path, monkeypatch, capsys):
+    adapter = tmp_path / os.path.basename(os.path.realpath(servos.device))
+    adapter.mkdir()
+    (adapter / "latency_timer").write_text("16\n")
+    monkeypatch.setattr(dynamixel, "USB_SERIAL_DEVICES", tmp_path)  # where Linux lists USB-serial adapters
+    code, verdicts = doctor(capsys, "--port", servos.device, "--no-strangers")
+    assert code == 0
+    latency = verdicts["adapter latency timer"]
+    assert latency["status"] == "warn" and latency["found"].startswith("16 ms")
+    assert latency["fix"].startswith("sudo tools/install_udev_rule.sh")
+
+
+def test_a_port_in_use_fails_and_skips_what_needs_it(servos, capsys):
+    before = copy.deepcopy(servos.counts)
+    held = open_exclusive(servos.device, 1_000_000)
+    try:
+        code, verdicts = doctor(capsys, "--port", servos.device)
+    finally:
+        held.close()
+    assert code == 1 and fails(verdicts) == ["servo port free"]
+    assert verdicts["servo port free"]["fix"] == f"close it (find it with: fuser -v {servos.device})"
+    assert "servo ids" in next(name for name, v in verdicts.items() if v["status"] == "skip")
+    assert_nothing_written(servos, before)
+
+
+def test_a_port_that_does_not_exist_fails(capsys, tmp_path):
+    code, verdicts = doctor(capsys, "--port", str(tmp_path / "ttyUSB9"))
+    assert code == 1 and fails(verdicts) == ["servo port"]
+    assert "ls -l /dev/serial/by-id/" in verdicts["servo port"]["fix"]
+
+
+def test_nothing_to_check_is_a_usage_error(capsys):
+    assert main(["doctor"]) == 2
+    assert "nothing to check" in capsys.readouterr().err
