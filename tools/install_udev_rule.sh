@@ -1,22 +1,28 @@
 #!/usr/bin/env bash
-# Install hexbot's udev rule for FTDI USB-serial adapters (latency timer 1 ms), reload udev's
-# rules and apply them to the adapters plugged in now. See docs/hardware.md, section 2.
+# Install hexbot's udev rule (the servo adapter as /dev/hexbot-servos in the dialout group, FTDI
+# adapters' latency timer at 1 ms), reload udev's rules and apply them to the adapters plugged in
+# now. See docs/hardware.md, its first section.
 set -euo pipefail
 
-RULE_NAME=99-hexbot-ftdi.rules
+RULE_NAME=99-hexbot.rules
+OLD_RULE_NAME=99-hexbot-ftdi.rules  # the earlier rule (latency timer only), replaced by this one
 SOURCE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/udev/$RULE_NAME"
 RULES_DIR=/etc/udev/rules.d
 TARGET="$RULES_DIR/$RULE_NAME"
+OLD_TARGET="$RULES_DIR/$OLD_RULE_NAME"
+STABLE_NAME=/dev/hexbot-servos
 TIMERS=/sys/bus/usb-serial/devices
 
 usage() {
     cat <<EOF
 usage: $(basename "$0") [--dry-run] [--help]
 
-Installs $RULE_NAME into $RULES_DIR, so that every FTDI USB-serial adapter
-(U2D2, USB2Dynamixel, ArbotiX FTDI cable) gets a latency timer of 1 ms when it appears, then
-reloads udev's rules and triggers them for the usb-serial devices present now, and prints
-each adapter's latency timer. Needs root (sudo). CDC-ACM adapters (USB2AX) have no latency timer.
+Installs $RULE_NAME into $RULES_DIR, so that the servo adapter (U2D2, USB2Dynamixel,
+ArbotiX FTDI cable, USB2AX) appears as $STABLE_NAME in the dialout group, and every
+FTDI USB-serial adapter gets a latency timer of 1 ms when it appears; then reloads udev's rules,
+triggers them for the serial devices present now, and prints where $STABLE_NAME points and
+each adapter's latency timer. Replaces $OLD_RULE_NAME if an earlier install left it.
+Needs root (sudo). CDC-ACM adapters (USB2AX) have no latency timer.
 
   --dry-run   print what it would do, change nothing (no root needed)
   --help      this text
@@ -47,9 +53,10 @@ fi
 if (( dry_run )); then
     echo "dry run, nothing changed; a real run (as root) would:"
     echo "  $install_step"
+    [[ -f "$OLD_TARGET" ]] && echo "  remove $OLD_TARGET (replaced by $RULE_NAME)"
     echo "  udevadm control --reload-rules"
-    echo "  udevadm trigger --action=add --subsystem-match=usb-serial && udevadm settle"
-    echo "  print $TIMERS/*/latency_timer"
+    echo "  udevadm trigger --action=add --subsystem-match=usb-serial --subsystem-match=tty && udevadm settle"
+    echo "  print where $STABLE_NAME points and $TIMERS/*/latency_timer"
     command -v udevadm > /dev/null || echo "note: udevadm is not installed here, so a real run would stop before changing anything"
     exit 0
 fi
@@ -63,11 +70,21 @@ if (( copy )); then
 else
     echo "$TARGET is already installed and up to date"
 fi
+if [[ -f "$OLD_TARGET" ]]; then
+    rm -f "$OLD_TARGET"
+    echo "removed $OLD_TARGET (replaced by $RULE_NAME)"
+fi
 udevadm control --reload-rules || fail "udevadm control --reload-rules failed (is udevd running?); the rule is installed and applies from the next boot"
 echo "reloaded udev's rules"
-udevadm trigger --action=add --subsystem-match=usb-serial || fail "udevadm trigger failed; replug the adapter to apply the rule"
+udevadm trigger --action=add --subsystem-match=usb-serial --subsystem-match=tty || fail "udevadm trigger failed; replug the adapter to apply the rule"
 udevadm settle --timeout=10 || true
-echo "triggered the rules for the usb-serial devices present"
+echo "triggered the rules for the serial devices present"
+
+if [[ -e "$STABLE_NAME" ]]; then
+    echo "  $STABLE_NAME -> $(readlink -f "$STABLE_NAME")"
+else
+    echo "  no servo adapter the rule knows is plugged in now: $STABLE_NAME appears when one is"
+fi
 
 found=0
 for timer in "$TIMERS"/*/latency_timer; do
