@@ -8,6 +8,7 @@ import json
 import os
 import select
 import termios
+import time
 import tty
 
 import pytest
@@ -155,38 +156,74 @@ def test_a_servo_with_a_wrong_id_is_found_and_its_renumbering_given(servos, caps
     assert verdicts["servo ids"]["fix"] == f"hexbot servo set-id --port {servos.device} 30 7"
 
 
-class LineAtBaudrate(PtyServer):
-    """A serial line to a device that runs at `baudrate`: bytes pass when the host has set its
-    port to that rate; at any other rate the device hears nothing it can decode and the host
-    reads garbage, as two UARTs at different rates do. (A pseudo-terminal alone carries bytes at
-    any rate; its far end sees the rate the host set, in its termios.)"""
+class Relay(PtyServer):
+    """A pseudo-terminal in front of an emulator's, passing bytes both ways through `to_device`
+    and `to_host`: what a cable or an adapter between them does to the bytes."""
 
-    label = "serial line"
+    label = "relay"
 
-    def __init__(self, device: str, baudrate: int):
+    def __init__(self, device: str):
         super().__init__()
         self.target = device
-        self.speed = getattr(termios, f"B{baudrate}")
+
+    def to_device(self, data: bytes) -> bytes:
+        return data
+
+    def to_host(self, data: bytes) -> tuple[bytes, float]:
+        """The bytes the host gets, and how long the adapter holds them (s)."""
+        return data, 0.0
 
     def _on_start(self) -> None:
         self._device = os.open(self.target, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
         tty.setraw(self._device)
 
     def _serve(self) -> None:
+        held: list[tuple[float, bytes]] = []  # (due, bytes) on their way to the host, in order
         while True:
-            ready, _, _ = select.select([self._master, self._device, self._wake_read], [], [])
+            wait = max(0.0, held[0][0] - time.monotonic()) if held else None
+            ready, _, _ = select.select([self._master, self._device, self._wake_read], [], [], wait)
             if self._wake_read in ready:
                 os.close(self._device)
                 return
-            matched = termios.tcgetattr(self._master)[4] == self.speed  # the host side's output speed
             if self._master in ready:
-                data = _read(self._master)
-                if data and matched:
-                    _write(self._device, data)
+                _write(self._device, self.to_device(_read(self._master)))
             if self._device in ready:
-                data = _read(self._device)
-                if data:
-                    _write(self._master, data if matched else bytes(b ^ 0x5A for b in data))
+                data, hold = self.to_host(_read(self._device))
+                held.append((time.monotonic() + hold, data))
+            while held and held[0][0] <= time.monotonic():
+                _write(self._master, held.pop(0)[1])
+
+
+class LineAtBaudrate(Relay):
+    """A serial line to a device that runs at `baudrate`: bytes pass when the host has set its
+    port to that rate; at any other rate the device hears nothing it can decode and the host
+    reads garbage, as two UARTs at different rates do. (A pseudo-terminal alone carries bytes at
+    any rate; its far end sees the rate the host set, in its termios.)"""
+
+    def __init__(self, device: str, baudrate: int):
+        super().__init__(device)
+        self.speed = getattr(termios, f"B{baudrate}")
+
+    def _matched(self) -> bool:
+        return termios.tcgetattr(self._master)[4] == self.speed  # the host side's output speed
+
+    def to_device(self, data: bytes) -> bytes:
+        return data if self._matched() else b""
+
+    def to_host(self, data: bytes) -> tuple[bytes, float]:
+        return (data if self._matched() else bytes(b ^ 0x5A for b in data)), 0.0
+
+
+class HoldingAdapter(Relay):
+    """A USB-serial adapter whose latency timer holds every reply `hold` seconds (an FTDI chip
+    sends a few bytes only when its timer runs out)."""
+
+    def __init__(self, device: str, hold: float):
+        super().__init__(device)
+        self.hold = hold
+
+    def to_host(self, data: bytes) -> tuple[bytes, float]:
+        return data, self.hold
 
 
 def _read(fd: int) -> bytes:
@@ -197,10 +234,23 @@ def _read(fd: int) -> bytes:
 
 
 def _write(fd: int, data: bytes) -> None:
+    if not data:
+        return
     try:
         os.write(fd, data)
     except BlockingIOError:
         pass  # nobody reads: lost, as on a wire
+
+
+def test_an_adapter_that_holds_replies_16_ms_is_slow_not_missing_servos(servos, capsys):
+    before = copy.deepcopy(servos.counts)
+    with HoldingAdapter(servos.device, hold=0.016) as adapter:
+        code, verdicts = doctor(capsys, "--port", adapter.device, "--no-strangers")
+    assert code == 0, fails(verdicts)  # every servo found, every setting read right
+    cycle = verdicts["bus cycle"]
+    assert cycle["status"] == "warn" and "the adapter holds each reply" in cycle["found"]
+    assert cycle["fix"].startswith("sudo tools/install_udev_rule.sh")
+    assert_nothing_written(servos, before)
 
 
 def test_an_imu_at_another_baud_rate_is_found_and_its_rate_given(capsys):

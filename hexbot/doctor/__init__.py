@@ -73,7 +73,7 @@ def servo_checks(options: DoctorOptions) -> Iterator[Verdict]:
     port_ok = yield from _port_checks("servo port", options.port, baudrate, ("adapter latency timer", *SERVO_CHECKS))
     if not port_ok:
         return
-    bus = Ax12Bus(options.port, baudrate, names=robot.servo_names)
+    bus = Ax12Bus(options.port, baudrate, timeout=servos.REPLY_TIMEOUT, names=robot.servo_names)
     latency = bus.latency_timer_ms
     yield check_latency_timer("adapter latency timer", latency, options.port)
     try:
@@ -83,7 +83,7 @@ def servo_checks(options: DoctorOptions) -> Iterator[Verdict]:
         return
     commands = servos.Commands(options.port, f" --robot {options.robot}" if options.robot else "")
     try:
-        found = servos.survey(bus, robot, strangers=options.strangers)
+        found = servos.survey(bus, robot, strangers=options.strangers, latency_ms=latency)
         yield servos.check_ids(found, robot, commands)
         if not found.found:
             yield skip(", ".join(SERVO_CHECKS[1:]), "no servo of the robot answered")

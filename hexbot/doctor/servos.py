@@ -22,6 +22,12 @@ MIN_OPERATING_VOLTAGE = 9.0  # V: the AX-12A's operating range is 9-12 V (ROBOTI
 LOW_BATTERY_VOLTAGE = 10.5  # V: a 3S LiPo (11.1 V nominal) at ~3.5 V a cell, nearly empty
 HOT_MARGIN = 10.0  # degrees C below the servo's temperature limit that earns a warning
 CYCLES = 3  # rounds of feedback reads timed by check_bus_cycle
+REPLY_TIMEOUT = 0.040
+"""s the doctor's bus waits for a servo's reply: a reply held by an FTDI adapter at its factory
+16 ms latency timer comes in time with room to spare, so a slow adapter shows as slow reads, not
+as missing servos, nor as wrong settings (a reply that comes after its read gave up is taken for
+the reply to the next read, of another register). A missing servo costs 0.28 s (three tries)."""
+STRANGER_TIMEOUT = 0.004  # s for each ID the robot file does not list: 236 of them, nobody expected
 TICK_RATE = 50.0  # Hz: the runtime's loop rate (hexbot.runtime.RuntimeConfig.rate)
 
 SETTINGS = ("return_delay_time", "status_return_level", "cw_angle_limit", "ccw_angle_limit",
@@ -53,9 +59,10 @@ class Commands:
         return " ".join(["hexbot", command, f"--port {self.port}{self.robot_option}", *rest])
 
 
-def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True) -> BusSurvey:
+def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True, latency_ms: int | None = None) -> BusSurvey:
     """Ping every servo of the robot file (with the bus's retries), then, with `strangers`, every
-    other ID once (an absent ID costs one timeout: ~1 s for the whole range).
+    other ID once, waiting STRANGER_TIMEOUT plus the adapter's latency timer (an absent ID costs
+    one timeout: ~1 s for the whole range).
 
     Two servos on one ID answer at the same instant and the host gets a garbled packet: the
     driver's ServoCorrupt after its retries is what tells them.
@@ -69,13 +76,17 @@ def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True) -> BusSurvey:
         except ServoCorrupt:
             result.garbled.append(servo_id)
     if strangers:
-        for servo_id in range(ax12.MAX_ID + 1):
-            if servo_id in robot.servo_ids:
-                continue
-            try:
-                result.strangers.extend(bus.scan([servo_id]))
-            except ServoCorrupt:
-                result.garbled.append(servo_id)
+        robot_timeout, bus.timeout = bus.timeout, STRANGER_TIMEOUT + (latency_ms or 0) / 1000
+        try:
+            for servo_id in range(ax12.MAX_ID + 1):
+                if servo_id in robot.servo_ids:
+                    continue
+                try:
+                    result.strangers.extend(bus.scan([servo_id]))
+                except ServoCorrupt:
+                    result.garbled.append(servo_id)
+        finally:
+            bus.timeout = robot_timeout
     return result
 
 
@@ -267,10 +278,15 @@ def check_bus_cycle(bus: Ax12Bus, found: BusSurvey, latency_ms: int | None, comm
         return fail(check, text + f"; {unanswered} of {reads} reads got no clean reply",
                     "check the cables and connectors of the daisy chain")
     if room < len(ids):
-        slow_servos = any(s["return_delay_time"] for s in found.settings.values())
-        fix = commands.hexbot("servo setup") if slow_servos else (
-            "sudo tools/install_udev_rule.sh" if latency_ms and latency_ms > 1 else None)
-        return warn(check, text + f", fewer than the {len(ids)} servos: each is read every few ticks", fix)
+        text += f", fewer than the {len(ids)} servos: each is read only every few ticks"
+        if any(s["return_delay_time"] for s in found.settings.values()):
+            return warn(check, text, commands.hexbot("servo setup"))
+        # Return delay 0 and still slow: the adapter holds the replies. An FTDI adapter's
+        # latency timer does (its sysfs file says how long, when the kernel has one to show).
+        held = f"its latency timer is {latency_ms} ms" if latency_ms else "check its latency timer"
+        return warn(check, text + f"; the adapter holds each reply ({held})",
+                    "sudo tools/install_udev_rule.sh (an FTDI adapter's latency timer at 1 ms), or an adapter "
+                    "without one (USB2AX)")
     return ok(check, text)
 
 
