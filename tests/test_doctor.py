@@ -82,8 +82,9 @@ def calibration_file(folder, width: int, height: int):
 def test_the_fake_robot_passes_and_nothing_is_written(servos, video, tmp_path, capsys):
     before = copy.deepcopy(servos.counts)
     with ImuEmulator() as imu:
+        camera = calibration_file(tmp_path, WIDTH, HEIGHT)
         code, verdicts = doctor(capsys, "--port", servos.device, "--imu-port", imu.device,
-                                "--camera-source", str(video), "--camera", str(calibration_file(tmp_path, WIDTH, HEIGHT)))
+                                "--camera-source", str(video), "--camera", str(camera))
     assert code == 0, fails(verdicts)
     for check in ("servo ids", "return delay", "status return level", "angle limits", "supply voltage",
                   "temperatures", "bus cycle", "imu baud rate", "imu identity", "imu sample rate",

@@ -81,4 +81,5 @@ def check_tag(first: FirstFrames) -> Verdict:
     if not seen:
         return warn(check, f"no AprilTag 36h11 in {len(first.frames)} frames",
                     "put the robot, its tag up and flat, in the camera's view, lit evenly")
-    return ok(check, ", ".join(f"tag {tag} in {count} of {len(first.frames)} frames" for tag, count in sorted(seen.items())))
+    frames = len(first.frames)
+    return ok(check, ", ".join(f"tag {tag} in {count} of {frames} frames" for tag, count in sorted(seen.items())))

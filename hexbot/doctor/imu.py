@@ -58,7 +58,8 @@ def check_baudrate(port: str, baudrate: int) -> tuple[Verdict, XsensMTi | None]:
         mti = open_mti(port, other, PROBE_TIMEOUT)
         if mti is not None:
             return fail(check, f"no answer at {baudrate} baud; the MTi answers at {other} baud",
-                        f"pass --imu-baudrate {other} (to hexbot run, hexbot imu and hexbot doctor)"), mti
+                        f"pass --imu-baudrate {other} to hexbot run and hexbot doctor "
+                        f"(--baudrate {other} to hexbot imu)"), mti
     tried = ", ".join(str(r) for r in PROBE_BAUDRATES if r != baudrate)
     return fail(check, f"no answer at {baudrate} baud, nor at {tried}",
                 f"check the MTi's power and cable, and that {port} is its port (ls -l /dev/serial/by-id/); "
@@ -116,7 +117,8 @@ def check_sample_rate(mti: XsensMTi, stored_rate: int | None) -> Verdict:
         return fail(check, str(e), "power-cycle the MTi")
     if len(samples) < 2:
         return fail(check, f"{len(samples)} samples with a sample time in {SAMPLE_WINDOW:g} s of measurement",
-                    "store a configuration with PacketCounter and SampleTimeFine: hexbot imu --port PORT does")
+                    f"hexbot imu --port {mti.port} --baudrate {mti.baudrate} (it sets hexbot's outputs, "
+                    "the sample time among them)")
     span = (samples[-1].sample_time_fine - samples[0].sample_time_fine) % 2**32 / TICKS_PER_SECOND
     rate = (len(samples) - 1) / span if span > 0 else float("inf")
     text = f"{rate:.1f} Hz measured over {len(samples)} samples (device clock), {stats.dropped} dropped"

@@ -148,11 +148,13 @@ def check_return_delay(found: BusSurvey, robot: Robot, commands: Commands) -> Ve
     """Return delay time 0: the factory 250 (500 us) makes every read 0.5 ms longer, a round of
     18 reads 12.5 ms instead of 3.5 ms (docs/facts.md)."""
     check = "return delay"
-    slow = {i: s["return_delay_time"] for i, s in found.settings.items() if s["return_delay_time"] != eeprom.RETURN_DELAY}
+    slow = {i: s["return_delay_time"] for i, s in found.settings.items()
+            if s["return_delay_time"] != eeprom.RETURN_DELAY}
     if not slow:
         return ok(check, f"{eeprom.RETURN_DELAY} us on all {len(found.settings)} servos")
     return fail(check, _by_value({i: f"{value} ({value * 2} us)" for i, value in slow.items()}, found, robot)
-                + f"; the runtime wants {eeprom.RETURN_DELAY} (every reply at once; the factory setting is 250 = 500 us)",
+                + f"; the runtime wants {eeprom.RETURN_DELAY} (every reply at once; the factory setting is 250 = "
+                "500 us)",
                 commands.hexbot("servo setup"))
 
 
@@ -231,7 +233,8 @@ def check_temperatures(found: BusSurvey, robot: Robot) -> Verdict:
     limit = _setting(found, hottest, "temperature_limit")
     text = (f"{min(temps.values()):.0f} to {temps[hottest]:.0f} C (hottest: {robot.describe_servo(hottest)}; "
             f"limit {limit} C)")
-    hot = [i for i, f in found.feedback.items() if "overheating" in f.errors or temps[i] >= _setting(found, i, "temperature_limit")]
+    hot = [i for i, f in found.feedback.items()
+           if "overheating" in f.errors or temps[i] >= _setting(found, i, "temperature_limit")]
     if hot:
         return fail(check, text + "; overheating: " + ", ".join(robot.describe_servo(i) for i in hot),
                     "let the servos cool with the torque off, then look for a leg that binds")
