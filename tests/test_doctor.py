@@ -20,6 +20,7 @@ from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.drivers.serial_port import open_exclusive
 from hexbot.errors import ServoTimeout
 from hexbot.fakes.imu_emulator import ImuEmulator
+from hexbot.fakes.process import EmulatorProcess
 from hexbot.fakes.pty import PtyServer
 from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.robot import load_robot
@@ -93,6 +94,18 @@ def test_the_fake_robot_passes_and_nothing_is_written(servos, video, tmp_path, c
     assert "MTi-30" in verdicts["imu identity"]["found"]
     assert "tag 0" in verdicts["tag seen"]["found"]
     assert_nothing_written(servos, before)
+
+
+def test_the_fake_robot_of_hexbot_emulate_passes_once_set_up(capsys):
+    # The user's own path: `hexbot emulate servos` serves servos fresh from the factory.
+    with EmulatorProcess("servos") as servos, EmulatorProcess("imu") as imu:
+        code, verdicts = doctor(capsys, "--port", servos.device, "--imu-port", imu.device, "--no-strangers")
+        assert code == 1 and fails(verdicts) == ["return delay"]
+        assert main(["servo", "setup", "--port", servos.device, "--yes"]) == 0
+        capsys.readouterr()
+        code, verdicts = doctor(capsys, "--port", servos.device, "--imu-port", imu.device, "--no-strangers")
+    assert code == 0, fails(verdicts)
+    assert verdicts["angle limits"]["status"] == "ok"
 
 
 def test_the_text_report_gives_each_fix_under_its_verdict(capsys):
