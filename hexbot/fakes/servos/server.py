@@ -46,7 +46,7 @@ class ServoEmulator(PtyServer):
     seed: seeds the random drops of `faults.drop_rate`, so a run can be repeated.
     adapter_latency: s, hold every answer as an FTDI USB-serial adapter with this latency timer
         would (timing.LatencyTimer; the chip allows 1 to 255 ms, 16 by default); 0: no adapter.
-    poll: with wire_time or adapter_latency, busy-poll the pty so replies are not late by a
+    poll: with wire_time (and no adapter_latency), busy-poll the pty so replies are not late by a
         wake-up; only for an emulator in a process of its own (`hexbot emulate servos` sets it).
     mounting: how the servos sit on the robot (hexbot.fakes.mounting), for the physical joint
         angles; None for servos on no particular robot.
@@ -76,7 +76,9 @@ class ServoEmulator(PtyServer):
             raise ValueError(f"adapter_latency must be 0 or more seconds, got {adapter_latency!r}")
         self.wire_time = wire_time
         self.adapter_latency = adapter_latency
-        self.poll = poll and (wire_time or adapter_latency > 0)
+        # Behind an adapter a reply waits for its timer anyway: a wake-up's delay hardly ever
+        # matters then, and a spinning emulator would take a core from the run it serves.
+        self.poll = poll and wire_time and not adapter_latency
         self.faults = faults if faults is not None else Faults()
         self.mounting = mounting
         self.counts = Counts()
