@@ -370,17 +370,19 @@ class Runtime:
         fix = plan.advice or "read faster (the servos' return delay 0, the adapter's latency timer 1 ms)"
         if revisit > bound:
             raise HexbotError(f"cannot start: {pace}, longer than the {bound:g} s a servo may stay silent; {fix}")
-        warnings = []
-        if 2 * revisit > bound:
-            warnings.append(f"{pace}: one lost reply leaves a servo unheard for {2 * revisit:.2f} s, more than the "
+        warnings, unheard = [], plan.unheard_after_a_loss_s(self.period)
+        if unheard > bound:
+            warnings.append(f"{pace}: one lost reply leaves a servo unheard for {unheard:.2f} s, more than the "
                             f"{bound:g} s silence bound, and stops the run; {fix}")
         elif plan.advice:
             warnings.append(plan.advice)
         return warnings
 
     def _budget(self) -> BusBudget:
-        """The bus's share of the next tick: bus_share of the period, less the tick's own work."""
-        return BusBudget(self.config.bus_share * self.period - self.work_time.upper, self.clock.now)
+        """The bus's share of the next tick: bus_share of the period, less the tick's own work
+        (its typical time: a tick preempted now and then is what the rest of the period is for)."""
+        work = self.work_time.mean or 0.0
+        return BusBudget(self.config.bus_share * self.period - work, self.clock.now)
 
     def _run_phases(self, present: np.ndarray, duration: float, report: RunReport) -> None:
         loop = RateLoop(self.period, self.clock)

@@ -95,6 +95,21 @@ def test_failed_reads_and_alarms_are_named_not_raised(bus, emulator):
     assert reads[2].failure is None and reads[2].alarms == ("overheating",)
 
 
+def test_a_servo_whose_reply_was_lost_is_asked_first_in_the_next_cycle_once(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus, fixed_reads=3)
+    emulator.faults.silent.add(IDS[0])
+    order = [[(r.servo_id, r.failure) for r in joints.cycle(STAND)] for _ in range(3)]
+    assert order == [[(IDS[0], "silent"), (IDS[1], None), (IDS[2], None)],
+                     [(IDS[0], "silent"), (IDS[3], None), (IDS[4], None)],  # asked again, once
+                     [(IDS[5], None), (IDS[6], None), (IDS[7], None)]]  # then on in turn
+    emulator.faults.silent.clear()
+    joints.cycle(STAND)  # servos 9, 10, 11
+    emulator.faults.silent.add(IDS[11])
+    joints.cycle(STAND)  # 12 is lost...
+    emulator.faults.silent.clear()
+    assert [r.servo_id for r in joints.cycle(STAND)] == [IDS[11], IDS[14], IDS[15]]  # ...and heard a tick later
+
+
 class TimedBus:
     """The real bus, each feedback read costing `read_cost` s of a clock that moves only then."""
 

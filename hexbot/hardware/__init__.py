@@ -74,10 +74,16 @@ class ReadPlan:
     reads_per_tick: int  # the reads a tick's budget fits (at least 1, at most every servo)
     read_s: float | None = None  # a read's typical duration (s); None: the clock cannot time reads
     advice: str | None = None  # what to change so that reads take less time, when they are slow
+    asks_again: bool = False  # a servo whose reply was lost is asked again in the next cycle
 
     def revisit_s(self, period: float) -> float:
         """How long (s) a servo waits between two of its reads, round robin at `period` s a tick."""
         return math.ceil(self.servos / self.reads_per_tick) * period
+
+    def unheard_after_a_loss_s(self, period: float) -> float:
+        """How long (s) a servo goes unheard when one of its replies is lost."""
+        revisit = self.revisit_s(period)
+        return revisit + (period if self.asks_again else revisit)
 
 
 class DurationEstimate:

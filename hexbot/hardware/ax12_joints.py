@@ -55,9 +55,11 @@ class Ax12Joints:
     many as fit its BusBudget: AX-12A firmware has no SYNC_READ, and reading all 18 servos every
     20 ms does not fit on a USB adapter (docs/facts.md). It reads once at least, then again while
     the time spent so far plus a read's `upper` estimate stays within the budget; the estimate
-    follows every read it times. These reads never retry: a lost reply is reported, and the
-    servo is asked again on its next turn. Without a budget, or when the clock times every read
-    at 0 s, a cycle makes `fixed_reads` reads.
+    follows every answered read it times (a lost reply costs the bus's timeout, not a read's
+    time). A read never retries within its cycle: a lost reply is reported, and that servo is
+    asked first in the next cycle, once, before the round robin goes on, so that one lost reply
+    costs it a tick rather than a whole round. Without a budget, or when the clock times every
+    read at 0 s, a cycle makes `fixed_reads` reads.
     """
 
     def __init__(self, robot: Robot, bus: ServoBus, fixed_reads: int = FIXED_READS_PER_TICK):
@@ -69,6 +71,7 @@ class Ax12Joints:
         self.read_time = DurationEstimate()  # a feedback read, timed on the runtime's clock
         self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         self._next_read = 0
+        self._ask_again: list[int] = []  # servos whose last reply was lost, asked first next cycle
 
     def read_pose(self) -> np.ndarray:
         angles, missing = [], []
@@ -97,7 +100,7 @@ class Ax12Joints:
         for _ in self.ids:
             self._timed_read(budget.now)
         if not self._timed():
-            return ReadPlan(len(self.ids), self.fixed_reads)
+            return ReadPlan(len(self.ids), self.fixed_reads, asks_again=True)
         fits = int(budget.seconds // self.read_time.upper) if self.read_time.upper > 0 else len(self.ids)
         typical = self.read_time.mean + self.read_time.deviation
         advice = None
@@ -105,34 +108,43 @@ class Ax12Joints:
             advice = (f"a servo read takes {1e3 * self.read_time.mean:.1f} ms on average (about 1.2 ms through a "
                       "USB adapter whose latency timer is 1 ms): set the adapter's latency timer to 1 ms "
                       "(tools/install_udev_rule.sh, docs/hardware.md) and the servos' return delay to 0")
-        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean, advice)
+        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean, advice, asks_again=True)
 
     def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
         now = budget.now if budget is not None else None
         begin = now() if now else 0.0
         self.bus.write_goals(self.ids, self.map.to_servo(goals).tolist())
-        reads = [self._timed_read(now)]
+        queue, self._ask_again = self._ask_again, []
+        reads = [self._timed_read(now, queue)]
         if budget is None or not self._timed():
             while len(reads) < self.fixed_reads:
-                reads.append(self._timed_read(now))
-            return reads
-        while len(reads) < len(self.ids) and now() - begin + self.read_time.upper <= budget.seconds:
-            reads.append(self._timed_read(now))
+                reads.append(self._timed_read(now, queue))
+        else:
+            while len(reads) < len(self.ids) and now() - begin + self.read_time.upper <= budget.seconds:
+                reads.append(self._timed_read(now, queue))
+        self._ask_again = queue + self._ask_again  # asked again ones the budget left out stay first
         return reads
 
     def _timed(self) -> bool:
         """Whether the reads so far were timed at more than 0 s (not so on a stepped clock)."""
         return self.read_time.mean is not None and self.read_time.upper > 1e-9
 
-    def _timed_read(self, now) -> JointRead:
-        """The next servo's feedback, round robin; timed into `read_time` when there is a clock."""
-        servo_id = self.ids[self._next_read]
-        self._next_read = (self._next_read + 1) % len(self.ids)
-        if now is None:
-            return self._read(servo_id)
-        start = now()
+    def _timed_read(self, now, ask_again: list[int] | None = None) -> JointRead:
+        """The feedback of the first servo to ask again, else of the next in turn; an answered
+        read is timed into `read_time` when there is a clock, a lost reply is asked again."""
+        again = bool(ask_again)
+        if again:
+            servo_id = ask_again.pop(0)
+        else:
+            servo_id = self.ids[self._next_read]
+            self._next_read = (self._next_read + 1) % len(self.ids)
+        start = now() if now else 0.0
         read = self._read(servo_id)
-        self.read_time.add(now() - start)
+        if read.failure == "silent":
+            if ask_again is not None and not again and servo_id not in self._ask_again:
+                self._ask_again.append(servo_id)
+        elif now:
+            self.read_time.add(now() - start)
         return read
 
     def disable_torque(self) -> list[int]:
