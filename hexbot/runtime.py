@@ -1,13 +1,16 @@
 """The gait runtime: a fixed-rate loop that takes a gait to the servos, safely.
 
 Each tick: gait -> joint targets -> safety (clamp to limits, cap joint speed) -> the hardware
-boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick).
+boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick,
+as many reads as fit the bus's share of the period: `bus_share` of it, less the tick's own work
+as measured).
 The runtime speaks joint angles and SI units only; what a servo register or a serial port is, the
 hardware implementation knows.
 
-A run has three phases. start: read the present pose, enable torque, ramp to the gait's first
-pose. gait: step the gait for the requested duration. stop: ramp to the rest pose (sitting on the
-belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a persistent servo fault ends the
+A run has three phases. start: read the present pose, time the feedback reads (servos that
+cannot be read within the silence bound stop the run here, before any torque), enable torque,
+ramp to the gait's first pose. gait: step the gait for the requested duration. stop: ramp to the
+rest pose (sitting on the belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a persistent servo fault ends the
 start or gait phase early; the stop phase always runs, and torque is disabled on every exit path.
 """
 

@@ -55,10 +55,10 @@ class Ax12Joints:
     many as fit its BusBudget: AX-12A firmware has no SYNC_READ, and reading all 18 servos every
     20 ms does not fit on a USB adapter (docs/facts.md). It reads once at least, then again while
     the time spent so far plus a read's `upper` estimate stays within the budget; the estimate
-    follows every answered read it times (a lost reply costs the bus's timeout, not a read's
-    time). A read never retries within its cycle: a lost reply is reported, and that servo is
-    asked first in the next cycle, once, before the round robin goes on, so that one lost reply
-    costs it a tick rather than a whole round. Without a budget, or when the clock times every
+    follows every read it times that was answered whole (a lost or broken reply costs the bus's
+    timeout, not a read's time). A read never retries within its cycle: a failed read is
+    reported, and that servo is asked first in the next cycle, once, before the round robin goes
+    on, so that one lost reply costs it a tick rather than a whole round. Without a budget, or when the clock times every
     read at 0 s, a cycle makes `fixed_reads` reads.
     """
 
@@ -71,7 +71,7 @@ class Ax12Joints:
         self.read_time = DurationEstimate()  # a feedback read, timed on the runtime's clock
         self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         self._next_read = 0
-        self._ask_again: list[int] = []  # servos whose last reply was lost, asked first next cycle
+        self._ask_again: list[int] = []  # servos whose last read failed, asked first next cycle
 
     def read_pose(self) -> np.ndarray:
         angles, missing = [], []
@@ -130,8 +130,8 @@ class Ax12Joints:
         return self.read_time.mean is not None and self.read_time.upper > 1e-9
 
     def _timed_read(self, now, ask_again: list[int] | None = None) -> JointRead:
-        """The feedback of the first servo to ask again, else of the next in turn; an answered
-        read is timed into `read_time` when there is a clock, a lost reply is asked again."""
+        """The feedback of the first servo to ask again, else of the next in turn; a read
+        answered whole is timed into `read_time` when there is a clock, a failed one asked again."""
         again = bool(ask_again)
         if again:
             servo_id = ask_again.pop(0)
@@ -140,7 +140,7 @@ class Ax12Joints:
             self._next_read = (self._next_read + 1) % len(self.ids)
         start = now() if now else 0.0
         read = self._read(servo_id)
-        if read.failure == "silent":
+        if read.failure is not None:
             if ask_again is not None and not again and servo_id not in self._ask_again:
                 self._ask_again.append(servo_id)
         elif now:
