@@ -10,8 +10,9 @@ hardware implementation knows.
 A run has three phases. start: read the present pose, time the feedback reads (servos that
 cannot be read within the silence bound stop the run here, before any torque), enable torque,
 ramp to the gait's first pose. gait: step the gait for the requested duration. stop: ramp to the
-rest pose (sitting on the belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a persistent servo fault ends the
-start or gait phase early; the stop phase always runs, and torque is disabled on every exit path.
+rest pose (sitting on the belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a
+persistent servo fault ends the start or gait phase early; the stop phase always runs, and torque
+is disabled on every exit path.
 """
 
 from __future__ import annotations
@@ -252,8 +253,8 @@ class ServoHealth:
         if not self.ages:
             return []
         p50, p99 = np.percentile(np.array(self.ages), [50, 99], axis=0)
-        return [FeedbackAge(sid, self.robot.joint_for_servo(sid).name, round(float(p50[i]), 4), round(float(p99[i]), 4))
-                for sid, i in self._column.items()]
+        return [FeedbackAge(sid, self.robot.joint_for_servo(sid).name, round(float(p50[i]), 4),
+                            round(float(p99[i]), 4)) for sid, i in self._column.items()]
 
     def record(self, servo_id: int, kind: str, t: float) -> None:
         key = (servo_id, kind)
