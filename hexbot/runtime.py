@@ -117,9 +117,10 @@ class RuntimeConfig:
     ramp_speed: float = 1.0  # rad/s of the largest joint move in the start and stop ramps
     min_ramp: float = 1.0  # s, the shortest start or stop ramp
     # The share of the period a tick may spend on its own work and the bus together; the rest is
-    # the margin for a late wake-up and a read slower than its estimate. The bus gets what the
-    # tick's own work (gait, safety, observers), as measured, leaves of it.
-    bus_share: float = 0.6
+    # the margin for a late wake-up, a read slower than its estimate and one lost reply (the bus
+    # waits 4 ms for it, plus an adapter's latency). The bus gets what the tick's own work (gait,
+    # safety, observers), as measured, leaves of it.
+    bus_share: float = 0.5
 
 
 def ramp(start: np.ndarray, end: np.ndarray, config: RuntimeConfig) -> Callable[[float], np.ndarray | None]:
