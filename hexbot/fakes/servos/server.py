@@ -31,6 +31,14 @@ from hexbot.fakes.servos.servo import Counts, Servo, Status
 from hexbot.fakes.servos.timing import BusTimeline, LatencyTimer, Outgoing, wait_until
 
 
+ADAPTER_SPIN = 0.0025
+"""s: behind an emulated adapter, spin this long before a held reply is due instead of sleeping.
+A reply waits up to the latency, and a sleep of ~15 ms overshoots by 0.7 ms at p90 and 2.2 ms at
+p99 on a shared 2-core machine (time.sleep measured there): the reply would be that late. At
+16 ms this costs about an eighth of a core; at 1 ms, where replies follow each other, the
+emulator spins through the tick's reads as it does in wire-time mode."""
+
+
 class ServoEmulator(PtyServer):
     """AX-12A servos answering Protocol 1.0 on a pseudo-terminal, as the robot's bus would.
 
@@ -252,7 +260,9 @@ class ServoEmulator(PtyServer):
         return raw
 
     def _send(self, item: Outgoing) -> None:
-        if self.wire_time or self._adapter is not None:
+        if self._adapter is not None:
+            wait_until(item.due, ADAPTER_SPIN)
+        elif self.wire_time:
             wait_until(item.due)
         try:
             os.write(self._master, item.data)

@@ -31,11 +31,11 @@ class BusTimeline:
         return self.busy_until
 
 
-def wait_until(deadline: float) -> None:
-    """Sleep, then spin on perf_counter, until `deadline` (a perf_counter time)."""
+def wait_until(deadline: float, spin: float = _SPIN_BEFORE) -> None:
+    """Sleep, then spin on perf_counter for the last `spin` s, until `deadline` (a perf_counter time)."""
     remaining = deadline - time.perf_counter()
-    if remaining > _SPIN_BEFORE:
-        time.sleep(remaining - _SPIN_BEFORE)
+    if remaining > spin:
+        time.sleep(remaining - spin)
     while time.perf_counter() < deadline:
         pass
 
