@@ -22,6 +22,7 @@ from hexbot.fakes.process import EmulatorProcess
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, ImuEmulator, adjust_rate
 
 from test_imu_emulator import Wire  # the raw Xbus wire of the emulator tests
+from test_imu_emulator import idle as wire  # noqa: F401  (the fixture: an emulator in config mode, its wire)
 
 FAST = 921_600
 STATUS_WORD = 0xE020
@@ -106,14 +107,6 @@ def test_rates_are_adjusted_to_a_divisor_of_400_hz_at_or_below_the_request():
 
 
 # --- config-state requests of the protocol document ---------------------------------------------
-
-
-@pytest.fixture
-def wire():
-    with ImuEmulator(measuring=False) as emulator:
-        wire = Wire(emulator.device)
-        yield emulator, wire
-        wire.close()
 
 
 def test_req_configuration_answers_118_bytes_in_the_documented_layout(wire):
