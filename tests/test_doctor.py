@@ -88,9 +88,11 @@ def test_the_fake_robot_passes_and_nothing_is_written(servos, video, tmp_path, c
                                 "--camera-source", str(video), "--camera", str(camera))
     assert code == 0, fails(verdicts)
     for check in ("servo ids", "return delay", "status return level", "angle limits", "supply voltage",
-                  "temperatures", "bus cycle", "imu baud rate", "imu identity", "imu sample rate",
-                  "camera calibration", "tag seen"):
+                  "temperatures", "imu baud rate", "imu identity", "imu sample rate", "camera calibration",
+                  "tag seen"):
         assert verdicts[check]["status"] == "ok", verdicts[check]
+    # The bus cycle is timed on this machine: a loaded one reads slower, and may warn, never fail.
+    assert verdicts["bus cycle"]["status"] in ("ok", "warn"), verdicts["bus cycle"]
     assert "MTi-30" in verdicts["imu identity"]["found"]
     assert "tag 0" in verdicts["tag seen"]["found"]
     assert_nothing_written(servos, before)

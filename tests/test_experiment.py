@@ -171,6 +171,29 @@ def test_bad_options_are_one_line_errors(tmp_path, args, text):
 # On the "hardware": the emulators on ptys, a video file as the camera, the operator's answers on stdin
 
 
+def test_the_walks_frames_are_those_between_its_start_and_end_however_late_the_end_is_told():
+    import queue
+    import types
+
+    from hexbot.experiment.hardware import WalkFrames
+
+    control = queue.Queue()
+    frames = [types.SimpleNamespace(index=i, timestamp=0.1 * i) for i in range(40)]
+
+    def source():
+        for frame in frames:
+            if frame.index == 5:
+                control.put(("walk", 0.45))
+            if frame.index == 30:  # the end, noted at 2.05 s, reaches the camera's process 0.9 s late
+                control.put(("end", 2.05))
+            yield frame
+
+    walk = WalkFrames(source(), control, on_first_frame=lambda: None, hold=1.0)
+    taken = [f.index for f in walk]
+    assert taken == list(range(5, 21))  # 0.5 .. 2.0 s, nothing after the end
+    assert walk.stats.frames == 16 and walk.stats.dropped == 0
+
+
 def test_a_hardware_experiment_tracks_the_camera_live_over_the_walk_and_asks_the_operator(tmp_path):
     from hexbot.fakes.process import EmulatorProcess
     from hexbot.vision.synthetic import StraightLine, SyntheticCamera, TagOnRobot

@@ -217,9 +217,10 @@ class ReplayedAsCamera:
 class WalkFrames:
     """The frames of a live source that fall in the walk, as a source the tracker iterates.
 
-    Every frame is read (so a camera's buffer never goes stale); the ones before the walk's start
-    is known are held for `hold` s, in case the start was noted just before a frame it already
-    covers arrived; the walk's frames are handed on; the first frame after its end ends the source.
+    Every frame is read (so a camera's buffer never goes stale) and held for up to `hold` s: the
+    walk's start and end are noted in the run's process and may arrive here a few frames after
+    the frames they already cover. The walk's frames are handed on; the first frame after its
+    end ends the source.
     `stats` counts the frames lost inside the walk only, from the frames' indices.
     """
 
@@ -248,21 +249,27 @@ class WalkFrames:
             if n == 0:
                 self.on_first_frame()
             self._read_control()
+            if self.start is None and self.end is not None:
+                return  # the run ended before it walked
+            held.append(frame)
             if self.start is None:
-                if self.end is not None:
-                    return  # the run ended before it walked
-                held.append(frame)
                 while held and frame.timestamp - held[0].timestamp > self.hold:
                     held.popleft()
                 continue
-            while held:
+            # A frame is handed on once the walk's end is known to come after it, or once it has
+            # been held `hold` s: the end, noted in the run's process, may reach this one a few
+            # frames late, and the frames after it must not be taken for the walk's.
+            while held and (held[0].timestamp < self.start
+                            or (self.end is None and frame.timestamp - held[0].timestamp > self.hold)
+                            or (self.end is not None and held[0].timestamp <= self.end)):
                 early = held.popleft()
                 if early.timestamp >= self.start:
                     yield self._take(early)
             if self.end is not None and frame.timestamp > self.end:
                 return
-            if frame.timestamp >= self.start:
-                yield self._take(frame)
+        if self.start is not None:  # the source ran out during the walk: what it held was walked
+            yield from (self._take(f) for f in held if f.timestamp >= self.start
+                        and (self.end is None or f.timestamp <= self.end))
 
     def _read_control(self) -> None:
         while True:
