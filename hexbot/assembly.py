@@ -352,6 +352,8 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
         if slow:
             warn(slow)
         imu = _open_imu(ports.imu, spec, stack) if ports.imu else None
+        for line in imu.config.warnings if imu else ():  # what the MTi applied differently: a lowered rate, say
+            warn(f"{ports.imu}: {line}")
         device_time = None
         if ports.clock is not None and ports.imu_zero is not None:
             device_time = lambda: ports.clock.now() - ports.imu_zero  # noqa: E731

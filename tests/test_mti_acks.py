@@ -177,3 +177,15 @@ def test_stored_settings_read_back_what_was_written(wire):
     wire.send(xbus.encode_frame(0x62))
     profiles = wire.until(0x63).data
     assert len(profiles) % 22 == 0 and b"general" in profiles
+
+
+def test_a_run_says_at_start_that_the_mti_lowered_its_rate():
+    import subprocess
+    import sys
+
+    with EmulatorProcess("servos") as servos, EmulatorProcess("imu", ["--max-output-rate", "50"]) as imu:
+        result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--backend", "hardware", "--port",
+                                 servos.device, "--imu-port", imu.device, "--duration", "1"],
+                                capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert f"{imu.device}: the MTi lowered" in result.stderr and "from 100 Hz to 50 Hz" in result.stderr
