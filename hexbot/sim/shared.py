@@ -43,7 +43,6 @@ from hexbot.fakes.plant import Compliance, JointState
 
 # The columns of a command: Ax12Actuators.set_registers' arguments after the index.
 _COMMAND = ("goal", "speed", "torque_on", "torque_limit", "cw_margin", "ccw_margin", "cw_slope", "ccw_slope", "punch")
-_STATE = ("position", "velocity", "load", "voltage")
 START_TIMEOUT = 30.0  # s for the child to import, open its pty and say where it is
 
 
@@ -73,7 +72,7 @@ class SharedServos(ServoOrder):
         super().__init__(ids)
         self.path = str(path)
         n = len(self.ids)
-        sizes = (n * len(_COMMAND), n, n * len(_STATE), 1)  # float64 words: commands, sequence, states, time
+        sizes = (n * len(_COMMAND), n, n * len(JointState._fields), 1)  # float64 words: commands, sequence, states, time
         size = 8 * sum(sizes)
         with open(self.path, "r+b") as f:
             if os.fstat(f.fileno()).st_size < size:
@@ -83,7 +82,7 @@ class SharedServos(ServoOrder):
         ends = np.cumsum(sizes)
         self.commands = words[:ends[0]].reshape(n, len(_COMMAND))
         self.sequence = words[ends[0]:ends[1]]
-        self.states = words[ends[1]:ends[2]].reshape(n, len(_STATE))
+        self.states = words[ends[1]:ends[2]].reshape(n, len(JointState._fields))  # a JointState a row
         self._time = words[ends[2]:ends[3]]
         self._applied = np.zeros(n)
 
