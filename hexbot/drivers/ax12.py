@@ -97,10 +97,12 @@ def decode_errors(error: int) -> tuple[str, ...]:
     return tuple(name for bit, name in ERROR_BITS if error & (1 << bit))
 
 
+_BIT_OF = {name: bit for bit, name in ERROR_BITS}
+
+
 def encode_errors(names) -> int:
     """Names of error bits -> status error byte (inverse of decode_errors)."""
-    bits = dict((name, bit) for bit, name in ERROR_BITS)
-    return sum(1 << bits[n] for n in set(names))
+    return sum(1 << _BIT_OF[n] for n in set(names))
 
 
 # Units

@@ -562,7 +562,8 @@ def _is_integer(value) -> bool:
 
 def _check_id(servo_id: int) -> int:
     """The id as a plain int (ids may come as numpy integers); HexbotError if not a servo id."""
-    if not _is_integer(servo_id) or not 0 <= servo_id <= ax12.MAX_ID:
+    # The type test first: the ABC check alone costs a few us, on every read of every tick.
+    if not (type(servo_id) is int or _is_integer(servo_id)) or not 0 <= servo_id <= ax12.MAX_ID:
         raise HexbotError(f"servo id must be an integer in 0..{ax12.MAX_ID}, got {servo_id!r}")
     return int(servo_id)
 

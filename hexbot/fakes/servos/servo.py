@@ -128,7 +128,7 @@ class Servo:
     def enforce_alarms(self, active_errors: set[str], now: float) -> None:
         """Like the real servo, an error condition in the alarm_shutdown mask cuts the torque
         and zeroes the torque limit (the driver must rewrite it to recover)."""
-        if ax12.encode_errors(active_errors) & self.get("alarm_shutdown"):
+        if active_errors and ax12.encode_errors(active_errors) & self.get("alarm_shutdown"):
             self.set("torque_enable", 0)
             self.set("torque_limit", 0)
             self._command_plant(now)
