@@ -6,10 +6,10 @@ import math
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
+from waiting import read_line, wait_until
 
 from hexbot.fakes.body import (TRAJECTORY_FIELDS, LegOdometry, TrajectoryRecorder, level_tilt, planar_motion,
                                read_trajectory, support_feet)
@@ -115,8 +115,7 @@ def test_recorder_writes_a_row_per_sample_and_reads_back(tmp_path):
 
     path = tmp_path / "trajectory.csv"
     with TrajectoryRecorder(sample, LegOdometry(ROBOT), path, rate=1000.0) as recorder:
-        while recorder.samples < 20:
-            time.sleep(0.001)
+        wait_until(lambda: recorder.samples >= 20, lambda: f"20 samples from the recorder (it took {recorder.samples})")
     trajectory = read_trajectory(path)
     assert path.read_text().splitlines()[0] == ",".join(TRAJECTORY_FIELDS)
     assert len(trajectory.t) == recorder.samples == len(times)
@@ -131,13 +130,15 @@ def test_servo_emulator_records_a_still_robot_until_it_stops(tmp_path):
     process = subprocess.Popen([sys.executable, "-m", "hexbot", "emulate", "servos", "--trajectory", str(path)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert process.stdout.readline().startswith("/dev/")
-        start = time.monotonic()
-        while time.monotonic() - start < 10 and (not path.exists() or len(path.read_text().splitlines()) < 20):
-            time.sleep(0.05)
+        assert read_line(process.stdout, "the emulator's device path").startswith("/dev/")
+        wait_until(lambda: path.exists() and len(path.read_text().splitlines()) >= 20,
+                   f"20 lines in {path.name} (the emulator flushes its rows in batches)")
     finally:
         process.send_signal(signal.SIGTERM)
-        _, stderr = process.communicate(timeout=10)
+        try:
+            _, stderr = process.communicate(timeout=10)
+        finally:
+            process.kill()  # ends it if SIGTERM did not within the deadline; nothing if it did
     assert process.returncode == 0, stderr
     trajectory = read_trajectory(path)
     assert len(trajectory.t) >= 10  # rows are buffered: at least those flushed before the stop

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from process_helpers import command_line, descendants
+from waiting import read_line, wait_until
 
 from hexbot.robot import load_robot
 
@@ -107,9 +109,8 @@ def test_silent_servo_mid_run_stops_safely_and_names_the_joint(tmp_path):
 def wait_until_ticking(log_path, timeout: float = 60.0) -> None:
     """Until a run's log has had its first flushes, its loop is ticking: a fixed sleep is not
     enough on a loaded machine, where starting the run and its emulators can take seconds."""
-    deadline = time.monotonic() + timeout
-    while not (log_path.exists() and log_path.stat().st_size > 20_000) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: log_path.exists() and log_path.stat().st_size > 20_000,
+               f"the run's first flushes to {log_path.name} (its loop never ticked)", timeout, poll=0.05)
 
 
 def test_sigterm_mid_run_sits_down_and_disables_torque(tmp_path):
@@ -117,9 +118,12 @@ def test_sigterm_mid_run_sits_down_and_disables_torque(tmp_path):
     process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60",
                                 "--report", str(report_path), "--log", str(log_path)], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-    wait_until_ticking(log_path)
-    process.send_signal(signal.SIGTERM)
-    stdout, stderr = process.communicate(timeout=30)
+    try:
+        wait_until_ticking(log_path)
+        process.send_signal(signal.SIGTERM)
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()  # only if it outlived a failed wait: a test must not leave a robot walking
     assert process.returncode == 0, stderr
     report = json.loads(report_path.read_text())
     assert report["ended"] == "terminated (SIGTERM)"
@@ -155,11 +159,14 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path):
     log_path = tmp_path / "r.mcap"
     process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--duration", "60", "--log", str(log_path)],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_until_ticking(log_path)
-    process.send_signal(signal.SIGINT)
-    time.sleep(0.2)  # within the stop ramp
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=30)
+    try:
+        wait_until_ticking(log_path)
+        process.send_signal(signal.SIGINT)
+        time.sleep(0.2)  # within the stop ramp
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()
     assert process.returncode == 130
     assert stderr.strip() == "hexbot: stopped at once; torque disabled"
 
@@ -168,7 +175,7 @@ def test_scan_lists_the_emulated_servos():
     emulator = subprocess.Popen([*HEXBOT, "emulate", "servos"], stdout=subprocess.PIPE,
                                 stderr=subprocess.DEVNULL, text=True)
     try:
-        device = emulator.stdout.readline().strip()
+        device = read_line(emulator.stdout, "the emulator's device path").strip()
         result = hexbot("scan", "--port", device, "--json")
     finally:
         emulator.terminate()
@@ -224,21 +231,26 @@ def test_broken_robot_file_gives_one_line_and_exit_code_2(tmp_path):
 def test_the_emulators_of_a_run_killed_with_sigkill_end_by_themselves():
     """`kill -9` of a fake run gives it no chance to stop its emulators: they see it gone."""
     run = subprocess.Popen([*HEXBOT, "run", "--duration", "30"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def children() -> list[int]:
+        return [int(c) for task in Path(f"/proc/{run.pid}/task").iterdir() for c in (task / "children").read_text().split()]
+
     try:
-        deadline = time.monotonic() + 60
-        emulators: list[int] = []
-        while len(emulators) < 2 and time.monotonic() < deadline:  # the servo and IMU emulators
-            time.sleep(0.1)
-            emulators = [int(c) for task in Path(f"/proc/{run.pid}/task").iterdir()
-                         for c in (task / "children").read_text().split()]
-        assert len(emulators) == 2
+        # The servo and IMU emulators: the run's only children.
+        wait_until(lambda: len(children()) >= 2, "the run's servo and IMU emulators to start", 60.0, poll=0.1)
+        emulators = children()
+        assert len(emulators) == 2, [command_line(pid) for pid in emulators]
     finally:
         run.kill()
         run.wait(timeout=10)
-    deadline = time.monotonic() + 10
-    while any(Path(f"/proc/{pid}").exists() and "Z" not in _state(pid) for pid in emulators):
-        assert time.monotonic() < deadline, f"emulators {emulators} outlived the run"
-        time.sleep(0.1)
+    try:
+        wait_until(lambda: not any(Path(f"/proc/{pid}").exists() and "Z" not in _state(pid) for pid in emulators),
+                   f"the emulators {emulators} to end after the run (they outlived it)", poll=0.1)
+    finally:
+        for pid in emulators:  # any that outlived it (the test has failed), and only them
+            if "hexbot emulate" in command_line(pid):
+                with contextlib.suppress(ProcessLookupError):  # it ended after all
+                    os.kill(pid, signal.SIGKILL)
 
 
 def _state(pid: int) -> str:

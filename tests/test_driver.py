@@ -19,6 +19,7 @@ from contextlib import contextmanager
 import dynamixel_sdk.port_handler
 import pytest
 import serial
+from waiting import WAIT
 
 from hexbot.drivers import ax12, dynamixel
 from hexbot.drivers.dynamixel import Ax12Bus, Ax12Port, Feedback, ServoInfo
@@ -386,14 +387,17 @@ def replying_with(reply: bytes):
         except OSError:
             pass  # the test closed the pty
 
+    device = os.ttyname(slave)
     thread = threading.Thread(target=answer, daemon=True)
     thread.start()
     try:
-        yield os.ttyname(slave)
+        yield device
     finally:
         os.close(slave)  # the last slave fd: the responder's read fails and it returns
-        thread.join()
+        thread.join(timeout=WAIT)
         os.close(master)
+    # Still reading once this slave fd is closed: another one is open, a bus that did not close its port.
+    assert not thread.is_alive(), f"{device} is still open after the test closed its bus"
 
 
 def test_a_status_packet_with_an_impossible_length_is_corrupt():

@@ -7,7 +7,6 @@ measures wall time, and then only as a lower bound.
 
 from __future__ import annotations
 
-import select
 import signal
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from dataclasses import dataclass
 import dynamixel_sdk
 import pytest
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, GroupSyncWrite, PacketHandler, PortHandler
+from waiting import WAIT, read_line
 
 from hexbot.drivers import ax12
 from hexbot.errors import HexbotError
@@ -464,15 +464,14 @@ def test_the_module_prints_its_device_first_and_exits_0_on_sigterm():
     command = [sys.executable, "-m", "hexbot", "emulate", "servos", "--ids", "1-3"]
     child = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
-        assert select.select([child.stdout], [], [], 10.0)[0], "no device path within 10 s"
-        device = child.stdout.readline().decode().strip()
+        device = read_line(child.stdout, "the emulator's device path").strip()
         port = PortHandler(device)
         assert port.openPort()
         assert PacketHandler(1.0).ping(port, 3) == (ax12.MODEL_NUMBER, COMM_SUCCESS, 0)
         assert PacketHandler(1.0).ping(port, 4)[1] == COMM_RX_TIMEOUT
         port.closePort()
         child.send_signal(signal.SIGTERM)
-        _, stderr = child.communicate(timeout=5)
+        _, stderr = child.communicate(timeout=WAIT)
     finally:
         child.kill()
     assert child.returncode == 0

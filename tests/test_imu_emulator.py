@@ -16,6 +16,7 @@ import time
 
 import pytest
 import serial
+from waiting import WAIT
 
 from hexbot.drivers import xbus
 from hexbot.drivers.xbus import Mid, XbusParser, decode_mtdata2
@@ -66,8 +67,18 @@ class Wire:
                 frames += self.parser.feed(data)
         return frames
 
-    def until(self, mid: int, seconds: float = 2.0) -> xbus.Frame | None:
-        """The next frame with `mid`, skipping those before it. Frames read with it in one batch
+    def until(self, mid: int, seconds: float = WAIT) -> xbus.Frame:
+        """The next frame with `mid`, skipping those before it; fails if none comes within `seconds`."""
+        frame = self.next(mid, seconds)
+        assert frame is not None, f"waited {seconds:g} s for a frame with MID 0x{mid:02X}"
+        return frame
+
+    def none_of(self, mid: int, seconds: float) -> bool:
+        """Whether no frame with `mid` comes within `seconds` (for what the device must not answer)."""
+        return self.next(mid, seconds) is None
+
+    def next(self, mid: int, seconds: float) -> xbus.Frame | None:
+        """The next frame with `mid` within `seconds`, or None. Frames read with it in one batch
         stay for the next call: two answers can arrive together (ResetAck, then WakeUp 20 ms on)."""
         deadline = time.monotonic() + seconds
         while True:
@@ -133,7 +144,7 @@ def test_config_mode_messages(idle):
     wire.send(xbus.encode_frame(0x77))
     assert wire.until(Mid.ERROR).data == bytes([4])  # invalid_message
     wire.send(GO_TO_MEASUREMENT)
-    assert wire.until(Mid.GO_TO_MEASUREMENT_ACK) is not None
+    wire.until(Mid.GO_TO_MEASUREMENT_ACK)
     message = mtdata2([wire.until(Mid.MTDATA2)])[0]
     assert message.frames == {"quaternion": "NWU"} and message.precisions["quaternion"] is xbus.Precision.FLOAT64
 
@@ -151,9 +162,9 @@ def test_measurement_mode_ignores_config_requests():
 def test_reset_then_wake_up_unanswered_goes_back_to_measuring(idle):
     emulator, wire = idle
     wire.send(RESET)
-    assert wire.until(Mid.RESET_ACK) is not None
-    assert wire.until(Mid.WAKE_UP) is not None
-    assert wire.until(Mid.MTDATA2, seconds=2.0) is not None  # nobody sent WakeUpAck within 0.5 s
+    wire.until(Mid.RESET_ACK)
+    wire.until(Mid.WAKE_UP)
+    wire.until(Mid.MTDATA2)  # nobody sent WakeUpAck within 0.5 s: it measures again
     assert emulator.state == "measurement"
 
 
@@ -191,9 +202,9 @@ def test_go_to_config_ignored_the_first_n_times(idle):
     emulator.faults.ignore_config = 2
     for _ in range(2):
         wire.send(GO_TO_CONFIG)
-        assert wire.until(Mid.GO_TO_CONFIG_ACK, seconds=0.15) is None
+        assert wire.none_of(Mid.GO_TO_CONFIG_ACK, seconds=0.15)
     wire.send(GO_TO_CONFIG)
-    assert wire.until(Mid.GO_TO_CONFIG_ACK) is not None
+    wire.until(Mid.GO_TO_CONFIG_ACK)
     assert emulator.stats.config_ignored == 2
 
 
@@ -255,7 +266,7 @@ def test_serve_prints_the_device_first_and_exits_0_on_sigterm():
     with EmulatorProcess("imu", ["--baudrate", "921600", "--fault", "flip:0.01"]) as child:
         assert child.device.startswith("/dev/") and os.path.exists(child.device)
         wire = Wire(child.device, 921_600)
-        assert wire.until(Mid.MTDATA2) is not None
+        wire.until(Mid.MTDATA2)
         wire.close()
     assert child.returncode == 0
 
@@ -280,6 +291,6 @@ def test_hexbot_emulate_imu_through_the_real_command():
     with EmulatorProcess("imu", ["--idle"]) as child:
         wire = Wire(child.device)
         wire.send(GO_TO_CONFIG)
-        assert wire.until(Mid.GO_TO_CONFIG_ACK) is not None
+        wire.until(Mid.GO_TO_CONFIG_ACK)
         wire.close()
     assert child.returncode == 0

@@ -15,6 +15,7 @@ import time
 import tty
 
 import pytest
+from waiting import WAIT, wait_until
 
 from hexbot.drivers.xbus import Mid
 from hexbot.drivers.xsens import DeviceError, XsensMTi, check_rate, max_rate, sample_bytes
@@ -25,13 +26,16 @@ from hexbot.imu.stability import StabilityRecorder, stability
 
 G = STANDARD_GRAVITY
 FAST = 921_600
+QUEUED_AT_MOST = 4096  # samples XsensMTi's main queue holds by default
 
 
-def read_n(imu: XsensMTi, n: int) -> list[ImuSample]:
+def read_n(imu: XsensMTi, n: int, timeout: float = WAIT) -> list[ImuSample]:
+    """The next n samples, all of them within `timeout` s."""
     samples = []
+    deadline = time.monotonic() + timeout
     while len(samples) < n:
-        sample = imu.read(timeout=5.0)
-        assert sample is not None, f"the stream stopped after {len(samples)} samples"
+        sample = imu.read(timeout=max(0.0, deadline - time.monotonic()))
+        assert sample is not None, f"waited {timeout:g} s for {n} samples; {len(samples)} came"
         samples.append(sample)
     return samples
 
@@ -220,8 +224,12 @@ def test_each_fault_costs_only_the_frames_it_hits(knob):
             imu.connect(rate_hz=400)
             samples = read_n(imu, 300)
             imu.stop()
-            while (sample := imu.read(timeout=0)) is not None:  # what came before the stop, to the last
+            for _ in range(QUEUED_AT_MOST + 1):  # what came before the stop, to the last
+                if (sample := imu.read(timeout=0)) is None:
+                    break
                 samples.append(sample)
+            else:
+                raise AssertionError(f"more than {QUEUED_AT_MOST} samples after stop(): the stream did not stop")
             stats = imu.stats
     first, last = samples[0].packet_counter, samples[-1].packet_counter
     hit = {c for c in emulator.stats.faulted_counters if first < c < last}
@@ -240,8 +248,7 @@ def test_latest_sample_and_a_bounded_queue_that_keeps_the_newest():
     with ImuEmulator(baudrate=FAST) as emulator:
         with XsensMTi(emulator.device, FAST, queue_size=5) as imu:
             imu.connect(rate_hz=400)
-            while imu.stats.samples < 60:
-                time.sleep(0.01)
+            wait_until(lambda: imu.stats.samples >= 60, lambda: f"60 samples ({imu.stats.samples} came)")
             latest = imu.latest()
             queued = [imu.read(0) for _ in range(5)]
             assert imu.stats.queue_overflows > 0
@@ -255,8 +262,7 @@ def test_without_a_main_queue_subscribers_get_every_sample_and_nothing_overflows
         with XsensMTi(emulator.device, FAST, queue_size=None) as imu:
             subscriber = imu.subscribe(1000)
             imu.connect(rate_hz=400)
-            while imu.stats.samples < 60:
-                time.sleep(0.01)
+            wait_until(lambda: imu.stats.samples >= 60, lambda: f"60 samples ({imu.stats.samples} came)")
             with pytest.raises(RuntimeError, match="subscribe"):
                 imu.read(0)
             assert imu.stats.queue_overflows == 0
@@ -281,7 +287,7 @@ def test_losing_the_port_while_streaming_is_a_one_line_bus_error():
         read_n(imu, 3)
         emulator.stop()  # the pty goes away, as a USB adapter pulled out
         with pytest.raises(BusError, match="lost the serial port"):
-            while True:
+            for _ in range(round(WAIT)):  # reads of up to 1 s each: a broken driver fails "DID NOT RAISE"
                 imu.read(timeout=1.0)
     # Leaving the with block closed the port without hanging on the dead device.
 
@@ -340,8 +346,9 @@ def test_recorder_measures_the_sway_of_the_emulated_body():
             imu.connect(rate_hz=400)
             recorder = StabilityRecorder(imu)
             recorder.start()
-            while len(recorder.samples) < 400:  # one second of device time: two whole cycles
-                time.sleep(0.02)
+            # One second of device time: two whole cycles.
+            wait_until(lambda: len(recorder.samples) >= 400, lambda: f"400 samples ({len(recorder.samples)} came)",
+                       poll=0.02)
             summary = recorder.stop()
     expected = sway.expected()
     assert summary.sample_rate_hz == pytest.approx(400) and summary.dropped_samples == 0
