@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 from process_helpers import descendants
+from waiting import wait_until
 
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
@@ -56,20 +55,24 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
 
 
+KILL_AT_BYTES = 60_000
+"""The kill comes once the log passes this size: its third flush of ticks (a second of the run
+adds ~24 kB), well into the walk. Chosen by the log, not by the clock, so every run of the test
+kills at the same point of the log."""
+
+
 def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path):
     log_path = tmp_path / "killed.mcap"
     run = subprocess.Popen([*HEXBOT, "run", "--duration", "30", "--log", str(log_path)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     family = []
     try:
-        deadline = time.monotonic() + 60
-        while not (log_path.exists() and log_path.stat().st_size > 20_000) and time.monotonic() < deadline:
-            time.sleep(0.05)  # the first flushes: the loop is ticking
-        time.sleep(random.uniform(0.5, 3.0))
+        wait_until(lambda: log_path.exists() and log_path.stat().st_size > KILL_AT_BYTES,
+                   f"the run's log to pass {KILL_AT_BYTES} bytes (its loop is not ticking)", 60.0)
+        flushed = log_path.read_bytes()  # what the writer had flushed when the kill was decided
         # The run, its log writer and the emulators at once, as a power cut would (the log writer
         # first: left alone, it would close the log when the run's pipe closes).
         family = descendants(run.pid)
-        killed_ns = time.time_ns()
         for pid in [*family, run.pid]:
             os.kill(pid, signal.SIGKILL)
     finally:
@@ -92,8 +95,12 @@ def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path)
     ticked = sum(t.ticked for t in ticks)
     assert log.counts[schemas.JOINT_COMMANDS.topic] == log.counts[schemas.JOINT_STATES.topic] == ticked
     assert summary["start_ticks"] + summary["ticks"] + summary["stop_ticks"] == ticked
-    # ... and the last flush is at most a second before the kill (a loaded machine gets slack).
-    lost = (killed_ns - log.topic(schemas.LOOP_TICKS)[-1].log_time) * 1e-9
-    assert 0 <= lost < 2.5, lost
+    # ... and the kill lost nothing the writer had flushed: every tick on disk when the kill was
+    # decided is still read, in order, and the run was walking by then.
+    before_path = tmp_path / "flushed.mcap"
+    before_path.write_bytes(flushed)
+    before = [m.msg.index for m in read_log(before_path).topic(schemas.LOOP_TICKS)]
+    assert before and [t.index for t in ticks[:len(before)]] == before
+    assert summary["ticks"] > 0
     text = hexbot("report", str(log_path))
     assert text.returncode == 0 and "truncated" in text.stdout
