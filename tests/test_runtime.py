@@ -155,6 +155,48 @@ def test_every_goal_respects_limits_and_speed_cap():
     assert report.clamped_ticks > 0
 
 
+# The speed cap, worked out by hand from the robot file: max_joint_speed_dps = 300 at 50 Hz is
+# 6 degrees a tick, whatever a target asks for.
+CAP_STEP_DEG = 6.0
+
+
+@pytest.mark.parametrize("end", ["upper", "lower"])
+def test_a_far_target_is_approached_at_the_cap_every_tick_then_held(end):
+    # From the middle of each joint's range to the end of it: coxa 75 deg, femur 95, tibia 80 (the
+    # robot file's limits), covered in whole 6-degree steps and one last part-step.
+    safety = SafetyFilter.for_robot(ROBOT, 0.02)
+    start = (LIMITS.lower + LIMITS.upper) / 2
+    target = getattr(LIMITS, end)
+    safety.reset(start)
+    poses = [start] + [safety(target) for _ in range(20)]
+    moves = np.degrees(np.abs(np.diff(poses, axis=0)))  # one row a tick, a column a joint
+    by_hand = {"coxa": [6.0] * 12 + [3.0], "femur": [6.0] * 15 + [5.0], "tibia": [6.0] * 13 + [2.0]}
+    for i, joint in enumerate(ROBOT.joints):
+        expected = by_hand[joint.segment] + [0.0] * (20 - len(by_hand[joint.segment]))
+        np.testing.assert_allclose(moves[:, i], expected, atol=1e-9, err_msg=joint.name)
+    np.testing.assert_allclose(poses[-1], target, atol=1e-12)  # there, and held
+
+
+def test_a_jump_of_the_gait_mid_walk_reaches_the_servos_at_the_cap_both_ways():
+    # A glitch upstream (a gait, a model) asks every joint to jump 27 degrees and, half a second
+    # later, back: the goals follow at 6 degrees a tick, four whole steps and a half, each way.
+    jump = math.radians(27.0)
+
+    class JumpingGait(SwayGait):
+        def angles(self, t):
+            return self.stand + (jump if 0.5 <= t < 1.0 else 0.0)
+
+    runtime, hardware, _ = make(gait=JumpingGait())
+    report = runtime.run(duration=1.5)
+    walk = hardware.goals()[report.start_ticks:report.start_ticks + report.ticks]
+    moves = np.degrees(np.diff(walk, axis=0))
+    moving = [row for row in moves if np.any(np.abs(row) > 1e-9)]
+    expected = [CAP_STEP_DEG] * 4 + [3.0] + [-CAP_STEP_DEG] * 4 + [-3.0]
+    assert len(moving) == len(expected), np.round(moving, 3)
+    for row, step in zip(moving, expected):
+        np.testing.assert_allclose(row, np.full(18, step), atol=1e-9)  # every joint, the same capped step
+
+
 def test_missing_servo_refuses_to_start_without_enabling_torque():
     runtime, hardware, clock = make()
     hardware.fail(7, "silent")
