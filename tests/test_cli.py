@@ -233,7 +233,8 @@ def test_the_emulators_of_a_run_killed_with_sigkill_end_by_themselves():
     run = subprocess.Popen([*HEXBOT, "run", "--duration", "30"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def children() -> list[int]:
-        return [int(c) for task in Path(f"/proc/{run.pid}/task").iterdir() for c in (task / "children").read_text().split()]
+        tasks = Path(f"/proc/{run.pid}/task").iterdir()
+        return [int(c) for task in tasks for c in (task / "children").read_text().split()]
 
     try:
         # The servo and IMU emulators: the run's only children.

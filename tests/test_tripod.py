@@ -193,7 +193,7 @@ def test_running_the_ik_gait_imports_neither_torch_nor_opencv():
     code = ("import sys; from hexbot.robot import load_robot; from hexbot.gaits import make_gait; "
             "make_gait('ik', load_robot()).angles(0.1); "
             "print(sorted(m for m in ('torch', 'cv2') if m in sys.modules))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert result.stdout.strip() == "[]"
 
 

@@ -342,5 +342,5 @@ def test_the_imu_domain_is_a_layer_below_the_drivers():
     # read: importing it must pull in no driver, no wire codec and no serial port.
     probe = ("import sys, hexbot.imu.sample, hexbot.imu.stability; "
              "print(sorted(m for m in sys.modules if m.startswith('hexbot.drivers') or m == 'serial'))")
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, timeout=120).stdout
     assert out.strip() == "[]"
