@@ -57,8 +57,9 @@ def test_a_logged_run_has_every_channel_its_report_is_the_runs_and_it_plots(tmp_
 
 KILL_AT_BYTES = 60_000
 """The kill comes once the log passes this size: its third flush of ticks (a second of the run
-adds ~24 kB), well into the walk. Chosen by the log, not by the clock, so every run of the test
-kills at the same point of the log."""
+adds ~24 kB; measured by polling the log's size during `hexbot run --duration 6 --log`), well
+into the walk. A point of the log, not of the clock: however loaded the machine, the run has
+logged as much when it is killed."""
 
 
 def test_kill_9_mid_run_leaves_a_log_report_reads_up_to_the_last_flush(tmp_path):
