@@ -20,7 +20,7 @@ from hexbot.calibrate import eeprom
 from hexbot.calibrate.check import check_robot
 from hexbot.calibrate.reference import reference_angle
 from hexbot.calibrate.robot_file import changes, write_calibration
-from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Plan, calibrate
+from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Plan, Recheck, calibrate
 from hexbot.drivers import ax12
 from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.errors import HexbotError, RobotFileError, ServoTimeout
@@ -72,6 +72,7 @@ class Hands:
         self.asked: list[str] = []
         self.posed: dict[str, float] = {}
         self.sweeps: list[float] = []
+        self.rechecked: list[str] = []
 
     def consent(self, step: str, question: str) -> bool:
         self.asked.append(step)
@@ -81,22 +82,32 @@ class Hands:
         self.emulator.move_by_hand(REFERENCE)
         self.posed = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
 
-    def move_by_hand(self, joint) -> None:
-        now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
-        self.emulator.move_by_hand({joint.name: now[joint.name] + math.radians(15)})
+    def pose_joint(self, place) -> None:
+        self.emulator.move_by_hand({place.joint.name: REFERENCE[place.joint.name]})
 
-    def saw_positive(self, joint) -> bool:
+    def move_by_hand(self, place) -> None:
+        name = place.joint.name
         now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
-        return now[joint.name] > self.posed[joint.name]
+        self.emulator.move_by_hand({name: now[name] + math.radians(15)})
 
-    def sweep_by_hand(self, joint) -> None:
+    def saw_positive(self, place) -> bool:
+        now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+        return now[place.joint.name] > self.posed[place.joint.name]
+
+    def sweep_by_hand(self, place) -> None:
+        joint = place.joint
         self.sweeps = [joint.lower - math.radians(5), joint.upper + math.radians(5), REFERENCE[joint.name]]
 
-    def sweep_done(self, joint) -> bool:
+    def sweep_done(self, place) -> bool:
         if not self.sweeps:
             return True
-        self.emulator.move_by_hand({joint.name: self.sweeps.pop(0)})
+        self.emulator.move_by_hand({place.joint.name: self.sweeps.pop(0)})
         return False
+
+    def recheck(self, place, slips) -> Recheck:
+        # The hands built the robot: a servo mounted mirrored is flagged, and it is as found.
+        self.rechecked.append(place.joint.name)
+        return Recheck.CONFIRM
 
     def note(self, message: str) -> None:
         self.asked.append(message)
@@ -179,7 +190,7 @@ def test_a_joint_holding_torque_cannot_be_moved_by_hand(rig_of):
 def test_scripted_calibration_by_hand_recovers_every_offset_and_direction(rig_of, tmp_path, seed):
     mounting = Mounting.random(ROBOT, seed)
     rig = rig_of(mounting)
-    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", hand_timeout=5), rig.hands)
+    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", hand_timeout=5), rig.hands).joints
     errors = assert_recovered(joints, mounting)
     assert max(errors) <= 0.5  # the reference pose is read to the tick
     # Written and read back (offsets rounded to 0.01 deg), still within a tick.
@@ -194,9 +205,11 @@ def test_scripted_calibration_by_motion_recovers_every_direction_and_restores_th
     rig = rig_of(mounting)
     before = {j.servo_id: (rig.bus.read_register(j.servo_id, "torque_limit"),
                            rig.bus.read_register(j.servo_id, "moving_speed")) for j in ROBOT.joints}
-    joints = calibrate(rig.bus, ROBOT, FAST, rig.hands)
+    joints = calibrate(rig.bus, ROBOT, FAST, rig.hands).joints
     assert_recovered(joints, mounting)
-    assert rig.hands.asked == ["move"]
+    # The three servos mounted mirrored turn the same way as their twins: flagged, confirmed.
+    assert rig.hands.asked[0] == "move" and rig.hands.asked[1].startswith("3 results look like slips")
+    assert rig.hands.rechecked == ["rear_left.femur", "front_right.femur", "front_right.tibia"]
     counts = rig.emulator.counts
     assert set(counts.driven) == set(ROBOT.servo_ids) and rig.total(counts.eeprom_writes) == 0
     for joint in ROBOT.joints:
@@ -210,7 +223,7 @@ def test_scripted_calibration_by_motion_recovers_every_direction_and_restores_th
 def test_ranges_recorded_by_hand_become_the_joint_limits_inside_a_margin(rig_of):
     mounting = Mounting.random(ROBOT, 5)
     rig = rig_of(mounting)
-    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", ranges="hand", hand_timeout=5), rig.hands)
+    joints = calibrate(rig.bus, ROBOT, Plan(directions="hand", ranges="hand", hand_timeout=5), rig.hands).joints
     for new, old in zip(joints, ROBOT.joints):
         assert new.lower == pytest.approx(old.lower - math.radians(5) + math.radians(2), abs=1.5 * TICK)
         assert new.upper == pytest.approx(old.upper + math.radians(5) - math.radians(2), abs=1.5 * TICK)
@@ -274,7 +287,7 @@ def test_after_calibration_the_ik_gait_commands_the_joint_angles_of_a_perfect_ro
     clock = FakeClock()
     crooked = rig_of(mounting, clock=clock)
     calibrated = write_calibration(default_robot_path(),
-                                   calibrate(crooked.bus, ROBOT, Plan("hand", hand_timeout=5), crooked.hands),
+                                   calibrate(crooked.bus, ROBOT, Plan("hand", hand_timeout=5), crooked.hands).joints,
                                    tmp_path / "robot.toml")
     crooked.hands.pose_reference()
     goals, pose = walk(crooked, calibrated, clock)
@@ -302,7 +315,7 @@ def set_up(rig_of, tmp_path):
     ticks = {j.servo_id: 0 for j in ROBOT.joints} | {1: 30, 2: -25, 3: 20, 5: -15, 11: 7, 16: -33}
     mounting = Mounting.build(ROBOT, ticks, mirrored={2, 9, 16})
     rig = rig_of(mounting)
-    robot = write_calibration(default_robot_path(), calibrate(rig.bus, ROBOT, Plan("hand", hand_timeout=5), rig.hands),
+    robot = write_calibration(default_robot_path(), calibrate(rig.bus, ROBOT, Plan("hand", hand_timeout=5), rig.hands).joints,
                               tmp_path / "robot.toml")
     eeprom.apply_setup(rig.bus, eeprom.plan_setup(rig.bus, robot))
     rig.hands.pose_reference()

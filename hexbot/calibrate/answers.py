@@ -13,9 +13,15 @@ An answers file (TOML), all keys optional:
 
     [moved_positive]            # directions = "motion": what the person watching saw, by joint
     "front_left.coxa" = true
+    "front_right.femur" = [true, false]  # a list: the answers to successive askings of a rechecked joint
+
+    [recheck]                   # a result flagged as a likely slip (hexbot.calibrate.slips), by joint:
+    "front_right.femur" = "again"        # measure it again; "confirm": write it as found;
+                                         # a list: the answers to successive flags of that joint
 
 A question the answers do not cover is answered no, so an unattended run never moves, releases
-or writes anything it was not told to.
+or writes anything it was not told to, and a flagged result nobody answered for stops the run
+before the file is written.
 """
 
 from __future__ import annotations
@@ -27,9 +33,13 @@ from pathlib import Path
 from typing import Callable
 
 from hexbot.calibrate.reference import POSITIVE_WAY
-from hexbot.calibrate.session import CalibrationAborted, Plan
+from hexbot.calibrate.session import CalibrationAborted, Place, Plan, Recheck
+from hexbot.calibrate.slips import Slip
 from hexbot.errors import HexbotError
-from hexbot.robot import Joint, Robot
+from hexbot.robot import Robot
+
+BY_JOINT = {"moved_positive": (bool,), "recheck": tuple(r.value for r in Recheck)}
+"""The answers given joint by joint: what each joint's answer may be (a type, or the words)."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +52,8 @@ class Answers:
     hand_timeout_s: float = 30.0
     range_seconds: float = 5.0
     write: bool = False
-    moved_positive: dict[str, bool] = field(default_factory=dict)
+    moved_positive: dict[str, tuple[bool, ...]] = field(default_factory=dict)  # successive askings
+    recheck: dict[str, tuple[Recheck, ...]] = field(default_factory=dict)  # successive flags
 
     def plan(self) -> Plan:
         return Plan(self.directions, self.ranges, self.hand_timeout_s)
@@ -61,20 +72,35 @@ def load_answers(path: Path, robot: Robot) -> Answers:
     for key, value in data.items():
         if key not in kinds:
             raise HexbotError(f"{path}: {key}: unknown answer; known: {', '.join(kinds)}")
-        expected = {"bool": bool, "str": str, "float": (int, float)}.get(kinds[key], dict)
+        if key in BY_JOINT:
+            values[key] = _by_joint(path, key, value, robot)
+            continue
+        expected = {"bool": bool, "str": str, "float": (int, float)}[kinds[key]]
         if not isinstance(value, expected) or (expected != bool and isinstance(value, bool)):
             raise HexbotError(f"{path}: {key}: must be a {kinds[key]}, got {value!r}")
         values[key] = value
-    for joint, seen in values.get("moved_positive", {}).items():
-        if joint not in robot.joint_names:
-            raise HexbotError(f"{path}: moved_positive.{joint}: no such joint in {robot.source}")
-        if not isinstance(seen, bool):
-            raise HexbotError(f"{path}: moved_positive.{joint}: must be true or false, got {seen!r}")
     answers = Answers(**values)
     try:
         answers.plan()
     except HexbotError as e:
         raise HexbotError(f"{path}: {e}") from None
+    return answers
+
+
+def _by_joint(path: Path, key: str, table, robot: Robot) -> dict[str, tuple]:
+    """A table of answers by joint name, each one answer or a list of them (successive askings)."""
+    allowed = BY_JOINT[key]
+    say = "true or false" if allowed == (bool,) else " or ".join(f'"{word}"' for word in allowed)
+    if not isinstance(table, dict):
+        raise HexbotError(f"{path}: {key}: must be a table of answers by joint, got {table!r}")
+    answers = {}
+    for joint, given in table.items():
+        if joint not in robot.joint_names:
+            raise HexbotError(f"{path}: {key}.{joint}: no such joint in {robot.source}")
+        given = given if isinstance(given, list) else [given]
+        if not given or not all(type(a) is bool if allowed == (bool,) else a in allowed for a in given):
+            raise HexbotError(f"{path}: {key}.{joint}: must be {say}, or a list of them, got {table[joint]!r}")
+        answers[joint] = tuple(given) if allowed == (bool,) else tuple(Recheck(a) for a in given)
     return answers
 
 
@@ -85,6 +111,7 @@ class ScriptedOperator:
         self.answers = answers
         self.say = say
         self._sweep_end = 0.0
+        self._asked: dict[tuple[str, str], int] = {}  # (key, joint): answers used so far
 
     def consent(self, step: str, question: str) -> bool:
         agreed = {"move": self.answers.move, "release_torque": self.answers.release_torque,
@@ -97,23 +124,48 @@ class ScriptedOperator:
             raise CalibrationAborted("the answers do not say the robot stands in the reference pose "
                                      "(in_reference_pose = true)")
 
-    def move_by_hand(self, joint: Joint) -> None:
-        self.say(f"waiting up to {self.answers.hand_timeout_s:g} s for {joint.name} to be turned "
-                 f"{POSITIVE_WAY[joint.segment]}")
+    def pose_joint(self, place: Place) -> None:
+        self.pose_reference()  # a jig that holds the pose holds every joint in it
+        self.say(f"{place}: in the reference pose (answers)")
 
-    def saw_positive(self, joint: Joint) -> bool:
-        try:
-            return self.answers.moved_positive[joint.name]
-        except KeyError:
-            raise CalibrationAborted(f"the answers do not say which way {joint.name} moved "
-                                     f"(moved_positive.\"{joint.name}\")") from None
+    def move_by_hand(self, place: Place) -> None:
+        self.say(f"{place}: waiting up to {self.answers.hand_timeout_s:g} s for it to be turned "
+                 f"{POSITIVE_WAY[place.joint.segment]}")
 
-    def sweep_by_hand(self, joint: Joint) -> None:
-        self.say(f"recording {joint.name} for {self.answers.range_seconds:g} s: sweep it through its range")
+    def saw_positive(self, place: Place) -> bool:
+        name = place.joint.name
+        given = self.answers.moved_positive.get(name, ())
+        seen = self._next("moved_positive", name, given)
+        if seen is None:
+            more = f", asked again: a list of {len(given) + 1} answers" if given else ""
+            raise CalibrationAborted(f"{place}: the answers do not say which way it moved "
+                                     f"(moved_positive.\"{name}\"{more})")
+        self.say(f"{place}: moved {POSITIVE_WAY[place.joint.segment] if seen else 'the other way'} (answers)")
+        return seen
+
+    def sweep_by_hand(self, place: Place) -> None:
+        self.say(f"{place}: recording for {self.answers.range_seconds:g} s: sweep it through its range")
         self._sweep_end = time.monotonic() + self.answers.range_seconds
 
-    def sweep_done(self, joint: Joint) -> bool:
+    def sweep_done(self, place: Place) -> bool:
         return time.monotonic() >= self._sweep_end
+
+    def recheck(self, place: Place, slips: list[Slip]) -> Recheck:
+        name = place.joint.name
+        why = "; ".join(s.why for s in slips)
+        answer = self._next("recheck", name, self.answers.recheck.get(name, ()))
+        if answer is None:
+            raise CalibrationAborted(f"{place}: looks like a slip ({why}) and the answers say neither to measure it "
+                                     f"again nor to confirm it (recheck.\"{name}\" = \"again\" or \"confirm\"); "
+                                     "nothing written")
+        self.say(f"{place}: looks like a slip ({why}): {answer.value} (answers)")
+        return answer
 
     def note(self, message: str) -> None:
         self.say(message)
+
+    def _next(self, key: str, joint: str, given: tuple):
+        """The next unused answer of `joint` under `key`, None once they are used up."""
+        used = self._asked.get((key, joint), 0)
+        self._asked[(key, joint)] = used + 1
+        return given[used] if used < len(given) else None

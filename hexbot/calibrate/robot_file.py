@@ -1,4 +1,5 @@
-"""Writing a calibration into a robot description file, and the table of what changed.
+"""Writing a calibration into a robot description file, and the table of what changed (with the
+joints flagged as likely slips, hexbot.calibrate.slips, marked and why).
 
 The file is edited with tomlkit, which keeps its comments, layout and every key calibration does
 not own; only the direction, offset_deg, min_deg and max_deg of joints that changed are
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import tomlkit
 
+from hexbot.calibrate.slips import Slip
 from hexbot.drivers import ax12
 from hexbot.robot import Joint, Robot, load_robot, parse_robot
 
@@ -27,17 +29,29 @@ LIMIT_DECIMALS = 1
 
 @dataclass(frozen=True)
 class JointChange:
-    """One joint's calibration before and after."""
+    """One joint's calibration before and after, and the slips flagged on it (confirmed: the
+    operator has said the result stands as found)."""
 
     old: Joint
     new: Joint
+    slips: tuple[Slip, ...] = ()
+    confirmed: bool = False
 
     @property
     def changed(self) -> bool:
         return _fields(self.old) != _fields(self.new)
 
     def row(self) -> str:
-        """'front_left.coxa  id 1  direction +1 -> -1  offset +0.00 -> +3.52 deg (+12 ticks) ...'."""
+        """'front_left.coxa  id 1  direction +1 -> -1  offset +0.00 -> +3.52 deg (+12 ticks) ...',
+        then 'FLAGGED: why' or 'confirmed as found: why' for a joint with slips."""
+        return self._values() + self._mark()
+
+    def _mark(self) -> str:
+        if not self.slips:
+            return ""
+        return f"  {'confirmed as found' if self.confirmed else 'FLAGGED'}: " + "; ".join(s.why for s in self.slips)
+
+    def _values(self) -> str:
         old, new = _fields(self.old), _fields(self.new)
         if old == new:
             return f"{self.new.name:<20} id {self.new.servo_id:3d}  unchanged"
@@ -59,10 +73,13 @@ def _fields(joint: Joint) -> tuple[int, float, float, float]:
             round(math.degrees(joint.lower), LIMIT_DECIMALS), round(math.degrees(joint.upper), LIMIT_DECIMALS))
 
 
-def changes(old: Robot, new_joints: tuple[Joint, ...]) -> list[JointChange]:
-    """Joint by joint in canonical order, old calibration against new."""
+def changes(old: Robot, new_joints: tuple[Joint, ...], slips: tuple[Slip, ...] = (),
+            confirmed: bool = False) -> list[JointChange]:
+    """Joint by joint in canonical order, old calibration against new, each with its `slips`
+    (all of them `confirmed` as found, or all still open)."""
     by_name = {j.name: j for j in new_joints}
-    return [JointChange(joint, by_name[joint.name]) for joint in old.joints]
+    return [JointChange(joint, by_name[joint.name], tuple(s for s in slips if s.joint == joint.name), confirmed)
+            for joint in old.joints]
 
 
 def write_calibration(source: Path, new_joints: tuple[Joint, ...], out: Path | None = None) -> Robot:

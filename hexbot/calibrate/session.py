@@ -23,9 +23,12 @@ import math
 import statistics
 import time
 from dataclasses import dataclass, replace
+from enum import Enum
 from typing import Callable, Protocol
 
 from hexbot.calibrate.reference import reference_angle
+from hexbot.calibrate.robot_file import changes
+from hexbot.calibrate.slips import Slip, find_slips
 from hexbot.drivers import ax12
 from hexbot.errors import HexbotError, ServoError
 from hexbot.robot import Joint, Robot
@@ -86,6 +89,14 @@ class CalibrationSession:
         self.reference = {j.name: self._ticks(j, self.samples) for j in self.robot.joints}
         return self.reference
 
+    def read_joint_reference(self, name: str) -> int:
+        """Read one joint again, put back in the reference pose (a result that looked like a slip)."""
+        joint = self.joints[name]
+        if self.bus.read_register(joint.servo_id, "torque_enable"):
+            raise HexbotError(f"{name} holds torque: release it before posing the joint")
+        self.reference[name] = self._ticks(joint, self.samples)
+        return self.reference[name]
+
     # --- directions -------------------------------------------------------------------------------
 
     def hand_probe(self, name: str, threshold: float = HAND_THRESHOLD) -> HandProbe:
@@ -126,6 +137,10 @@ class CalibrationSession:
             raise ValueError(f"direction must be 1 or -1, got {direction!r}")
         self.joints[name] = replace(self.joints[name], direction=direction)
         self.found.add((name, "direction"))
+
+    def directions_found(self) -> set[str]:
+        """The joints whose direction this session found (the others keep the file's)."""
+        return {name for name, what in self.found if what == "direction"}
 
     # --- ranges -----------------------------------------------------------------------------------
 
@@ -250,8 +265,49 @@ class Plan:
             raise HexbotError(f"ranges must be keep or hand, got {self.ranges!r}")
 
 
+@dataclass(frozen=True)
+class Place:
+    """Where a question stands: the session's step and the joint, so the person at the robot always
+    knows which joint to touch, e.g. 'directions by hand, joint 7 of 18: left rear coxa
+    (rear_left.coxa, servo 7)'."""
+
+    step: str
+    joint: Joint
+    index: int  # 1-based place of the joint in the robot's canonical order
+    count: int  # joints in the robot
+
+    def __str__(self) -> str:
+        return (f"{self.step}, joint {self.index} of {self.count}: {spoken_name(self.joint)} "
+                f"({self.joint.name}, servo {self.joint.servo_id})")
+
+
+def spoken_name(joint: Joint) -> str:
+    """'left rear coxa' for rear_left.coxa: side first, as people name a hexapod's legs."""
+    words = joint.leg.split("_")
+    if len(words) > 1 and words[-1] in ("left", "right"):
+        words = [words[-1], *words[:-1]]
+    return " ".join([*words, joint.segment])
+
+
+class Recheck(Enum):
+    """The answer to a result flagged as a likely slip."""
+
+    AGAIN = "again"  # measure the joint again
+    CONFIRM = "confirm"  # the result stands as found: write it
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """What a session found, every flagged result either measured again until it no longer looked
+    like a slip or confirmed as found (`confirmed`): nothing else is ever returned for writing."""
+
+    joints: tuple[Joint, ...]  # canonical order
+    confirmed: tuple[Slip, ...] = ()
+
+
 class Operator(Protocol):
-    """The person (or the script, or the test) at the robot; every question goes here."""
+    """The person (or the script, or the test) at the robot; every question goes here, and every
+    question about one joint comes with its `Place`."""
 
     def consent(self, step: str, question: str) -> bool:
         """Yes or no to a step that moves the robot ("move"), makes it go limp ("release_torque")
@@ -260,25 +316,36 @@ class Operator(Protocol):
     def pose_reference(self) -> None:
         """Return once the robot stands in the reference pose, torque off."""
 
-    def move_by_hand(self, joint: Joint) -> None:
-        """The session now watches `joint`: have it turned by hand toward positive."""
+    def pose_joint(self, place: Place) -> None:
+        """Return once the joint at `place` is back in its reference pose, torque off."""
 
-    def saw_positive(self, joint: Joint) -> bool:
-        """`joint` was just nudged and is held there: did it move the positive way?"""
+    def move_by_hand(self, place: Place) -> None:
+        """The session now watches the joint at `place`: have it turned by hand toward positive."""
 
-    def sweep_by_hand(self, joint: Joint) -> None:
-        """The session now records `joint`: have it moved through its whole free range."""
+    def saw_positive(self, place: Place) -> bool:
+        """The joint at `place` was just nudged and is held there: did it move the positive way?"""
 
-    def sweep_done(self, joint: Joint) -> bool:
-        """Polled while recording: whether the sweep of `joint` is over."""
+    def sweep_by_hand(self, place: Place) -> None:
+        """The session now records the joint at `place`: have it moved through its whole free range."""
+
+    def sweep_done(self, place: Place) -> bool:
+        """Polled while recording: whether the sweep of the joint at `place` is over."""
+
+    def recheck(self, place: Place, slips: list[Slip]) -> Recheck:
+        """The joint's result looks like a slip for `slips`: measure it again, or confirm it as
+        found? Raise CalibrationAborted to stop without writing."""
 
     def note(self, message: str) -> None:
-        """Something the person should know (a retry, a step starting)."""
+        """Something the person should know (a retry, a step starting, the flagged results)."""
 
 
-def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> tuple[Joint, ...]:
+MAX_RECHECKS = 5  # measurements of one flagged joint before the session gives up on it
+
+
+def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> Calibration:
     """Run a whole calibration: release torque (with consent), read the reference pose, find the
-    directions and ranges as the plan says; the new joints, in canonical order.
+    directions and ranges as the plan says, then ask again every result that looks like a slip
+    (hexbot.calibrate.slips) until it is measured anew or confirmed.
 
     Raises CalibrationAborted when the operator declines a step it needs. Writes nothing: the
     caller writes the file (hexbot.calibrate.robot_file) once the operator agrees.
@@ -296,34 +363,85 @@ def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> tuple[Joint,
             "move", f"move each joint in turn by {math.degrees(NUDGE_ANGLE):g} deg and back, slowly, at "
             f"{NUDGE_TORQUE:.0%} torque? (the robot must stand on a stand, legs free)"):
         raise CalibrationAborted("no consent to move the joints; use directions hand or keep")
-    for joint in robot.joints:
-        if plan.directions == "hand":
-            session.set_direction(joint.name, _direction_by_hand(session, joint, plan, operator))
-        elif plan.directions == "motion":
-            direction = session.nudge(joint.name, lambda: operator.saw_positive(joint), speed=plan.nudge_speed)
-            session.set_direction(joint.name, direction)
+    if plan.directions != "keep":
+        for place in _places(robot, f"directions by {plan.directions}"):
+            session.set_direction(place.joint.name, _find_direction(session, place, plan, operator))
     if plan.ranges == "hand":
-        for joint in robot.joints:
-            recorder = session.range_recorder(joint.name)
-            operator.sweep_by_hand(joint)
-            while not operator.sweep_done(joint):
+        for place in _places(robot, "ranges by hand"):
+            recorder = session.range_recorder(place.joint.name)
+            operator.sweep_by_hand(place)
+            while not operator.sweep_done(place):
                 recorder.sample()
                 time.sleep(POLL)
             recorder.sample()
-            session.set_range(joint.name, recorder.low, recorder.high)
-    return session.result()
+            session.set_range(place.joint.name, recorder.low, recorder.high)
+    confirmed = _recheck_slips(session, plan, operator)
+    return Calibration(session.result(), confirmed)
 
 
-def _direction_by_hand(session: CalibrationSession, joint: Joint, plan: Plan, operator: Operator,
+def _places(robot: Robot, step: str) -> list[Place]:
+    return [Place(step, joint, i, len(robot.joints)) for i, joint in enumerate(robot.joints, 1)]
+
+
+def _find_direction(session: CalibrationSession, place: Place, plan: Plan, operator: Operator) -> int:
+    if plan.directions == "hand":
+        return _direction_by_hand(session, place, plan, operator)
+    return session.nudge(place.joint.name, lambda: operator.saw_positive(place), speed=plan.nudge_speed)
+
+
+def _recheck_slips(session: CalibrationSession, plan: Plan, operator: Operator) -> tuple[Slip, ...]:
+    """Ask each flagged joint again, one at a time, until no result looks like a slip that the
+    operator has not confirmed; the confirmed slips. Measuring one joint again can clear (or
+    raise) its mirror twin's flag, so the slips are found anew after every answer."""
+    robot = session.robot
+    confirmed: set[Slip] = set()
+    measured: dict[str, int] = {}
+    shown = False
+    while True:
+        slips = find_slips(robot, session.result(), session.directions_found())
+        open_slips = [s for s in slips if s not in confirmed]
+        if not open_slips:
+            return tuple(s for s in slips if s in confirmed)
+        if not shown:
+            table = changes(robot, session.result(), tuple(open_slips))
+            operator.note(f"{len({s.joint for s in open_slips})} results look like slips; each is asked again "
+                          "before anything is written:\n" + "\n".join(c.row() for c in table))
+            shown = True
+        name = open_slips[0].joint
+        its = [s for s in open_slips if s.joint == name]
+        place = Place("recheck", session.joints[name], robot.joint_names.index(name) + 1, len(robot.joints))
+        if operator.recheck(place, its) is Recheck.CONFIRM:
+            confirmed.update(its)
+            continue
+        measured[name] = measured.get(name, 0) + 1
+        if measured[name] > MAX_RECHECKS:
+            raise CalibrationAborted(f"{name} still looks like a slip after {MAX_RECHECKS} measurements; nothing "
+                                     "written")
+        _measure_again(session, place, its, plan, operator)
+
+
+def _measure_again(session: CalibrationSession, place: Place, slips: list[Slip], plan: Plan,
+                   operator: Operator) -> None:
+    """Measure a flagged joint anew: its reference reading (posed again) when its offset is in
+    doubt, and its direction when the plan finds directions."""
+    if any(s.rule == "offset" for s in slips):
+        operator.pose_joint(place)
+        session.read_joint_reference(place.joint.name)
+    if plan.directions != "keep":
+        session.set_direction(place.joint.name, _find_direction(session, place, plan, operator))
+
+
+def _direction_by_hand(session: CalibrationSession, place: Place, plan: Plan, operator: Operator,
                        attempts: int = 3) -> int:
     """The joint's direction from a hand motion; another joint moving instead gets a retry."""
+    name = place.joint.name
     for _ in range(attempts - 1):
-        probe = session.hand_probe(joint.name)
-        operator.move_by_hand(joint)
+        probe = session.hand_probe(name)
+        operator.move_by_hand(place)
         try:
             return probe.wait(plan.hand_timeout)
         except WrongJointMoved as e:
-            operator.note(f"{e}; put it back and try again")
-    probe = session.hand_probe(joint.name)
-    operator.move_by_hand(joint)
+            operator.note(f"{place}: {e}; put it back and try again")
+    probe = session.hand_probe(name)
+    operator.move_by_hand(place)
     return probe.wait(plan.hand_timeout)

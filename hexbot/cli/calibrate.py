@@ -81,8 +81,8 @@ def cmd_calibrate(args) -> int:
                     args.ranges or operator.choose("ranges: keep the file's, or record each joint by hand?",
                                                    ("keep", "hand")))
     with open_servo_bus(args, robot) as bus:
-        joints = calibrate(bus, robot, plan, operator)
-    table = changes(robot, joints)
+        calibration = calibrate(bus, robot, plan, operator)
+    table = changes(robot, calibration.joints, calibration.confirmed, confirmed=True)
     print("\n".join(change.row() for change in table))
     changed = sum(change.changed for change in table)
     if not changed:
@@ -90,7 +90,7 @@ def cmd_calibrate(args) -> int:
         return EXIT_OK
     if not operator.consent("write", f"write {changed} changed joints to {out}?"):
         raise CalibrationAborted(f"not written; {out} is unchanged")
-    write_calibration(args.robot or default_robot_path(), joints, out)
+    write_calibration(args.robot or default_robot_path(), calibration.joints, out)
     print(f"wrote {out}; now run 'hexbot servo setup --port {args.port} --robot {out}' so the servos' "
           "angle limits follow, then 'hexbot calibrate --check --port ... --robot ...'")
     return EXIT_OK
@@ -130,30 +130,43 @@ class Prompter:
         from hexbot.calibrate.reference import REFERENCE_DEG
 
         pose = ", ".join(f"{segment} {angle:+g} deg" for segment, angle in REFERENCE_DEG.items())
-        input(f"put the robot on a stand in the reference pose ({pose}; see docs/calibration.md), "
+        input(f"reference pose: put the robot on a stand in the reference pose ({pose}; see "
+              "docs/calibration.md), then press Enter ")
+
+    def pose_joint(self, place) -> None:
+        from hexbot.calibrate.reference import REFERENCE_DEG
+
+        input(f"{place}: put it back in the reference pose ({REFERENCE_DEG[place.joint.segment]:+g} deg), "
               "then press Enter ")
 
-    def move_by_hand(self, joint) -> None:
+    def move_by_hand(self, place) -> None:
         from hexbot.calibrate.reference import POSITIVE_WAY
 
-        print(f"turn {joint.name} (servo {joint.servo_id}) by hand {POSITIVE_WAY[joint.segment]}, "
-              "about 15 deg ...", flush=True)
+        print(f"{place}: turn it by hand {POSITIVE_WAY[place.joint.segment]}, about 15 deg ...", flush=True)
 
-    def saw_positive(self, joint) -> bool:
+    def saw_positive(self, place) -> bool:
         from hexbot.calibrate.reference import POSITIVE_WAY
 
-        return self.yes(f"{joint.name} (servo {joint.servo_id}) just moved and holds: did it move "
-                        f"{POSITIVE_WAY[joint.segment]}?")
+        return self.yes(f"{place}: it just moved and holds: did it move {POSITIVE_WAY[place.joint.segment]}?")
 
-    def sweep_by_hand(self, joint) -> None:
-        print(f"move {joint.name} (servo {joint.servo_id}) through its whole free range, then press Enter",
-              flush=True)
+    def sweep_by_hand(self, place) -> None:
+        print(f"{place}: move it through its whole free range, then press Enter", flush=True)
 
-    def sweep_done(self, joint) -> bool:
+    def sweep_done(self, place) -> bool:
         ready, _, _ = select.select([sys.stdin], [], [], 0)
         if ready:
             sys.stdin.readline()
         return bool(ready)
+
+    def recheck(self, place, slips):
+        from hexbot.calibrate.session import CalibrationAborted, Recheck
+
+        print(f"{place}: looks like a slip: " + "; ".join(s.why for s in slips), flush=True)
+        answer = self.choose("measure it again, confirm it as found, or quit without writing?",
+                             ("again", "confirm", "quit"))
+        if answer == "quit":
+            raise CalibrationAborted("quit at a flagged result; nothing written")
+        return Recheck(answer)
 
     def note(self, message: str) -> None:
         print(message, flush=True)
