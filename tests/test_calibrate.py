@@ -17,10 +17,12 @@ import pytest
 
 from hexbot import cli
 from hexbot.calibrate import eeprom
+from hexbot.calibrate.answers import ScriptedOperator, load_answers
 from hexbot.calibrate.check import check_robot
 from hexbot.calibrate.reference import reference_angle
 from hexbot.calibrate.robot_file import changes, write_calibration
-from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Plan, Recheck, calibrate
+from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Place, Plan, Recheck, calibrate
+from hexbot.calibrate.slips import find_slips, mirror_twins
 from hexbot.drivers import ax12
 from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.errors import HexbotError, RobotFileError, ServoTimeout
@@ -471,8 +473,10 @@ def test_a_calibration_interrupted_mid_session_writes_nothing_and_leaves_torque_
     path = tmp_path / "robot.toml"
     path.write_text(TEXT)
     replies = iter(["motion", "keep", "", "y"])  # directions, ranges, posed, consent to move
+    asked = []
 
     def person(prompt=""):
+        asked.append(prompt)
         answer = next(replies, None)
         if answer is None:
             raise KeyboardInterrupt  # Ctrl-C at the first nudge's question, the joint held off its pose
@@ -480,10 +484,148 @@ def test_a_calibration_interrupted_mid_session_writes_nothing_and_leaves_torque_
 
     monkeypatch.setattr("builtins.input", person)
     assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 130
+    assert asked[-1].startswith("directions by motion, joint 1 of 18: left front coxa (front_left.coxa, servo 1): "
+                                "it just moved and holds")
     assert path.read_text() == TEXT
     assert rig.emulator.counts.driven[ROBOT.servo_ids[0]] > 0  # it did move, with consent
     assert all(rig.emulator.read_register(i, "torque_enable") == 0 for i in ROBOT.servo_ids)
     assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+
+
+# --- results that look like slips ------------------------------------------------------------
+
+
+def seen_by_motion(rig: Rig) -> dict[str, bool]:
+    """What a person watching each nudge would answer: the nudge turns the servo toward its centre,
+    so the joint moves positive when that turn and the joint's true direction agree."""
+    seen = {}
+    for joint in ROBOT.joints:
+        toward_centre = 1 if rig.emulator.read_register(joint.servo_id, "present_position") <= ax12.TICK_CENTER else -1
+        seen[joint.name] = toward_centre == rig.mounting.servos[joint.servo_id].direction
+    return seen
+
+
+def answers_file(tmp_path, seen: dict[str, object], recheck: dict[str, str] | None = None):
+    """An answers file for a session by motion on a posed robot, with these answers."""
+    def value(v):
+        return f"[{', '.join(map(value, v))}]" if isinstance(v, list) else "true" if v is True else \
+            "false" if v is False else f'"{v}"'
+
+    lines = ["in_reference_pose = true", 'directions = "motion"', "move = true", "write = true", "[moved_positive]"]
+    lines += [f'"{name}" = {value(v)}' for name, v in seen.items()]
+    lines += ["[recheck]"] + [f'"{name}" = {value(v)}' for name, v in (recheck or {}).items()]
+    path = tmp_path / "answers.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def scripted(path):
+    said: list[str] = []
+    return ScriptedOperator(load_answers(path, ROBOT), said.append), said
+
+
+MIRROR_SLIP = ("FLAGGED: direction +1 against +1 of its mirror twin front_left.femur: on a mirror-built robot the "
+               "two have opposite directions")
+
+
+def test_a_place_names_the_step_and_the_joint_as_a_person_would():
+    joint = ROBOT.joints[ROBOT.joint_names.index("middle_left.femur")]
+    assert str(Place("directions by hand", joint, 5, 18)) == \
+        "directions by hand, joint 5 of 18: left middle femur (middle_left.femur, servo 15)"
+
+
+def test_one_wrong_direction_answer_is_flagged_before_the_file_is_written(rig_of, tmp_path, capsys):
+    rig = rig_of(bus=False)  # mounted as the file says: only the wrong answer can make a slip
+    seen = seen_by_motion(rig)
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    answers = answers_file(tmp_path, seen | {"front_right.femur": not seen["front_right.femur"]})
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path), "--answers", str(answers)]) == 2
+    out, err = capsys.readouterr()
+    assert "directions by motion, joint 11 of 18: right front femur (front_right.femur, servo 4): moved up" in out
+    table = out[out.index("1 result looks like a slip; each is asked again before anything is written:"):]
+    flagged = [row for row in table.splitlines()[1:19] if "FLAGGED" in row]
+    assert flagged == ["front_right.femur    id   4  direction -1 -> +1  offset +0.00 deg  " + MIRROR_SLIP]
+    assert err.startswith("hexbot: recheck, joint 11 of 18: right front femur (front_right.femur, servo 4): looks "
+                          "like a slip (direction +1 against +1 of its mirror twin front_left.femur")
+    assert 'recheck."front_right.femur" = "again" or "confirm"' in err and err.rstrip().endswith("nothing written")
+    assert path.read_text() == TEXT
+    assert all(rig.emulator.read_register(i, "torque_enable") == 0 for i in ROBOT.servo_ids)
+
+
+@pytest.mark.parametrize("wrong", ["front_right.femur", "middle_left.tibia"])
+def test_a_flagged_direction_asked_again_and_answered_right_writes_the_true_calibration(rig_of, tmp_path, wrong):
+    rig = rig_of(Mounting.build(ROBOT, {4: 9, 17: -14}))
+    seen = seen_by_motion(rig)
+    answers = answers_file(tmp_path, seen | {wrong: [not seen[wrong], seen[wrong]]}, recheck={wrong: "again"})
+    operator, said = scripted(answers)
+    calibration = calibrate(rig.bus, ROBOT, FAST, operator)
+    assert calibration.confirmed == ()
+    # A tibia's wrong direction moves its offset by a half turn too: the joint is posed and read again.
+    posed_again = [line for line in said if "in the reference pose (answers)" in line]
+    assert len(posed_again) == (1 if wrong.endswith("tibia") else 0)
+    written = write_calibration(default_robot_path(), calibration.joints, tmp_path / "robot.toml")
+    assert_recovered(written.joints, rig.mounting)
+    assert rig.total(rig.emulator.counts.eeprom_writes) == 0
+
+
+def test_a_flagged_direction_confirmed_as_found_is_written_as_confirmed(rig_of, tmp_path):
+    rig = rig_of()
+    seen = seen_by_motion(rig)
+    answers = answers_file(tmp_path, seen | {"front_right.femur": not seen["front_right.femur"]},
+                           recheck={"front_right.femur": "confirm"})
+    operator, said = scripted(answers)
+    calibration = calibrate(rig.bus, ROBOT, FAST, operator)
+    assert [s.joint for s in calibration.confirmed] == ["front_right.femur"]
+    rows = [c.row() for c in changes(ROBOT, calibration.joints, calibration.confirmed, confirmed=True)]
+    assert rows[10] == ("front_right.femur    id   4  direction -1 -> +1  offset +0.00 deg  "
+                       + MIRROR_SLIP.replace("FLAGGED", "confirmed as found"))
+    written = write_calibration(default_robot_path(), calibration.joints, tmp_path / "robot.toml")
+    femur = ROBOT.joint_names.index("front_right.femur")
+    assert written.joints[femur].direction == +1  # as confirmed, though the servo turns the other way
+    others = [j.direction for j in written.joints[:femur] + written.joints[femur + 1:]]
+    assert others == [j.direction for j in ROBOT.joints[:femur] + ROBOT.joints[femur + 1:]]
+
+
+def test_a_horn_half_a_turn_off_is_flagged_and_not_written(rig_of, tmp_path, capsys):
+    # Servo 5 (a tibia, centred in the reference pose by the file) reads 470 ticks (138 deg) off:
+    # as near its end of travel as a half-turn horn from a centred one can read.
+    rig = rig_of(Mounting.build(ROBOT, {5: 470}), bus=False)
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    answers = tmp_path / "answers.toml"
+    answers.write_text("in_reference_pose = true\nwrite = true\n")
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path), "--answers", str(answers)]) == 2
+    out, err = capsys.readouterr()
+    assert ("front_left.tibia     id   5  direction +1  offset +90.00 -> +227.83 deg (+470 ticks)  FLAGGED: offset "
+            "moved +137.8 deg (+470 ticks) from the file's, near a half turn: a horn seated or read half a turn off?") in out
+    assert "recheck, joint 3 of 18: left front tibia (front_left.tibia, servo 5): looks like a slip" in err
+    assert path.read_text() == TEXT
+
+
+@pytest.mark.parametrize("ticks, flagged", [(460, False), (461, True), (-461, True)])
+def test_an_offset_is_flagged_from_135_deg_a_half_turn_less_45(ticks, flagged):
+    joints = list(ROBOT.joints)
+    joints[0] = replace(joints[0], offset=joints[0].offset + ticks * TICK)
+    slips = find_slips(ROBOT, tuple(joints), set())
+    assert [(s.joint, s.rule) for s in slips] == ([("front_left.coxa", "offset")] if flagged else [])
+
+
+def test_mirror_twins_agree_as_the_shipped_file_and_only_found_directions_are_judged():
+    twins = mirror_twins(ROBOT)
+    assert len(twins) == 18
+    assert {(t.joint, t.twin, t.product) for t in twins.values() if t.joint.startswith("rear_left")} == {
+        ("rear_left.coxa", "rear_right.coxa", 1), ("rear_left.femur", "rear_right.femur", -1),
+        ("rear_left.tibia", "rear_right.tibia", -1)}
+    assert find_slips(ROBOT, ROBOT.joints, set(ROBOT.joint_names)) == []
+    joints = list(ROBOT.joints)
+    i = ROBOT.joint_names.index("rear_right.coxa")
+    joints[i] = replace(joints[i], direction=-1)
+    assert find_slips(ROBOT, tuple(joints), set()) == []  # kept from the file: nobody answered
+    # Both found, one changed from the file: that one is the likely slip.
+    slips = find_slips(ROBOT, tuple(joints), {"rear_left.coxa", "rear_right.coxa"})
+    assert [(s.joint, s.rule) for s in slips] == [("rear_right.coxa", "mirror")]
+    assert "equal directions" in slips[0].why
 
 
 # --- consent -------------------------------------------------------------------------------------

@@ -404,8 +404,9 @@ def _recheck_slips(session: CalibrationSession, plan: Plan, operator: Operator) 
             return tuple(s for s in slips if s in confirmed)
         if not shown:
             table = changes(robot, session.result(), tuple(open_slips))
-            operator.note(f"{len({s.joint for s in open_slips})} results look like slips; each is asked again "
-                          "before anything is written:\n" + "\n".join(c.row() for c in table))
+            flagged = len({s.joint for s in open_slips})
+            operator.note(f"{flagged} {'result looks like a slip' if flagged == 1 else 'results look like slips'}; "
+                          "each is asked again before anything is written:\n" + "\n".join(c.row() for c in table))
             shown = True
         name = open_slips[0].joint
         its = [s for s in open_slips if s.joint == name]
