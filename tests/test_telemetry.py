@@ -231,3 +231,23 @@ def test_a_tracked_trial_logs_poses_and_velocities_that_report_and_plot_read(tmp
     assert json.loads(capsys.readouterr().out)["mean_speed"] == pytest.approx(result.summary.mean_speed)
     assert main(["plot", str(path), "--out", str(tmp_path)]) == 0
     assert (tmp_path / "track.png").stat().st_size > 20_000
+
+
+def test_plot_makes_the_folder_it_is_given_and_refuses_a_file_in_one_line(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from hexbot.cli import main
+
+    path = tmp_path / "run.mcap"
+    logged_run(path, duration=0.5)
+    out = tmp_path / "figures" / "run 1"  # neither folder exists yet
+    assert main(["plot", str(path), "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["joints.png", "phase_portraits.png", "timing.png"]
+    assert capsys.readouterr().out.splitlines() == [str(out / name) for name in
+                                                    ("joints.png", "phase_portraits.png", "timing.png")]
+    taken = tmp_path / "notes.txt"
+    taken.write_text("a file, where the figures were to go")
+    for where, says in ((taken, "a file, not a directory"), (taken / "figures", "cannot make the directory")):
+        assert main(["plot", str(path), "--out", str(where)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"hexbot: --out {where}: {says}") and err.count("\n") == 1
+    assert taken.read_text() == "a file, where the figures were to go"

@@ -100,23 +100,28 @@ def _report_track(log, as_json: bool) -> int:
 
 def add_plot_arguments(parser) -> None:
     parser.add_argument("log", type=Path, metavar="FILE.mcap", help="run log from 'hexbot run --log' or 'hexbot track --log'")
-    parser.add_argument("--out", type=Path, default=Path("."), help="directory for the PNG files (default: .)")
+    parser.add_argument("--out", type=Path, default=Path("."), help="directory for the PNG files, made (with its "
+                        "parents) if missing (default: .)")
     parser.add_argument("--window", type=float, default=4.0,
                         help="seconds of walking drawn in the joint figures (default: 4)")
     parser.set_defaults(handler=cmd_plot)
 
 
 def cmd_plot(args) -> int:
-    """`hexbot plot`: the log's figures as PNG files in --out."""
+    """`hexbot plot`: the log's figures as PNG files in --out, which is made if missing."""
     from hexbot.errors import HexbotError
     from hexbot.telemetry.plots import plot_log
     from hexbot.telemetry.reader import read_log
 
-    if not args.out.is_dir():
-        raise HexbotError(f"--out {args.out}: no such directory")
+    if args.out.exists() and not args.out.is_dir():
+        raise HexbotError(f"--out {args.out}: a file, not a directory")
     if not args.window > 0:
         raise HexbotError(f"--window {args.window}: must be positive")
-    log = read_log(args.log)
+    log = read_log(args.log)  # a log that cannot be read leaves no empty folder behind
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise HexbotError(f"--out {args.out}: cannot make the directory ({e.strerror or e})") from None
     for path in plot_log(log, args.out, window=args.window):
         print(path)
     return EXIT_OK
