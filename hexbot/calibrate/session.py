@@ -11,8 +11,14 @@ joint:
   (`nudge`: the only step that moves anything, and torque is off again on every way out);
 - optionally the range, from a person moving the limp joint through its free travel.
 
+Then every result that looks like a slip (hexbot.calibrate.slips: an offset moved near a half
+turn, a direction against the mirror twin's) is put to the operator again, that joint alone:
+measured anew or confirmed as found. Only then does `calibrate()` return, so nothing flagged and
+unanswered is ever there to write.
+
 `CalibrationSession` does each step and never asks anything. `calibrate()` runs the steps in
-order and puts every question to an `Operator`: the interactive one in the CLI prompts a person,
+order and puts every question to an `Operator`, each question about one joint with its `Place`
+(the step, the joint's number and its name): the interactive one in the CLI prompts a person,
 `hexbot.calibrate.answers.ScriptedOperator` answers from a file or flags, tests answer with the
 emulator's hands and eyes. Consent to move is always the operator's to give.
 """

@@ -5,30 +5,31 @@ users, with the reasoning below.
 
 **An offset that moved near a half turn.** The offset is compared with the one in the robot file
 the session started from (the previous calibration). An AX-12A reads 0..1023 ticks over 300 deg
-(0.293 deg a tick), so it reads at most 150 deg (512 ticks) either side of its centre, and a half
-turn (180 deg) is 614 ticks: more than the servo can read on either side. A change that large
-therefore comes from one of:
+(0.293 deg a tick, ROBOTIS AX-12A e-manual), centre 512: it reads at most 150 deg (512 ticks)
+either side of its centre, and a half turn, 180 deg, is 614 ticks, more than it can read on either
+side. A change of the offset that large therefore comes from one of:
 
 - a direction flipped on a joint whose reference angle is not 0: offset = servo angle - direction
   * reference angle, so flipping the direction of a tibia (-90 deg in the reference pose) moves its
   offset by exactly 180 deg with the same reading;
 - a horn seated (or a servo read) half a turn from where the previous calibration had it: from a
-  centred previous reading that reads at an end of the travel (149.7..150 deg away), from an
-  off-centre one up to a full 180 deg away.
+  centred previous reading it reads at an end of the travel, 150 deg away at most; from an
+  off-centre one it can read the whole 180 deg away.
 
-So the rule is |offset change| >= 135 deg (461 ticks): within 45 deg of a half turn, wide enough
-to take a half-turn horn that ends at the servo's travel end, while a horn re-seated a few teeth
-off moves the offset by tens of ticks.
+So the rule is |offset change| >= 135 deg (461 ticks and more): within 45 deg of a half turn, wide
+enough to take a half-turn horn that stops at the servo's end of travel, while a horn re-seated a
+tooth or two off moves the offset by tens of ticks.
 
 **A direction that disagrees with the leg's mirror twin.** Two legs are mirror twins when their
 mounts are mirror images in the body's x-z plane: (x, y, yaw) and (x, -y, -yaw). Mirroring a pose
 of one leg gives a pose of its twin, and the kinematics (hexbot.kinematics.leg_fk) say which joint
 angles that negates: a coxa's (positive is counter-clockwise from above on both sides, and a mirror
 turns counter-clockwise into clockwise), not a femur's or a tibia's (up is up on both sides).
-The servos of a mirror-built robot are mirror images too, and a servo's mirror image turns the
-other way (a real servo's positive is counter-clockwise seen on its horn, its mirror image's would
-be clockwise). A joint's direction is the servo's sense over the joint's, so on a mirror-built
-robot twins agree when
+On a mirror-built robot each right servo sits where the mirror image of its left twin would, its
+horn facing the mirrored way; but it is a real servo, not a mirror image, so its ticks grow
+counter-clockwise seen on its horn where the mirror image of the left servo's would grow clockwise:
+the same tick increase turns the two joints mirror-opposite ways. The direction is the servo
+angle's change over the joint angle's, so twins agree when
 
     direction(left) * direction(right) = -(sign the mirror gives the joint angle)
 
@@ -52,7 +53,7 @@ from hexbot.robot import SEGMENTS, Joint, Leg, Robot
 
 HALF_TURN_SLACK = math.radians(45.0)
 SUSPECT_OFFSET_CHANGE = math.pi - HALF_TURN_SLACK
-"""135 deg (461 ticks): an offset moved at least this far from the file's is flagged."""
+"""135 deg (460.35 ticks: 461 ticks and more): an offset moved this far from the file's is flagged."""
 
 MOUNT_TOLERANCE = (0.001, math.radians(1.0))  # m, rad: how closely twin mounts must mirror each other
 _PROBE_POSES = ((0.3, 0.4, -1.1), (-0.5, -0.2, -0.4))  # generic poses, rad: no joint at 0 or +-90 deg
