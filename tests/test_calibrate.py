@@ -569,6 +569,39 @@ def test_a_flagged_direction_asked_again_and_answered_right_writes_the_true_cali
     assert rig.total(rig.emulator.counts.eeprom_writes) == 0
 
 
+class ClumsyHands(Hands):
+    """Turns `joint` the wrong way the first time, and asks for it again when it is flagged."""
+
+    def __init__(self, emulator, joint: str):
+        super().__init__(emulator)
+        self.joint = joint
+        self.turns = 0
+
+    def move_by_hand(self, place) -> None:
+        if place.joint.name != self.joint or self.turns:
+            return super().move_by_hand(place)
+        self.turns += 1
+        now = dict(zip(ROBOT.joint_names, self.emulator.physical_joint_angles()))
+        self.emulator.move_by_hand({self.joint: now[self.joint] - math.radians(15)})
+
+    def recheck(self, place, slips) -> Recheck:
+        self.rechecked.append(place.joint.name)
+        return Recheck.AGAIN
+
+
+def test_a_joint_turned_the_wrong_way_by_hand_is_flagged_asked_again_and_keeps_its_recorded_range(rig_of):
+    rig = rig_of()
+    hands = ClumsyHands(rig.emulator, "rear_right.tibia")
+    hands.pose_reference()
+    calibration = calibrate(rig.bus, ROBOT, Plan(directions="hand", ranges="hand", hand_timeout=5), hands)
+    assert hands.rechecked == ["rear_right.tibia"]  # flagged twice over (mirror, half-turn offset), asked once
+    assert any(line.startswith("1 result looks like a slip") for line in hands.asked)
+    assert_recovered(calibration.joints, rig.mounting)
+    tibia = calibration.joints[ROBOT.joint_names.index("rear_right.tibia")]
+    assert (tibia.lower, tibia.upper) == (pytest.approx(math.radians(-140 - 5 + 2), abs=1.5 * TICK),
+                                          pytest.approx(math.radians(20 + 5 - 2), abs=1.5 * TICK))
+
+
 def test_a_flagged_direction_confirmed_as_found_is_written_as_confirmed(rig_of, tmp_path):
     rig = rig_of()
     seen = seen_by_motion(rig)
@@ -600,6 +633,25 @@ def test_a_horn_half_a_turn_off_is_flagged_and_not_written(rig_of, tmp_path, cap
     assert ("front_left.tibia     id   5  direction +1  offset +90.00 -> +227.83 deg (+470 ticks)  FLAGGED: offset "
             "moved +137.8 deg (+470 ticks) from the file's, near a half turn: a horn seated or read half a turn off?") in out
     assert "recheck, joint 3 of 18: left front tibia (front_left.tibia, servo 5): looks like a slip" in err
+    assert path.read_text() == TEXT
+
+
+def test_a_person_asked_again_is_told_the_place_poses_the_joint_and_may_quit(rig_of, tmp_path, monkeypatch,
+                                                                             capsys):
+    rig = rig_of(Mounting.build(ROBOT, {5: 470}), bus=False)  # the half-turn horn above, with a person
+    path = tmp_path / "robot.toml"
+    path.write_text(TEXT)
+    asked = []
+    replies = iter(["keep", "keep", "", "again", "", "quit"])  # steps, posed, again, posed again, quit
+    monkeypatch.setattr("builtins.input", lambda prompt="": asked.append(prompt) or next(replies))
+    assert cli.main(["calibrate", "--port", rig.emulator.device, "--robot", str(path)]) == 2
+    place = "recheck, joint 3 of 18: left front tibia (front_left.tibia, servo 5)"
+    assert asked[3:] == ["measure it again, confirm it as found, or quit without writing? [again/confirm/quit] ",
+                         f"{place}: put it back in the reference pose (-90 deg), then press Enter ",
+                         "measure it again, confirm it as found, or quit without writing? [again/confirm/quit] "]
+    out, err = capsys.readouterr()
+    assert out.count(f"{place}: looks like a slip: offset moved +137.8 deg (+470 ticks)") == 2  # read again, as far
+    assert err == "hexbot: quit at a flagged result; nothing written\n"
     assert path.read_text() == TEXT
 
 
@@ -777,6 +829,11 @@ def test_unattended_calibrate_needs_to_be_told_the_robot_is_posed(rig_of, tmp_pa
     ("wirte = true\n", "wirte: unknown answer"),
     ("write = 'yes'\n", "write: must be a bool"),
     ("[moved_positive]\n'front_left.knee' = true\n", "moved_positive.front_left.knee: no such joint"),
+    ("[moved_positive]\n'front_left.coxa' = [true, 'no']\n",
+     "moved_positive.front_left.coxa: must be true or false, or a list of them, got [True, 'no']"),
+    ("[recheck]\n'front_left.coxa' = 'maybe'\n",
+     "recheck.front_left.coxa: must be \"again\" or \"confirm\", or a list of them, got 'maybe'"),
+    ("recheck = 'again'\n", "recheck: must be a table of answers by joint"),
 ])
 def test_a_bad_answers_file_is_refused_in_one_line(tmp_path, capsys, text, says):
     answers = tmp_path / "answers.toml"

@@ -38,8 +38,19 @@ from hexbot.calibrate.slips import Slip
 from hexbot.errors import HexbotError
 from hexbot.robot import Robot
 
-BY_JOINT = {"moved_positive": (bool,), "recheck": tuple(r.value for r in Recheck)}
-"""The answers given joint by joint: what each joint's answer may be (a type, or the words)."""
+
+def _true_or_false(answer) -> bool:
+    if type(answer) is not bool:
+        raise ValueError(answer)
+    return answer
+
+
+BY_JOINT: dict[str, tuple[str, Callable]] = {
+    "moved_positive": ("true or false", _true_or_false),
+    "recheck": (" or ".join(f'"{r.value}"' for r in Recheck), Recheck),
+}
+"""The answers given joint by joint: the words a user reads, and the reading of one answer
+(ValueError for a wrong one)."""
 
 
 @dataclass(frozen=True)
@@ -89,18 +100,19 @@ def load_answers(path: Path, robot: Robot) -> Answers:
 
 def _by_joint(path: Path, key: str, table, robot: Robot) -> dict[str, tuple]:
     """A table of answers by joint name, each one answer or a list of them (successive askings)."""
-    allowed = BY_JOINT[key]
-    say = "true or false" if allowed == (bool,) else " or ".join(f'"{word}"' for word in allowed)
+    words, read = BY_JOINT[key]
     if not isinstance(table, dict):
         raise HexbotError(f"{path}: {key}: must be a table of answers by joint, got {table!r}")
     answers = {}
     for joint, given in table.items():
         if joint not in robot.joint_names:
             raise HexbotError(f"{path}: {key}.{joint}: no such joint in {robot.source}")
-        given = given if isinstance(given, list) else [given]
-        if not given or not all(type(a) is bool if allowed == (bool,) else a in allowed for a in given):
-            raise HexbotError(f"{path}: {key}.{joint}: must be {say}, or a list of them, got {table[joint]!r}")
-        answers[joint] = tuple(given) if allowed == (bool,) else tuple(Recheck(a) for a in given)
+        try:
+            answers[joint] = tuple(read(a) for a in (given if isinstance(given, list) else [given]))
+        except ValueError:
+            answers[joint] = ()
+        if not answers[joint]:
+            raise HexbotError(f"{path}: {key}.{joint}: must be {words}, or a list of them, got {given!r}")
     return answers
 
 

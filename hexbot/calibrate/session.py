@@ -46,6 +46,7 @@ HAND_THRESHOLD = math.radians(8.0)  # a hand motion counts once the servo turned
 RANGE_MARGIN = math.radians(2.0)  # recorded limits stay this far inside the hard stops
 MIN_RANGE = math.radians(20.0)  # a recorded range narrower than this is a mistake
 POLL = 0.02  # s between reads while waiting for a hand or a motion
+MAX_RECHECKS = 5  # measurements of one flagged joint before the session gives up on it
 
 
 class CalibrationAborted(HexbotError):
@@ -69,6 +70,7 @@ class CalibrationSession:
         self.joints: dict[str, Joint] = {joint.name: joint for joint in robot.joints}
         self.reference: dict[str, int] = {}  # present ticks in the reference pose, by joint
         self.found: set[tuple[str, str]] = set()  # (joint, "direction" | "range") found here
+        self.swept: dict[str, tuple[int, int]] = {}  # ticks each joint travelled by hand, by joint
 
     # --- torque ---------------------------------------------------------------------------------
 
@@ -160,6 +162,7 @@ class CalibrationSession:
         if (high_ticks - low_ticks) * ax12.RAD_PER_TICK < MIN_RANGE:
             raise HexbotError(f"{name} moved only {math.degrees((high_ticks - low_ticks) * ax12.RAD_PER_TICK):.0f} deg; "
                               "move it through its whole free range")
+        self.swept[name] = (low_ticks, high_ticks)  # kept: a joint measured again gets its limits anew
         offset = self._offset(joint)
         ends = sorted(((ax12.ticks_to_angle(t) - offset) * joint.direction for t in (low_ticks, high_ticks)))
         self.joints[name] = replace(joint, lower=ends[0] + RANGE_MARGIN, upper=ends[1] - RANGE_MARGIN)
@@ -345,9 +348,6 @@ class Operator(Protocol):
         """Something the person should know (a retry, a step starting, the flagged results)."""
 
 
-MAX_RECHECKS = 5  # measurements of one flagged joint before the session gives up on it
-
-
 def calibrate(bus, robot: Robot, plan: Plan, operator: Operator) -> Calibration:
     """Run a whole calibration: release torque (with consent), read the reference pose, find the
     directions and ranges as the plan says, then ask again every result that looks like a slip
@@ -430,12 +430,15 @@ def _recheck_slips(session: CalibrationSession, plan: Plan, operator: Operator) 
 def _measure_again(session: CalibrationSession, place: Place, slips: list[Slip], plan: Plan,
                    operator: Operator) -> None:
     """Measure a flagged joint anew: its reference reading (posed again) when its offset is in
-    doubt, and its direction when the plan finds directions."""
+    doubt, and its direction when the plan finds directions; a range recorded by hand is turned
+    into joint limits again through the new offset and direction."""
     if any(s.rule == "offset" for s in slips):
         operator.pose_joint(place)
         session.read_joint_reference(place.joint.name)
     if plan.directions != "keep":
         session.set_direction(place.joint.name, _find_direction(session, place, plan, operator))
+    if place.joint.name in session.swept:  # the recorded travel, in the joint's new angles
+        session.set_range(place.joint.name, *session.swept[place.joint.name])
 
 
 def _direction_by_hand(session: CalibrationSession, place: Place, plan: Plan, operator: Operator,
