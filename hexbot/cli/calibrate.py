@@ -19,8 +19,10 @@ CALIBRATE_DESCRIPTION = (
     "Calibrate the servos: with torque off and the robot in the reference pose (docs/calibration.md), read "
     "every servo and derive the zero offsets; find the directions by hand (you turn each joint toward "
     "positive, torque off) or by motion (each joint turns 10 deg at low torque and slow speed, you say which "
-    "way it went), or keep the file's; optionally record each joint's range by hand. Shows a per-joint table "
-    "of the changes and writes the robot file atomically, keeping its comments. --check compares the robot "
+    "way it went), or keep the file's; optionally record each joint's range by hand. A result that looks like a "
+    "slip (an offset moved 135 deg or more, a direction against its mirror twin's) is marked in the table and "
+    "asked again, or confirmed, before anything is written. Shows a per-joint table of the changes and writes "
+    "the robot file atomically, keeping its comments. --check compares the robot "
     "with the file instead and writes nothing.")
 
 
