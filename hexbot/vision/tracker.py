@@ -12,7 +12,9 @@ The pipeline, one frame at a time (`TagTracker.process`), then once per trial (`
    The floor is found from the first `floor_frames` frames of the tag (or of a reference tag
    lying on the floor); the frames seen before it was known are located then.
 3. After the trial: velocities over windows of capture time (hexbot.vision.velocity), the rows,
-   their gaps and the summary (hexbot.vision.trial).
+   their gaps and the summary (hexbot.vision.trial). A gap is a stretch without the tag, or a
+   jump of it faster than the robot can move (`VelocityWindow.max_speed`): no velocity spans
+   either.
 
 Frames: camera frame as OpenCV's (x right, y down, z forward); the floor frame is described in
 hexbot.vision.floor.

@@ -2,7 +2,8 @@
 
 Once the trial is over, every frame gets a row, with a velocity from a window centred on it
 (`build_rows`), and the trial its summary (`summarize`): mean speed and its standard deviation,
-heading, distance, lateral drift, detection rate and every gap.
+heading, distance, lateral drift, detection rate and every gap: in detection, or a jump of the
+tag faster than the robot can move (hexbot.vision.velocity), across which nothing is measured.
 
 No OpenCV here (the tracker's types are imported for annotations only): `hexbot report` rebuilds
 a track log's summary from TrialSummary and Gap.
@@ -19,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hexbot.vision.velocity import VelocityWindow, window_velocities
+from hexbot.vision.velocity import VelocityWindow, track_breaks, window_velocities
 
 if TYPE_CHECKING:
     from hexbot.vision.floor import FloorPlane
@@ -45,11 +46,17 @@ CSV_FIELDS = ("t", "x", "y", "yaw", "vx", "vy", "speed", "detected")
 
 @dataclass(frozen=True)
 class Gap:
-    """A stretch without the tag: from the last frame it was seen to the next (s), frames lost."""
+    """A break in the track: from the last frame the tag was seen to the next (s), frames lost.
+
+    `jump` (m) is how far the tag moved across it when that was faster than the robot can move
+    (a misdetection, or the robot put down elsewhere), None when the break is only in time.
+    A jump between two consecutive frames is a gap with no frame lost.
+    """
 
     start: float
     end: float
     frames: int
+    jump: float | None = None
 
     @property
     def duration(self) -> float:
@@ -61,8 +68,9 @@ class TrialSummary:
     """How the robot walked in one trial, and how well it was seen.
 
     Speeds are over the frames with a windowed velocity (`velocity_coverage` of them); distance
-    and heading from the first to the last position seen; `lateral_drift` is the end's offset
-    to the left (+) of the line the robot faced at the start; `yaw_change` its turn (rad).
+    and heading from the first to the last position seen, less every jump (the gaps with a
+    `jump`: the robot did not walk those); `lateral_drift` is the end's offset to the left (+)
+    of the line the robot faced at the start; `yaw_change` its turn (rad).
     Any of the walking figures is None when the tag was not seen enough to give it.
     """
 
@@ -87,7 +95,8 @@ class TrialSummary:
 
     def to_dict(self) -> dict:
         d = asdict(self)
-        d["gaps"] = [dict(start=g.start, end=g.end, duration=g.duration, frames=g.frames) for g in self.gaps]
+        d["gaps"] = [dict(start=g.start, end=g.end, duration=g.duration, frames=g.frames, jump=g.jump)
+                     for g in self.gaps]
         return d
 
     def lines(self) -> list[str]:
@@ -108,9 +117,17 @@ class TrialSummary:
                        f"turned {math.degrees(self.yaw_change):+.1f} deg")
         if self.rejected:
             out.append("rejected: " + ", ".join(f"{n} {why}" for why, n in sorted(self.rejected.items())))
-        for g in self.gaps:
-            out.append(f"gap: no tag from {g.start:.3f} s to {g.end:.3f} s ({g.duration:.3f} s, {g.frames} frames)")
+        out.extend(_gap_line(g) for g in self.gaps)
         return out
+
+
+def _gap_line(g: Gap) -> str:
+    if g.jump is None:
+        return f"gap: no tag from {g.start:.3f} s to {g.end:.3f} s ({g.duration:.3f} s, {g.frames} frames)"
+    rate = f"{g.jump / g.duration:.2f} m/s" if g.duration > 0 else "at once"
+    lost = f", {g.frames} frames without the tag" if g.frames else ""
+    return (f"gap: the tag jumped {g.jump:.3f} m from {g.start:.3f} s to {g.end:.3f} s ({rate}{lost}), "
+            "faster than the robot's top speed: a misdetection or the robot carried, no velocity across it")
 
 
 @dataclass
@@ -149,8 +166,9 @@ def build_rows(observations: Sequence[Observation], window: VelocityWindow = Vel
                      float(vx[i]), float(vy[i]), float(speed[i]), bool(valid[i])) for i in range(len(observations))]
 
 
-def find_gaps(observations: Sequence[Observation], max_gap: float = VelocityWindow().max_gap) -> list[Gap]:
-    """Stretches longer than `max_gap` s without a usable tag, at the trial's start and end included.
+def find_gaps(observations: Sequence[Observation], window: VelocityWindow = VelocityWindow()) -> list[Gap]:
+    """The breaks in the track: stretches longer than `window.max_gap` s without a usable tag, at the
+    trial's start and end included, and jumps of the tag faster than `window.max_speed`.
 
     Lost frames are counted from the frame indices, so frames the source dropped count too.
     """
@@ -165,8 +183,10 @@ def find_gaps(observations: Sequence[Observation], max_gap: float = VelocityWind
         start = before.t if before else first.t
         end = after.t if after else final.t
         lost = (after.index if after else final.index + 1) - (before.index + 1 if before else first.index)
-        if lost > 0 and end - start > max_gap:
-            gaps.append(Gap(start, end, lost))
+        step = math.hypot(after.x - before.x, after.y - before.y) if before and after else 0.0
+        jump = step if before and after and window.is_jump(end - start, step) else None
+        if (lost > 0 and end - start > window.max_gap) or jump is not None:
+            gaps.append(Gap(start, end, lost, jump))
     return gaps
 
 
@@ -183,7 +203,7 @@ def summarize(observations: Sequence[Observation], rows: Sequence[TrackRow], mod
     heading = distance = drift = yaw_change = velocity = None
     if len(seen) >= 2:
         first, last = seen[0], seen[-1]
-        dx, dy = last.x - first.x, last.y - first.y
+        dx, dy = _walked(seen, window)
         distance, heading = math.hypot(dx, dy), math.atan2(dy, dx)
         velocity = distance / (last.t - first.t) if last.t > first.t else None
         facing = _initial_yaw(seen, window.width)
@@ -197,7 +217,15 @@ def summarize(observations: Sequence[Observation], rows: Sequence[TrackRow], mod
         speed_std=float(speeds.std(ddof=1)) if speeds.size > 1 else (0.0 if speeds.size else None),
         velocity_coverage=speeds.size / frames if frames else 0.0,
         heading=heading, distance=distance, lateral_drift=drift, yaw_change=yaw_change,
-        gaps=find_gaps(observations, window.max_gap), rejected=rejected, velocity=velocity)
+        gaps=find_gaps(observations, window), rejected=rejected, velocity=velocity)
+
+
+def _walked(seen: Sequence[TrackRow], window: VelocityWindow) -> tuple[float, float]:
+    # From the first to the last position seen, less every jump: where the tag jumped to, the
+    # robot did not walk (and a misdetection jumps out and back, which cancels anyway).
+    t, x, y = (np.array([getattr(r, k) for r in seen]) for k in ("t", "x", "y"))
+    _, jumped = track_breaks(t, x, y, window)
+    return float(np.diff(x)[~jumped].sum()), float(np.diff(y)[~jumped].sum())
 
 
 def _initial_yaw(seen: Sequence[TrackRow], span: float) -> float:
