@@ -47,6 +47,9 @@ def add_track_arguments(parser) -> None:
                         "(default: from the robot's tag over the first 30 frames)")
     parser.add_argument("--floor-tag-size", type=float, help="side of the floor tag's black square, m")
     parser.add_argument("--window", type=float, default=0.5, help="velocity window, s (default: 0.5)")
+    parser.add_argument("--max-speed", type=float, default=None, metavar="M_PER_S",
+                        help="the robot's top speed: a faster jump of the tag between two frames is a gap, not "
+                        "a velocity (default: 2.2, above what the shipped robot can walk; docs/tracking.md)")
     parser.add_argument("--fps", type=float, default=30.0,
                         help="folder of images without timestamps.csv: frame rate (default: 30)")
     parser.add_argument("--out", type=Path, help="write the per-frame track here (CSV: t,x,y,yaw,vx,vy,speed,detected)")
@@ -64,18 +67,21 @@ def cmd_track(args) -> int:
     from hexbot.errors import HexbotError
     from hexbot.vision.plot import plot_track
     from hexbot.vision.tracker import TrackerConfig, track
-    from hexbot.vision.velocity import VelocityWindow
+    from hexbot.vision.velocity import DEFAULT_MAX_SPEED, VelocityWindow
 
     for option, path in (("--out", args.out), ("--plot", args.plot), ("--log", args.log)):
         check_parent(option, path)
     if not args.window > 0:
         raise HexbotError(f"--window {args.window}: must be positive")
+    max_speed = DEFAULT_MAX_SPEED if args.max_speed is None else args.max_speed
+    if not max_speed > 0:
+        raise HexbotError(f"--max-speed {max_speed}: must be positive (m/s)")
     calibration = load_calibration(args.camera)
     config = TrackerConfig(args.tag_id, args.tag_size, args.tag_height, args.floor_tag_id, args.floor_tag_size)
     with open_source(args.source, fps=args.fps) as source:
         if source.is_live:
             print("tracking; Ctrl-C to stop", file=sys.stderr)
-        result = track(source, calibration, config, VelocityWindow(width=args.window),
+        result = track(source, calibration, config, VelocityWindow(width=args.window, max_speed=max_speed),
                        progress=_print_progress if source.is_live else None)
     if args.out:
         result.write_csv(args.out)

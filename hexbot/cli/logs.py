@@ -92,7 +92,7 @@ def _report_track(log, as_json: bool) -> int:
     if as_json:
         print(json.dumps(summary, indent=2))
         return EXIT_OK
-    fields = {**summary, "gaps": [Gap(g["start"], g["end"], g["frames"]) for g in summary["gaps"]]}
+    fields = {**summary, "gaps": [Gap(g["start"], g["end"], g["frames"], g.get("jump")) for g in summary["gaps"]]}
     print("\n".join(TrialSummary(**fields).lines()))
     _print_contents(log)
     return EXIT_OK
