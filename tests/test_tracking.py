@@ -12,7 +12,7 @@ import pytest
 
 from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.errors import HexbotError
-from hexbot.vision.sources import ImageFolderSource
+from hexbot.vision.sources import ImageFolderSource, open_source
 from hexbot.vision.synthetic import (CameraMount, FloorTag, Imaging, StraightLine, SyntheticCamera, TagOnRobot,
                                      Waypoints, read_truth)
 from hexbot.cli.camera import add_track_arguments
@@ -20,7 +20,7 @@ from hexbot.vision.detection import TagDetector, refine_corners
 from hexbot.vision.pose import AmbiguityResolver, PoseCandidate, pose_candidates
 from hexbot.vision.tracker import Observation, TrackerConfig, track
 from hexbot.vision.trial import CSV_FIELDS, find_gaps
-from hexbot.vision.velocity import VelocityWindow, window_velocities
+from hexbot.vision.velocity import DEFAULT_MAX_SPEED, VelocityWindow, window_velocities
 
 # 640x480 keeps the tests fast; with f = 1000 px the 80 mm tag at ~1.4 m spans ~57 px, as on the
 # benchmark's 1280x720 camera. The view is ~0.9 m wide where the robot walks.
@@ -173,16 +173,26 @@ def test_the_window_finds_the_tag_on_every_frame_after_the_first(walk):
     assert result.search.full_frame_searches == 1
 
 
-def test_full_frame_fallback_finds_a_tag_that_jumped_out_of_the_window():
-    # The robot is lifted and put down 0.3 m away between two frames.
+@pytest.fixture(scope="module")
+def jump_video(tmp_path_factory):
+    # A standing robot is lifted and put down 0.3 m away between two frames (filmed losslessly).
+    folder = tmp_path_factory.mktemp("jump")
     path = Waypoints([(0.0, -0.2, 0.0, 0.0), (1.0, -0.2, 0.0, 0.0), (1.001, 0.1, 0.0, 0.0), (2.0, 0.1, 0.0, 0.0)])
-    camera = walking_camera(duration=2.0, pose_source=path)
-    result = track(camera, CALIBRATION, TrackerConfig(TAG.tag_id, TAG.size, TAG.height))
-    first_after = next(o for o in result.observations if o.t > 1.001)
+    walking_camera(duration=2.0, pose_source=path).write_video(folder / "jump.avi")
+    CALIBRATION.save(folder / "camera.yaml")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def jumped(jump_video):
+    with open_source(str(jump_video / "jump.avi")) as source:
+        return track(source, CALIBRATION, TrackerConfig(TAG.tag_id, TAG.size, TAG.height))
+
+
+def test_full_frame_fallback_finds_a_tag_that_jumped_out_of_the_window(jumped):
+    first_after = next(o for o in jumped.observations if o.t > 1.001)
     assert first_after.detected and first_after.searched_roi and first_after.fell_back
-    assert result.summary.detection_rate == 1.0
-    # And no speed is made of the jump: no window holds both sides of it with any weight...
-    assert all(r.speed < 0.5 or math.isnan(r.speed) for r in result.rows if abs(r.t - 1.0) > 0.3)
+    assert jumped.summary.detection_rate == 1.0
 
 
 def test_the_synthetic_camera_hides_the_robot_when_told_and_records_the_truth(tmp_path):
@@ -235,7 +245,7 @@ def test_gaps_count_the_frames_lost_including_the_trial_start_and_end():
         return o
 
     seen = [False] * 5 + [True] * 20 + [False] * 10 + [True] * 20 + [False] * 2
-    gaps = find_gaps([obs(i, s) for i, s in enumerate(seen)], max_gap=0.1)
+    gaps = find_gaps([obs(i, s) for i, s in enumerate(seen)], VelocityWindow(max_gap=0.1))
     assert [(g.frames, round(g.start * 30), round(g.end * 30)) for g in gaps] == [(5, 0, 5), (10, 24, 35)]
 
 
@@ -261,6 +271,20 @@ def test_a_robot_that_leaves_the_view_and_comes_back_gets_a_gap_not_a_velocity()
     speeds = [r.speed for r in result.rows if not math.isnan(r.speed)]
     assert speeds and min(speeds) > 0.5
     assert any("gap" in line for line in s.lines())
+
+
+def test_a_standing_tag_whose_detection_jumps_gets_a_gap_not_a_speed(jumped):
+    # Every frame has the tag, on one side of the jump or the other: standing still, both.
+    speeds = np.array([r.speed for r in jumped.rows if not math.isnan(r.speed)])
+    assert speeds.size > 0.75 * len(jumped.rows)
+    assert speeds.max() < 0.01  # 0.90 m/s next to the jump when windows took it in, a mean of 0.16 m/s
+    s = jumped.summary
+    (gap,) = s.gaps
+    assert gap.frames == 0 and gap.start == pytest.approx(1.0) and gap.end == pytest.approx(1.0 + 1 / 30)
+    assert gap.jump == pytest.approx(0.3, abs=0.003)
+    # Nor a walk: the robot was put there.
+    assert s.distance < 0.002 and s.velocity < 0.002
+    assert any("jumped 0.300 m" in line for line in s.lines())
 
 
 def test_heavy_motion_blur_is_reported_as_a_gap_not_a_made_up_speed():
@@ -321,14 +345,29 @@ def test_track_command_text_summary(video, capsys):
     assert "60/60 frames with the tag" in text and "pnp mode" in text and "speed 0.15" in text
 
 
+def test_track_command_takes_the_robots_top_speed(jump_video, jumped, capsys):
+    # The lifted robot's 0.3 m in a frame is 9 m/s: a gap by default (`jumped`), but a (made-up)
+    # walk for a robot said to do 10 m/s.
+    assert len(jumped.summary.gaps) == 1
+    _run_track(["--source", str(jump_video / "jump.avi"), "--camera", str(jump_video / "camera.yaml"), "--tag-id", "5",
+                "--tag-size", "0.08", "--tag-height", "0.12", "--json", "--max-speed", "10"])
+    fast = json.loads(capsys.readouterr().out)
+    assert fast["gaps"] == [] and fast["mean_speed"] > 0.1
+    parser = argparse.ArgumentParser()
+    add_track_arguments(parser)
+    (option,) = [a for a in parser._actions if a.dest == "max_speed"]
+    assert f"default: {DEFAULT_MAX_SPEED}," in option.help  # the help says what the tracker takes
+
+
 @pytest.mark.parametrize("case, expected", [
     ("no calibration", "no camera calibration at"),
     ("unreadable video", "cannot read"),
     ("wrong tag", "tag 6 was seen in 0 frame(s)"),
     ("wrong resolution", "calibrated at 320x240"),
+    ("no top speed", "--max-speed 0.0: must be positive"),
 ])
 def test_track_command_errors_are_one_line(video, tmp_path, case, expected):
-    source, camera, tag = video / "walk.avi", video / "camera.yaml", "5"
+    source, camera, tag, more = video / "walk.avi", video / "camera.yaml", "5", []
     if case == "no calibration":
         camera = tmp_path / "missing.yaml"
     elif case == "unreadable video":
@@ -336,11 +375,13 @@ def test_track_command_errors_are_one_line(video, tmp_path, case, expected):
         source.write_bytes(b"this is not a video")
     elif case == "wrong tag":
         tag = "6"
+    elif case == "no top speed":
+        more = ["--max-speed", "0"]
     else:
         camera = tmp_path / "small.yaml"
         CameraCalibration.ideal(320, 240, 400.0).save(camera)
     with pytest.raises(HexbotError) as e:
-        _run_track(["--source", str(source), "--camera", str(camera), "--tag-id", tag, "--tag-size", "0.08"])
+        _run_track(["--source", str(source), "--camera", str(camera), "--tag-id", tag, "--tag-size", "0.08", *more])
     assert expected in str(e.value) and "\n" not in str(e.value)
 
 
