@@ -44,8 +44,9 @@ class VelocityWindow:
     max_gap: float = 0.1
     max_speed: float = DEFAULT_MAX_SPEED
     # Two detections of a still tag differ by their position errors: under 1 mm on the synthetic
-    # frames of tools/tracking.py, a few mm on a real camera. Capture times jitter by a few ms,
-    # so the speed term alone would take that noise for a jump between two close frames.
+    # frames of tools/tracking.py, more on a real camera (not measured yet; 20 mm leaves room).
+    # Capture times jitter, so two frames may be stamped closer than the frame interval, and the
+    # speed term alone would take that noise for a jump.
     position_noise: float = 0.02
 
     def __post_init__(self):
