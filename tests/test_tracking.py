@@ -285,6 +285,8 @@ def test_a_standing_tag_whose_detection_jumps_gets_a_gap_not_a_speed(jumped):
     # Nor a walk: the robot was put there.
     assert s.distance < 0.002 and s.velocity < 0.002
     assert any("jumped 0.300 m" in line for line in s.lines())
+    # A direction of a displacement within the noise would be the noise's.
+    assert s.heading is None and any("no heading" in line for line in s.lines())
 
 
 def test_heavy_motion_blur_is_reported_as_a_gap_not_a_made_up_speed():

@@ -71,7 +71,8 @@ class TrialSummary:
     and heading from the first to the last position seen, less every jump (the gaps with a
     `jump`: the robot did not walk those); `lateral_drift` is the end's offset to the left (+)
     of the line the robot faced at the start; `yaw_change` its turn (rad).
-    Any of the walking figures is None when the tag was not seen enough to give it.
+    Any of the walking figures is None when the tag was not seen enough to give it, and the
+    heading also when the distance is within the detections' noise (`position_noise`).
     """
 
     mode: str  # "floor" or "pnp"
@@ -112,7 +113,9 @@ class TrialSummary:
             if self.velocity is not None:
                 out.append(f"velocity {self.velocity:.4f} m/s (distance over the time from the first to the last "
                            "position seen)")
-            out.append(f"distance {self.distance:.4f} m, heading {math.degrees(self.heading):.1f} deg, "
+            heading = (f"heading {math.degrees(self.heading):.1f} deg" if self.heading is not None
+                       else "no heading (it moved less than the detections' noise)")
+            out.append(f"distance {self.distance:.4f} m, {heading}, "
                        f"lateral drift {self.lateral_drift * 1000:+.1f} mm, "
                        f"turned {math.degrees(self.yaw_change):+.1f} deg")
         if self.rejected:
@@ -204,7 +207,9 @@ def summarize(observations: Sequence[Observation], rows: Sequence[TrackRow], mod
     if len(seen) >= 2:
         first, last = seen[0], seen[-1]
         dx, dy = _walked(seen, window)
-        distance, heading = math.hypot(dx, dy), math.atan2(dy, dx)
+        distance = math.hypot(dx, dy)
+        # Within the detection noise the direction of the displacement is the noise's: none.
+        heading = math.atan2(dy, dx) if distance > window.position_noise else None
         velocity = distance / (last.t - first.t) if last.t > first.t else None
         facing = _initial_yaw(seen, window.width)
         drift = -dx * math.sin(facing) + dy * math.cos(facing)
