@@ -9,6 +9,7 @@ import sys
 
 from hexbot.drivers import ax12
 from hexbot.robot import load_robot
+from waiting import read_line
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
 MOUNTING = "1:+12,5:-7,16:+30"  # horns off by these ticks; directions as the file says
@@ -29,7 +30,7 @@ def test_calibrate_check_setup_check_then_walk(tmp_path):
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     mine = tmp_path / "mine.toml"
     try:
-        port = emulator.stdout.readline().strip()
+        port = read_line(emulator.stdout, "the emulator's port").strip()
         calibrated = hexbot("calibrate", "--port", port, "--out", str(mine), "--yes")
         assert calibrated.returncode == 0, calibrated.stderr
         assert calibrated.stdout.count("unchanged") == 15
