@@ -46,6 +46,7 @@ class RunSpec:
     # The fake robot's own knobs (see `hexbot emulate servos --help`).
     faults: tuple[str, ...] = ()
     wire_time: bool = False
+    adapter_latency: float = 0.0  # s: the emulated USB adapter's latency timer (0: no adapter; fake only)
     mounting: str | None = None
     video: Path | None = None  # film the walk into this file afterwards (fake and sim)
     camera: Path | None = None  # the video's camera intrinsics
@@ -105,8 +106,8 @@ class HardwareBackend:
     def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
         if not spec.port:
             raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
-        if spec.faults or spec.wire_time or spec.mounting:
-            raise HexbotError("--fault, --wire-time and --mounting apply to --backend fake only")
+        if spec.faults or spec.wire_time or spec.mounting or spec.adapter_latency:
+            raise HexbotError("--fault, --wire-time, --adapter-latency and --mounting apply to --backend fake only")
         if spec.video or spec.camera:
             raise HexbotError("--video films the fake or simulated robot: it needs --backend fake or sim "
                               "(film a real robot with a camera and 'hexbot track')")
@@ -166,6 +167,8 @@ class FakeBackend:
         servo_args = [f"--fault={fault}" for fault in spec.faults]
         if spec.wire_time:
             servo_args.append("--wire-time")
+        if spec.adapter_latency:
+            servo_args.append(f"--adapter-latency={1e3 * spec.adapter_latency:g}")
         if spec.robot:
             servo_args += ["--robot", str(spec.robot)]
         if self.video:
@@ -177,7 +180,10 @@ class FakeBackend:
         imu_args = ["--baudrate", str(spec.imu_baudrate), "--rate", str(spec.imu_rate),
                     "--sway", f"{1.0 / self.gait.period:.4f}"]
         imu = stack.enter_context(EmulatorProcess("imu", imu_args))
-        return Ports(servos.device, imu.device, FAKE_IMU_BODY)
+        # A reply held by the emulated adapter is late by up to its latency timer, as on the robot:
+        # the bus waits that long on top of its own timeout before it counts a reply lost.
+        timeout = _bus_timeout() + spec.adapter_latency if spec.adapter_latency else None
+        return Ports(servos.device, imu.device, FAKE_IMU_BODY, servo_timeout=timeout)
 
     def on_phase(self, phase: str) -> None:
         if self.video:
@@ -189,6 +195,15 @@ class FakeBackend:
             return AfterRun()
         film, lines = self.video.render()
         return AfterRun(lines, film)
+
+
+def _bus_timeout() -> float:
+    """The servo bus's own reply timeout (s), as Ax12Bus defaults it."""
+    import inspect
+
+    from hexbot.drivers.dynamixel import Ax12Bus
+
+    return inspect.signature(Ax12Bus).parameters["timeout"].default
 
 
 SIM_IMU_BODY = "simulated: the MuJoCo trunk's own motion, with the MTi-30's noise figures"
@@ -209,6 +224,9 @@ class SimBackend:
         from hexbot.sim import import_mujoco
 
         _check_emulated(spec)
+        if spec.adapter_latency:
+            raise HexbotError("--adapter-latency emulates a USB adapter before the fake robot's servos: "
+                              "it needs --backend fake")
         import_mujoco()  # a missing sim extra is one line, before anything starts
         if robot.mass is None:
             raise HexbotError(f"{robot.source}: --backend sim needs the robot's masses: add a [mass] section "
@@ -366,7 +384,7 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
                 listener(phase)
 
         runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate), clock=ports.clock,
-                          on_phase=tell_phase, on_tick=log.put if log else None)
+                          on_phase=tell_phase, on_tick=log.put if log else None, warn=warn)
         with stop_on_signals(runtime):
             report = runtime.run(spec.duration, gait_name=spec.gait)
         if stability:

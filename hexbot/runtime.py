@@ -1,14 +1,18 @@
 """The gait runtime: a fixed-rate loop that takes a gait to the servos, safely.
 
 Each tick: gait -> joint targets -> safety (clamp to limits, cap joint speed) -> the hardware
-boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick).
+boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick,
+as many reads as fit the bus's share of the period: `bus_share` of it, less the tick's own work
+as measured).
 The runtime speaks joint angles and SI units only; what a servo register or a serial port is, the
 hardware implementation knows.
 
-A run has three phases. start: read the present pose, enable torque, ramp to the gait's first
-pose. gait: step the gait for the requested duration. stop: ramp to the rest pose (sitting on the
-belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a persistent servo fault ends the
-start or gait phase early; the stop phase always runs, and torque is disabled on every exit path.
+A run has three phases. start: read the present pose, time the feedback reads (servos that
+cannot be read within the silence bound stop the run here, before any torque), enable torque,
+ramp to the gait's first pose. gait: step the gait for the requested duration. stop: ramp to the
+rest pose (sitting on the belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a
+persistent servo fault ends the start or gait phase early; the stop phase always runs, and torque
+is disabled on every exit path.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import numpy as np
 
 from hexbot.errors import HexbotError
 from hexbot.gaits import Gait
-from hexbot.hardware import Hardware, JointRead
+from hexbot.hardware import BusBudget, DurationEstimate, Hardware, JointRead
 from hexbot.robot import Robot
 from hexbot.safety import SafetyFilter
 
@@ -112,6 +116,11 @@ class RuntimeConfig:
     silence_timeout: float = 0.5  # s without a clean reply from a servo before the run stops
     ramp_speed: float = 1.0  # rad/s of the largest joint move in the start and stop ramps
     min_ramp: float = 1.0  # s, the shortest start or stop ramp
+    # The share of the period a tick may spend on its own work and the bus together; the rest is
+    # the margin for a late wake-up, a read slower than its estimate and one lost reply (the bus
+    # waits 4 ms for it, plus an adapter's latency). The bus gets what the tick's own work (gait,
+    # safety, observers), as measured, leaves of it.
+    bus_share: float = 0.5
 
 
 def ramp(start: np.ndarray, end: np.ndarray, config: RuntimeConfig) -> Callable[[float], np.ndarray | None]:
@@ -138,6 +147,17 @@ class FaultRecord:
     first_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class FeedbackAge:
+    """How old one servo's last good reading was at the end of each tick (s): when it was read
+    that tick, 0; the oldest reading the silence bound is measured against."""
+
+    servo: int
+    joint: str
+    p50_s: float
+    p99_s: float
+
+
 @dataclass
 class RunReport:
     """What a run did, for the JSON report and the one-line summary."""
@@ -152,6 +172,9 @@ class RunReport:
     tick_jitter_ms: dict[str, float] = field(default_factory=lambda: percentiles_ms([]))  # zeros until it ticks
     bus_cycle_ms: dict[str, float] = field(default_factory=lambda: percentiles_ms([]))
     clamped_ticks: int = 0
+    reads_per_s: float = 0.0  # feedback reads attempted per second of driven ticks
+    feedback_age: list[FeedbackAge] = field(default_factory=list)  # each servo's, canonical order
+    warnings: list[str] = field(default_factory=list)  # said at start, before torque came on
     faults: list[FaultRecord] = field(default_factory=list)
     max_temperature_c: float | None = None  # hottest servo seen in the feedback reads
     min_voltage_v: float | None = None  # lowest supply voltage seen
@@ -162,6 +185,10 @@ class RunReport:
     wall_s: float = 0.0  # the whole run, ramps and torque off included
     cpu_s: float = 0.0  # CPU time of this process (the fake backend's emulator not included)
     peak_rss_mb: float = 0.0
+
+    def __post_init__(self):
+        # Rebuilt from its JSON (hexbot report), the records come back as dicts.
+        self.feedback_age = [FeedbackAge(**age) if isinstance(age, dict) else age for age in self.feedback_age]
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -174,8 +201,12 @@ class RunReport:
         """
         j, b = self.tick_jitter_ms, self.bus_cycle_ms
         faults = f", {sum(f.count for f in self.faults)} faults" if self.faults else ""
+        reads = ""
+        if self.feedback_age:  # the oldest servo's: the one the silence bound is closest to
+            oldest = max(age.p99_s for age in self.feedback_age)
+            reads = f", {self.reads_per_s:.0f} reads/s, feedback age p99 {oldest:.3f} s"
         line = (f"{self.ended}: {self.ticks} ticks at {self.rate_hz:g} Hz, {self.missed_deadlines} missed deadlines, "
-                f"jitter p99 {j['p99']:.3f} ms, bus p99 {b['p99']:.3f} ms{faults}")
+                f"jitter p99 {j['p99']:.3f} ms, bus p99 {b['p99']:.3f} ms{reads}{faults}")
         if not end_known:
             return f"{line}; CPU time and torque off: not in the log"
         torque = "torque off" if self.torque_off else (
@@ -209,6 +240,22 @@ class ServoHealth:
         self.records: dict[tuple[int, str], FaultRecord] = {}
         self.max_temperature: float | None = None
         self.min_voltage: float | None = None
+        self._column = {sid: i for i, sid in enumerate(robot.servo_ids)}
+        self.last_good = np.full(len(self._column), now)  # clock time of each servo's last reading
+        self.ages: list[np.ndarray] = []  # one row a tick: now - last_good, canonical servo order
+        self.reads = 0
+
+    def tick_done(self, now: float) -> None:
+        """A tick has taken its reads: note how old each servo's latest reading is now."""
+        self.ages.append(now - self.last_good)
+
+    def feedback_age(self) -> list[FeedbackAge]:
+        """p50 and p99 of each servo's feedback age over the ticks, canonical order."""
+        if not self.ages:
+            return []
+        p50, p99 = np.percentile(np.array(self.ages), [50, 99], axis=0)
+        return [FeedbackAge(sid, self.robot.joint_for_servo(sid).name, round(float(p50[i]), 4),
+                            round(float(p99[i]), 4)) for sid, i in self._column.items()]
 
     def record(self, servo_id: int, kind: str, t: float) -> None:
         key = (servo_id, kind)
@@ -219,9 +266,11 @@ class ServoHealth:
         self.last_kind[servo_id] = kind
 
     def observe(self, read: JointRead, t: float, now: float) -> None:
+        self.reads += 1
         if read.feedback is None:
             self.record(read.servo_id, read.failure, t)
             return
+        self.last_good[self._column[read.servo_id]] = now
         feedback, first = read.feedback, self.max_temperature is None
         self.max_temperature = feedback.temperature if first else max(self.max_temperature, feedback.temperature)
         self.min_voltage = feedback.voltage if first else min(self.min_voltage, feedback.voltage)
@@ -248,7 +297,8 @@ class Runtime:
     def __init__(self, robot: Robot, gait: Gait, hardware: Hardware, config: RuntimeConfig = RuntimeConfig(),
                  clock: Clock | None = None, rest_pose: np.ndarray | None = None,
                  on_phase: Callable[[str], None] | None = None,
-                 on_tick: Callable[[TickRecord], None] | None = None):
+                 on_tick: Callable[[TickRecord], None] | None = None,
+                 warn: Callable[[str], None] | None = None):
         self.robot = robot
         self.gait = gait
         self.hardware = hardware
@@ -260,6 +310,8 @@ class Runtime:
         # Called with every wake-up's TickRecord, after the tick's bus work: it must return at
         # once (the telemetry log batches records and never waits on its pipe).
         self.on_tick = on_tick
+        self.warn = warn  # hears, at start, what the user should change (e.g. a slow adapter)
+        self.work_time = DurationEstimate()  # a tick's own work besides the bus, on self.clock
         self.stop_reason: str | None = None
         self.stopped_on_fault = False
         self.safety = SafetyFilter.for_robot(robot, self.period)
@@ -280,6 +332,10 @@ class Runtime:
         report = RunReport(gait=gait_name, rate_hz=self.config.rate, duration_s=duration)
         cpu0, wall0 = time.process_time(), time.perf_counter()
         present = self.hardware.read_pose()
+        report.warnings = self._check_reads()
+        for warning in report.warnings:
+            if self.warn is not None:
+                self.warn(warning)
         # Reader threads share this process (the IMU's): when the loop wakes, it would wait up
         # to the interpreter's switch interval (5 ms) for the GIL. 0.5 ms keeps jitter low.
         switch_interval = sys.getswitchinterval()
@@ -307,6 +363,32 @@ class Runtime:
             report.peak_rss_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         return report
 
+    def _check_reads(self) -> list[str]:
+        """Time the feedback reads before torque comes on, and tell whether each servo will be
+        read often enough for the silence bound: raises HexbotError when it cannot be, returns
+        the warnings (a bound one lost reply would break, a slow bus and what to change)."""
+        plan = self.hardware.plan_reads(self._budget())
+        revisit, bound = plan.revisit_s(self.period), self.config.silence_timeout
+        timed = f"a read takes {1e3 * plan.read_s:.1f} ms, " if plan.read_s is not None else ""
+        pace = (f"{timed}{plan.reads_per_tick} of {plan.servos} servos are read a tick at {self.config.rate:g} Hz, "
+                f"so each is read every {revisit:.2f} s")
+        fix = plan.advice or "read faster (the servos' return delay 0, the adapter's latency timer 1 ms)"
+        if revisit > bound:
+            raise HexbotError(f"cannot start: {pace}, longer than the {bound:g} s a servo may stay silent; {fix}")
+        warnings, unheard = [], plan.unheard_after_a_loss_s(self.period)
+        if unheard > bound:
+            warnings.append(f"{pace}: one lost reply leaves a servo unheard for {unheard:.2f} s, more than the "
+                            f"{bound:g} s silence bound, and stops the run; {fix}")
+        elif plan.advice:
+            warnings.append(plan.advice)
+        return warnings
+
+    def _budget(self) -> BusBudget:
+        """The bus's share of the next tick: bus_share of the period, less the tick's own work
+        (its typical time: a tick preempted now and then is what the rest of the period is for)."""
+        work = self.work_time.mean or 0.0
+        return BusBudget(self.config.bus_share * self.period - work, self.clock.now)
+
     def _run_phases(self, present: np.ndarray, duration: float, report: RunReport) -> None:
         loop = RateLoop(self.period, self.clock)
         health = ServoHealth(self.robot, self.config.silence_timeout, self.clock.now())
@@ -329,6 +411,9 @@ class Runtime:
             report.tick_jitter_ms = percentiles_ms(loop.jitter)
             report.bus_cycle_ms = percentiles_ms(self.bus_times)
             report.clamped_ticks = self.safety.clamped_ticks
+            report.feedback_age = health.feedback_age()
+            ticked = report.start_ticks + report.ticks + report.stop_ticks
+            report.reads_per_s = round(health.reads / (ticked * self.period), 1) if ticked else 0.0
             report.faults = list(health.records.values())
             report.max_temperature_c = health.max_temperature
             report.min_voltage_v = health.min_voltage
@@ -351,16 +436,20 @@ class Runtime:
         while not (stoppable and self.stop_reason is not None):
             missed = loop.missed
             t = loop.wait()
+            awake = self.clock.now()
             woke = TickRecord(phase, loop.k, t, loop.t0 + t, loop.jitter[-1], loop.missed - missed)
             target = motion(t - t_begin)
             if target is None:
                 self._observe(woke)
                 break
-            self._observe(self._tick(target, woke, health))
+            record = self._tick(target, woke, health)
+            self._observe(record)
             ticks += 1
-            fault = health.persistent_fault(self.clock.now()) if stoppable else None
+            now = self.clock.now()
+            fault = health.persistent_fault(now) if stoppable else None
             if fault:
                 self.request_stop(f"fault: {fault}", fault=True)
+            self.work_time.add(now - awake - record.bus)
         return ticks
 
     def _observe(self, record: TickRecord) -> None:
@@ -371,11 +460,13 @@ class Runtime:
         """Send the goals and take this tick's feedback; returns what was done."""
         clamped = self.safety.clamped_ticks
         command = self.safety(target)
+        budget = self._budget()
         begin = self.clock.now()
-        reads = tuple(self.hardware.cycle(command))
+        reads = tuple(self.hardware.cycle(command, budget))
         end = self.clock.now()
         for read in reads:
             health.observe(read, woke.time, end)
+        health.tick_done(end)
         self.bus_times.append(end - begin)
         return replace(woke, command=command, clamped=self.safety.clamped_ticks > clamped, bus=end - begin,
                        reads=reads)

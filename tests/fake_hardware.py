@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from hexbot.errors import BusError, HexbotError
-from hexbot.hardware import JointFeedback, JointRead
+from hexbot.hardware import BusBudget, JointFeedback, JointRead, ReadPlan
 from hexbot.robot import Robot
 
 
@@ -39,7 +39,8 @@ class FakeHardware:
     calls: ("pose",), ("speed_cap", rad/s), ("torque_on", hold pose), ("cycle", goals),
     ("read", servo id) for each feedback read of a cycle, ("torque_off",).
     A cycle costs `cost` seconds of the clock and reads `reads_per_tick` servos round robin, as
-    the AX-12A boundary does. Faults: `fail(servo, kind, at)` makes a servo "silent" or flag an
+    the AX-12A boundary does, whatever its budget (`budgets` keeps each cycle's); plan_reads()
+    tells that count, with `read_time` and `advice` as its figures. Faults: `fail(servo, kind, at)` makes a servo "silent" or flag an
     alarm (e.g. "overload") from clock time `at`; `lose_bus_after` makes every cycle from then on
     raise BusError; `refuse` is raised by set_speed_cap (a servo failing as torque comes on).
     """
@@ -57,6 +58,10 @@ class FakeHardware:
         self.faults: dict[int, tuple[str, float]] = {}
         self.lose_bus_after: float | None = None
         self.refuse: Exception | None = None
+        self.read_time: float | None = None
+        self.advice: str | None = None
+        self.budgets: list[float] = []
+        self.planned = 0  # plan_reads() calls
         self._next_read = 0
 
     def fail(self, servo_id: int, kind: str, at: float = -math.inf) -> None:
@@ -85,7 +90,13 @@ class FakeHardware:
         self.position = np.array(hold, dtype=float)
         self.torque = dict.fromkeys(self.ids, True)
 
-    def cycle(self, goals: np.ndarray) -> list[JointRead]:
+    def plan_reads(self, budget: BusBudget) -> ReadPlan:
+        self.planned += 1
+        return ReadPlan(len(self.ids), min(self.reads_per_tick, len(self.ids)), self.read_time, self.advice)
+
+    def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
+        if budget is not None:
+            self.budgets.append(budget.seconds)
         if self.lose_bus_after is not None and self.clock.now() > self.lose_bus_after:
             raise BusError("the serial port went away")
         self.clock.spend(self.cost)

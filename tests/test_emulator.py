@@ -25,6 +25,7 @@ from hexbot.fakes.process import EmulatorProcess
 from hexbot.cli.emulate import parse_ids
 from hexbot.fakes.servos.faults import FAULT_FORMS, FaultKind, ScheduledFault, parse_fault
 from hexbot.fakes.servos.server import ServoEmulator
+from hexbot.fakes.servos.timing import LatencyTimer, Outgoing
 from hexbot.robot import load_robot
 
 ROBOT_IDS = load_robot().servo_ids
@@ -425,6 +426,49 @@ def test_in_wire_time_a_read_takes_at_least_its_time_on_a_1_mbps_bus(make_bus):
     bus.sync_write("goal_position", {servo_id: 600 for servo_id in ROBOT_IDS})
     assert bus.sdk.read2ByteTxRx(bus.port, 1, A["goal_position"]) == (600, COMM_SUCCESS, 0)
     assert time.perf_counter() - start >= sync_write_time + read_time
+
+
+# --- A USB-serial adapter's latency timer ------------------------------------------------------
+
+
+def test_an_adapter_holds_a_short_reply_until_its_latency_timer_next_runs_out():
+    byte = ax12.SECONDS_PER_BYTE_AT_1MBPS
+    timer = LatencyTimer(0.016, start=0.0)
+    # The timer ticks every 16 ms from its last transfer, empty ones included: a reply whose last
+    # byte arrives at 20 ms goes at 32 ms, the next one (at 40 ms) at 48 ms.
+    assert timer.deliver(STATUS_1_OK, last_byte_at=0.020) == [Outgoing(pytest.approx(0.032), STATUS_1_OK)]
+    assert timer.deliver(STATUS_1_OK, last_byte_at=0.040)[0].due == pytest.approx(0.048)
+    # A byte that arrives just as the timer runs out goes with that transfer.
+    assert timer.deliver(b"\x01", last_byte_at=0.064)[0].due == pytest.approx(0.064)
+    # Whole by the latency after its last byte, however the phase falls (a reply the timer cuts
+    # in two, as at 80 ms here, comes in two transfers).
+    for last_byte_at in (0.0641, 0.07, 0.0799, 0.08 + 5 * byte):
+        packets = LatencyTimer(0.016, start=0.064).deliver(STATUS_1_OK, last_byte_at)
+        assert b"".join(p.data for p in packets) == STATUS_1_OK
+        assert last_byte_at <= packets[-1].due <= last_byte_at + 0.016 + 1e-12
+
+
+def test_an_adapter_sends_a_full_62_byte_buffer_at_once_and_holds_the_rest():
+    byte = ax12.SECONDS_PER_BYTE_AT_1MBPS
+    data = bytes(range(100))
+    last_byte_at = 0.010 + 99 * byte  # the first byte at 10 ms
+    packets = LatencyTimer(0.016, start=0.0).deliver(data, last_byte_at)
+    assert [p.data for p in packets] == [data[:62], data[62:]]
+    assert packets[0].due == pytest.approx(0.010 + 61 * byte)  # as its 62nd byte arrived
+    assert packets[1].due == pytest.approx(packets[0].due + 0.016)  # the timer restarted then
+
+
+def test_behind_an_adapter_the_emulator_answers_the_same_values(make_bus):
+    bus = make_bus(adapter_latency=0.004)
+    assert bus.sdk.read2ByteTxRx(bus.port, 1, A["present_position"]) == (512, COMM_SUCCESS, 0)
+    bus.sync_write("goal_position", {servo_id: 600 for servo_id in ROBOT_IDS})
+    assert [bus.sdk.read2ByteTxRx(bus.port, i, A["goal_position"]) for i in (1, 18)] == [(600, COMM_SUCCESS, 0)] * 2
+    assert bus.ping(7) == (COMM_SUCCESS, 0)
+
+
+def test_a_negative_adapter_latency_is_refused():
+    with pytest.raises(ValueError, match="adapter_latency"):
+        ServoEmulator([1], adapter_latency=-0.001)
 
 
 # --- Plant ------------------------------------------------------------------------------------

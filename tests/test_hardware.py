@@ -16,7 +16,8 @@ from hexbot.errors import BusError, HexbotError, ServoTimeout
 from hexbot.fakes.plant import KinematicPlant
 from hexbot.fakes.servos.server import ServoEmulator
 from hexbot.hardware import ALARMS
-from hexbot.hardware.ax12_joints import TORQUE_OFF_ROUNDS, Ax12Joints
+from hexbot.hardware import BusBudget
+from hexbot.hardware.ax12_joints import FIXED_READS_PER_TICK, TORQUE_OFF_ROUNDS, Ax12Joints
 from hexbot.hardware.joint_map import JointMap
 from hexbot.robot import load_robot
 
@@ -68,7 +69,7 @@ def test_torque_comes_on_holding_the_given_pose_at_the_capped_speed(bus, emulato
 
 
 def test_a_cycle_sends_every_goal_and_reads_a_round_robin_share_in_joint_terms(bus, emulator):
-    joints = Ax12Joints(ROBOT, bus, reads_per_tick=6)
+    joints = Ax12Joints(ROBOT, bus, fixed_reads=6)
     goals = STAND - 0.02
     reads = [joints.cycle(goals) for _ in range(4)]
     for i, servo_id in enumerate(IDS):
@@ -88,10 +89,85 @@ def test_failed_reads_and_alarms_are_named_not_raised(bus, emulator):
     emulator.faults.silent.add(IDS[0])
     emulator.faults.corrupt.add(IDS[1])
     emulator.faults.errors[IDS[2]] = {"overheating"}
-    reads = Ax12Joints(ROBOT, bus, reads_per_tick=3).cycle(STAND)
+    reads = Ax12Joints(ROBOT, bus, fixed_reads=3).cycle(STAND)
     assert [(r.servo_id, r.feedback, r.failure) for r in reads[:2]] == [(IDS[0], None, "silent"),
                                                                         (IDS[1], None, "corrupt")]
     assert reads[2].failure is None and reads[2].alarms == ("overheating",)
+
+
+def test_a_servo_whose_reply_was_lost_is_asked_first_in_the_next_cycle_once(bus, emulator):
+    joints = Ax12Joints(ROBOT, bus, fixed_reads=3)
+    emulator.faults.silent.add(IDS[0])
+    order = [[(r.servo_id, r.failure) for r in joints.cycle(STAND)] for _ in range(3)]
+    assert order == [[(IDS[0], "silent"), (IDS[1], None), (IDS[2], None)],
+                     [(IDS[0], "silent"), (IDS[3], None), (IDS[4], None)],  # asked again, once
+                     [(IDS[5], None), (IDS[6], None), (IDS[7], None)]]  # then on in turn
+    emulator.faults.silent.clear()
+    joints.cycle(STAND)  # servos 9, 10, 11
+    emulator.faults.silent.add(IDS[11])
+    joints.cycle(STAND)  # 12 is lost...
+    emulator.faults.silent.clear()
+    assert [r.servo_id for r in joints.cycle(STAND)] == [IDS[11], IDS[14], IDS[15]]  # ...and heard a tick later
+
+
+class TimedBus:
+    """The real bus, each feedback read costing `read_cost` s of a clock that moves only then."""
+
+    def __init__(self, bus, read_cost: float):
+        self.bus, self.read_cost, self.t = bus, read_cost, 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def read_feedback(self, servo_id, retries=None):
+        self.t += self.read_cost
+        return self.bus.read_feedback(servo_id, retries)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+def test_a_cycle_reads_as_many_servos_as_fit_its_budget_round_robin(bus):
+    timed = TimedBus(bus, read_cost=0.001)
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.0095, timed.now)
+    plan = joints.plan_reads(budget)  # one read of each servo, timed
+    assert (plan.reads_per_tick, plan.read_s, plan.advice) == (9, pytest.approx(0.001), None)
+    ticks = []
+    for _ in range(3):
+        begin = timed.now()
+        ticks.append([r.servo_id for r in joints.cycle(STAND, budget)])
+        assert timed.now() - begin <= budget.seconds  # the reads stayed within the budget
+    assert [len(tick) for tick in ticks] == [9, 9, 9]
+    assert sum(ticks, []) == IDS + IDS[:9]  # round robin, on from where the timing round ended
+
+
+def test_a_cycle_reads_once_even_when_a_read_is_longer_than_its_budget(bus):
+    timed = TimedBus(bus, read_cost=0.016)
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.012, timed.now)
+    plan = joints.plan_reads(budget)
+    assert plan.reads_per_tick == 1 and plan.revisit_s(0.02) == pytest.approx(0.36)
+    assert "latency timer to 1 ms" in plan.advice  # a 16 ms read waited in a USB adapter
+    assert [[r.servo_id for r in joints.cycle(STAND, budget)] for _ in range(3)] == [[IDS[0]], [IDS[1]], [IDS[2]]]
+
+
+def test_a_cycle_reads_each_servo_once_at_most_however_fast_the_bus(bus):
+    timed = TimedBus(bus, read_cost=1e-4)
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.012, timed.now)
+    assert joints.plan_reads(budget).reads_per_tick == 18
+    assert [r.servo_id for r in joints.cycle(STAND, budget)] == IDS
+
+
+def test_on_a_clock_that_stands_still_a_cycle_makes_its_fixed_count_of_reads(bus):
+    timed = TimedBus(bus, read_cost=0.0)  # the simulator's stepped clock: every read takes 0 s
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.012, timed.now)
+    plan = joints.plan_reads(budget)
+    assert (plan.reads_per_tick, plan.read_s) == (FIXED_READS_PER_TICK, None)
+    assert len(joints.cycle(STAND, budget)) == FIXED_READS_PER_TICK
+    assert len(joints.cycle(STAND)) == FIXED_READS_PER_TICK  # no budget at all: the same
 
 
 def test_feedback_speed_and_load_turn_with_the_joint_not_the_servo(bus):
@@ -109,7 +185,7 @@ def test_feedback_speed_and_load_turn_with_the_joint_not_the_servo(bus):
         def __getattr__(self, name):
             return getattr(self.bus, name)
 
-    reads = Ax12Joints(ROBOT, Moving(bus), reads_per_tick=18).cycle(STAND)
+    reads = Ax12Joints(ROBOT, Moving(bus), fixed_reads=18).cycle(STAND)
     for read in reads:
         direction = ROBOT.joint_for_servo(read.servo_id).direction
         assert (read.feedback.speed, read.feedback.load) == (0.5 * direction, 0.25 * direction)

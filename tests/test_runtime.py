@@ -15,7 +15,7 @@ import pytest
 from fake_hardware import FakeClock, FakeHardware
 from hexbot.errors import HexbotError, ServoTimeout
 from hexbot.robot import load_robot
-from hexbot.runtime import RateLoop, Runtime, RuntimeConfig
+from hexbot.runtime import RateLoop, RunReport, Runtime, RuntimeConfig
 from hexbot.safety import SafetyFilter
 
 ROBOT = load_robot()
@@ -312,3 +312,63 @@ def test_tick_observer_hears_every_wake_up_and_what_each_tick_sent_and_read():
     reads = [read.servo_id for r in ticked for read in r.reads]
     assert reads == [c[1] for c in hardware.calls if c[0] == "read"]
     assert all(read.feedback is not None and read.failure is None for r in ticked for read in r.reads)
+
+
+# --- feedback reads: budget, age, the silence bound ----------------------------------------
+
+
+def test_the_report_gives_each_servos_feedback_age_and_the_reads_per_second():
+    runtime, hardware, _ = make()  # 6 of 18 servos read a tick: each one every 3 ticks
+    report = runtime.run(duration=1.0)
+    assert report.reads_per_s == pytest.approx(300.0)
+    assert [age.servo for age in report.feedback_age] == list(ROBOT.servo_ids)
+    # Read every third tick: 0, 20 or 40 ms old at a tick's end (older only before a first read).
+    assert {age.p50_s for age in report.feedback_age} == {0.02}
+    assert all(0.04 <= age.p99_s < 0.06 for age in report.feedback_age)
+    oldest = max(age.p99_s for age in report.feedback_age)
+    assert f"300 reads/s, feedback age p99 {oldest:.3f} s" in report.summary_line()
+    rebuilt = RunReport(**report.to_dict())  # as `hexbot report` rebuilds it from the log
+    assert rebuilt.summary_line() == report.summary_line()
+
+
+def test_the_bus_gets_the_share_of_the_period_that_the_ticks_own_work_leaves():
+    clock = FakeClock()
+    runtime, hardware, _ = make(clock=clock)
+    runtime.on_tick = lambda record: clock.spend(0.003)  # an observer that takes 3 ms of every tick
+    runtime.run(duration=0.5)
+    share = RuntimeConfig().bus_share * 0.02
+    assert hardware.budgets[0] == pytest.approx(share)  # the work is not known before the first tick
+    assert all(budget <= share for budget in hardware.budgets)
+    assert hardware.budgets[-1] == pytest.approx(share - 0.003, abs=2e-4)
+
+
+def test_a_servo_that_cannot_be_read_within_the_silence_bound_is_refused_before_torque():
+    runtime, hardware, _ = make(config=RuntimeConfig(rate=20.0))
+    hardware.reads_per_tick = 1  # 18 ticks of 50 ms between two reads of a servo: 0.9 s
+    hardware.advice = "set the adapter's latency timer to 1 ms"
+    with pytest.raises(HexbotError, match=r"cannot start: 1 of 18 servos are read a tick at 20 Hz, so each is "
+                                          r"read every 0.90 s, longer than the 0.5 s .*latency timer to 1 ms"):
+        runtime.run(duration=1.0)
+    assert [c[0] for c in hardware.calls] == ["pose"]  # never enabled torque
+
+
+def test_a_bound_that_one_lost_reply_would_break_is_said_before_torque_comes_on():
+    heard = []
+    runtime, hardware, _ = make()
+    hardware.reads_per_tick = 1  # each servo every 0.36 s: twice that is past the 0.5 s bound
+    hardware.advice = "set the adapter's latency timer to 1 ms"
+    runtime.warn = lambda message: heard.append((message, [c[0] for c in hardware.calls]))
+    report = runtime.run(duration=1.0)
+    (message, calls_then), = heard
+    assert "one lost reply leaves a servo unheard for 0.72 s" in message and "latency timer to 1 ms" in message
+    assert calls_then == ["pose"]  # said before torque came on
+    assert report.warnings == [message] and report.ended == "completed"
+
+
+def test_slow_reads_are_told_with_their_fix_even_when_the_bound_holds():
+    heard = []
+    runtime, hardware, _ = make()
+    hardware.advice = "set the adapter's latency timer to 1 ms"
+    runtime.warn = heard.append
+    runtime.run(duration=0.2)
+    assert heard == ["set the adapter's latency timer to 1 ms"]

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from contextlib import ExitStack
 
-from hexbot.cli.options import EXIT_OK, add_robot
+from hexbot.cli.options import EXIT_OK, adapter_latency_ms, add_robot
 
 
 def register(commands) -> None:
@@ -33,6 +33,9 @@ def register(commands) -> None:
     servos.add_argument("--ids", help="servo ids to emulate, e.g. 1-18 or 1,2,5 (default: the robot's)")
     add_robot(servos, ", for its servo ids")
     servos.add_argument("--wire-time", action="store_true", help="delay every answer as a 1 Mbps bus would")
+    servos.add_argument("--adapter-latency", type=adapter_latency_ms, default=0.0, metavar="MS",
+                        help="hold every answer as an FTDI USB-serial adapter with this latency timer would "
+                        "(1 to 255 ms, 16 is the chip's default; docs/hardware.md); default 0: no adapter")
     servos.add_argument("--fault", metavar="SPEC", action="append", default=[],
                         help=f"inject a fault, repeatable: {FAULT_FORMS}")
     servos.add_argument("--seed", type=int, default=0, help="seed for dropped answers (default 0)")
@@ -132,10 +135,12 @@ def cmd_emulate_servos(args: argparse.Namespace) -> int:
                           f"(ids {sorted(design.servo_ids)})")
     plant = KinematicPlant(ids, _initial_pose(args.pose, mounting) if mounting else None)
     emulator = ServoEmulator(ids, plant, wire_time=args.wire_time, schedule=schedule, seed=args.seed, poll=True,
-                             mounting=mounting)
+                             mounting=mounting, adapter_latency=args.adapter_latency / 1000.0)
 
     def describe() -> list[str]:
         timing = "wire time at 1 Mbps" if emulator.wire_time else "instant answers"
+        if args.adapter_latency:
+            timing += f", behind a USB adapter with a {args.adapter_latency:g} ms latency timer"
         faults = f", faults {' '.join(args.fault)}" if args.fault else ""
         servos = f"{len(emulator.ids)} AX-12A servos (ids {','.join(map(str, emulator.ids))})"
         lines = [f"emulating {servos} on {emulator.device}, {timing}{faults}; Ctrl-C to stop"]

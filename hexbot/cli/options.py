@@ -73,6 +73,14 @@ def non_negative_float(text: str) -> float:
     return value
 
 
+def adapter_latency_ms(text: str) -> float:
+    """An FTDI latency timer in ms: 0 (no adapter) or 1 to 255, the values the chip takes."""
+    value = _number(text)
+    if value != 0 and not 1 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"an FTDI latency timer is 1 to 255 ms (or 0: no adapter), got {text}")
+    return value
+
+
 def _number(text: str) -> float:
     try:
         return float(text)

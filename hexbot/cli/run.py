@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hexbot.cli.options import EXIT_FAULT, EXIT_OK, add_servo_bus, check_parent, positive_float, warn
+from hexbot.cli.options import (EXIT_FAULT, EXIT_OK, adapter_latency_ms, add_servo_bus, check_parent, positive_float,
+                                warn)
 
 BACKEND_NAMES = ("fake", "hardware", "sim")  # hexbot.assembly.BACKENDS, named here so --help needs no import
 
@@ -39,6 +40,9 @@ def register(commands) -> None:
                       help="inject a servo fault, e.g. silent:7@10 (servo 7 goes silent 10 s after start); "
                       "repeatable, see 'hexbot emulate servos --help'")
     fake.add_argument("--wire-time", action="store_true", help="delay replies as a 1 Mbps bus would")
+    fake.add_argument("--adapter-latency", type=adapter_latency_ms, default=0.0, metavar="MS",
+                      help="--backend fake: put an emulated FTDI USB adapter with this latency timer (1 to 255 ms) "
+                      "between the run and the servos (default 0: none)")
     fake.add_argument("--mounting", metavar="SPEC", help="servos mounted off the robot file (horn offsets, "
                       "mirrored servos), e.g. random:7; see 'hexbot emulate servos --help'")
     fake.add_argument("--video", type=Path, help="after the run, film the walk (an AprilTag on the robot's back; "
@@ -64,6 +68,7 @@ def cmd_run(args) -> int:
                    baudrate=args.baudrate, duration=args.duration, rate=args.rate, log=args.log,
                    imu_port=args.imu_port, imu_baudrate=args.imu_baudrate, imu_rate=args.imu_rate,
                    faults=tuple(args.fault), wire_time=args.wire_time, mounting=args.mounting,
+                   adapter_latency=args.adapter_latency / 1000.0,
                    video=args.video, camera=args.camera, fast=args.fast, seed=args.seed)
     outcome = run(spec, warn=warn)
     for message in outcome.warnings:

@@ -3,9 +3,11 @@
 The runtime never sees a servo register, a tick or a serial port. It talks to a `Hardware`: the
 robot's 18 joints in the canonical order of the robot description, angles in radians, speeds in
 rad/s. Once a run, it reads the present pose, caps the joints' speed and switches torque on;
-then one `cycle()` a tick sends every goal and returns the feedback read this tick; at the end it
-switches torque off and is told which joints could not confirm it (moteus's "build the commands,
-then one cycle() a tick does all the I/O" is the model).
+then one `cycle()` a tick sends every goal and returns the feedback read this tick, as many reads
+as fit the tick's `BusBudget`; at the end it switches torque off and is told which joints could
+not confirm it (moteus's "build the commands, then one cycle() a tick does all the I/O" is the
+model). Before torque comes on, `plan_reads()` tells how many reads a tick will fit, so that the
+runtime can say at once whether every servo will be heard from often enough.
 
 Implementations:
 - `hexbot.hardware.ax12_joints.Ax12Joints`: AX-12A servos on a serial bus (a USB adapter, or a
@@ -15,8 +17,10 @@ Implementations:
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
-from typing import Protocol, Sequence
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -50,6 +54,66 @@ class JointRead:
         return tuple(f for f in self.feedback.flags if f in ALARMS) if self.feedback else ()
 
 
+@dataclass(frozen=True)
+class BusBudget:
+    """How long one cycle may keep the bus (s), timed on the runtime's own clock.
+
+    The clock is the runtime's so that the budget and the reads are measured alike: on a clock
+    that stands still while the loop works (the simulator's stepped clock) every read takes 0 s.
+    """
+
+    seconds: float
+    now: Callable[[], float] = time.perf_counter
+
+
+@dataclass(frozen=True)
+class ReadPlan:
+    """How the feedback reads will fit the ticks, from the reads the hardware has timed."""
+
+    servos: int
+    reads_per_tick: int  # the reads a tick's budget fits (at least 1, at most every servo)
+    read_s: float | None = None  # a read's typical duration (s); None: the clock cannot time reads
+    advice: str | None = None  # what to change so that reads take less time, when they are slow
+    asks_again: bool = False  # a servo whose reply was lost is asked again in the next cycle
+
+    def revisit_s(self, period: float) -> float:
+        """How long (s) a servo waits between two of its reads, round robin at `period` s a tick."""
+        return math.ceil(self.servos / self.reads_per_tick) * period
+
+    def unheard_after_a_loss_s(self, period: float) -> float:
+        """How long (s) a servo goes unheard when one of its replies is lost."""
+        revisit = self.revisit_s(period)
+        return revisit + (period if self.asks_again else revisit)
+
+
+class DurationEstimate:
+    """A running estimate of how long a recurring operation takes (e.g. one feedback read).
+
+    The estimator of TCP's retransmission timer (RFC 6298, section 2): a smoothed mean (gain 1/8)
+    and a smoothed mean deviation (gain 1/4); `upper` = mean + 4 deviations is a duration rarely
+    exceeded, so planning with it seldom overruns, and it follows a bus that slows down within
+    a few samples.
+    """
+
+    def __init__(self):
+        self.mean: float | None = None
+        self.deviation = 0.0
+        self.samples = 0
+
+    def add(self, seconds: float) -> None:
+        self.samples += 1
+        if self.mean is None:
+            self.mean, self.deviation = seconds, seconds / 2
+            return
+        self.deviation += (abs(seconds - self.mean) - self.deviation) / 4
+        self.mean += (seconds - self.mean) / 8
+
+    @property
+    def upper(self) -> float:
+        """A duration rarely exceeded (s); 0 before the first sample."""
+        return 0.0 if self.mean is None else self.mean + 4 * self.deviation
+
+
 class Hardware(Protocol):
     """The robot's joints as the runtime drives them. Arrays are (18,), canonical joint order."""
 
@@ -69,8 +133,14 @@ class Hardware(Protocol):
         """
         ...
 
-    def cycle(self, goals: np.ndarray) -> Sequence[JointRead]:
-        """Send every joint its goal (rad) and return the feedback read this tick (some joints, or all)."""
+    def plan_reads(self, budget: BusBudget) -> ReadPlan:
+        """Time a round of feedback reads (torque off, nothing written) and tell how many reads a
+        cycle of this budget will fit."""
+        ...
+
+    def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> Sequence[JointRead]:
+        """Send every joint its goal (rad) and return the feedback read this tick: at least one
+        read, more while they fit `budget` (None: the implementation's fixed count), round robin."""
         ...
 
     def disable_torque(self) -> list[int]:

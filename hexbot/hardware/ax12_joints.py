@@ -13,12 +13,23 @@ import numpy as np
 
 from hexbot.drivers import ax12
 from hexbot.errors import HexbotError, ServoError, ServoTimeout
-from hexbot.hardware import JointFeedback, JointRead
+from hexbot.hardware import BusBudget, DurationEstimate, JointFeedback, JointRead, ReadPlan
 from hexbot.hardware.joint_map import JointMap
 from hexbot.robot import Robot
 
 TORQUE_OFF_ROUNDS = 3
 """Broadcasts of torque off, each followed by reading back the servos not yet confirmed off."""
+
+FIXED_READS_PER_TICK = 6
+"""Reads a cycle makes when its time cannot be budgeted: no budget given, or a clock that stands
+still while the loop works (the simulator's stepped clock, where every read takes 0 s). Six is
+what a 20 ms tick fits on an adapter whose latency timer is 1 ms, with room to spare, and each
+servo is then read every 3 ticks."""
+
+SLOW_READ = 0.0025
+"""s: a feedback read whose typical duration (mean + one deviation) is above this waits in a USB
+adapter: at 1 Mbps a read is 0.16 ms on the wire, 0.66 ms with the factory return delay, and an
+adapter whose latency timer is 1 ms adds about 1 ms (docs/facts.md)."""
 
 
 class ServoBus(Protocol):
@@ -40,20 +51,27 @@ class ServoBus(Protocol):
 class Ax12Joints:
     """The robot's joints on AX-12A servos (see hexbot.hardware.Hardware).
 
-    Every cycle() sends all goals in one SYNC_WRITE, then reads the feedback of `reads_per_tick`
-    servos, round robin: AX-12A firmware has no SYNC_READ, and reading all 18 servos every 20 ms
-    does not fit on a USB adapter (docs/facts.md). These reads never retry: a lost reply is
-    reported, and the servo is asked again on its next turn.
+    Every cycle() sends all goals in one SYNC_WRITE, then reads servos' feedback round robin, as
+    many as fit its BusBudget: AX-12A firmware has no SYNC_READ, and reading all 18 servos every
+    20 ms does not fit on a USB adapter (docs/facts.md). It reads once at least, then again while
+    the time spent so far plus a read's `upper` estimate stays within the budget; the estimate
+    follows every read it times that was answered whole (a lost or broken reply costs the bus's
+    timeout, not a read's time). A read never retries within its cycle: a failed read is
+    reported, and that servo is asked first in the next cycle, once, before the round robin goes
+    on, so that one lost reply costs it a tick rather than a whole round. Without a budget, or when the clock times every
+    read at 0 s, a cycle makes `fixed_reads` reads.
     """
 
-    def __init__(self, robot: Robot, bus: ServoBus, reads_per_tick: int = 6):
+    def __init__(self, robot: Robot, bus: ServoBus, fixed_reads: int = FIXED_READS_PER_TICK):
         self.robot = robot
         self.bus = bus
         self.map = JointMap.from_robot(robot)
         self.ids = list(robot.servo_ids)
-        self.reads_per_tick = min(reads_per_tick, len(self.ids))
+        self.fixed_reads = max(1, min(fixed_reads, len(self.ids)))
+        self.read_time = DurationEstimate()  # a feedback read, timed on the runtime's clock
         self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         self._next_read = 0
+        self._ask_again: list[int] = []  # servos whose last read failed, asked first next cycle
 
     def read_pose(self) -> np.ndarray:
         angles, missing = [], []
@@ -77,13 +95,57 @@ class Ax12Joints:
         self.bus.write_goals(self.ids, self.map.to_servo(hold).tolist())
         self.bus.set_torque(self.ids, True)
 
-    def cycle(self, goals: np.ndarray) -> list[JointRead]:
+    def plan_reads(self, budget: BusBudget) -> ReadPlan:
+        """Read every servo once, timed, and tell how many reads a cycle of `budget` will fit."""
+        for _ in self.ids:
+            self._timed_read(budget.now)
+        if not self._timed():
+            return ReadPlan(len(self.ids), self.fixed_reads, asks_again=True)
+        fits = int(budget.seconds // self.read_time.upper) if self.read_time.upper > 0 else len(self.ids)
+        typical = self.read_time.mean + self.read_time.deviation
+        advice = None
+        if typical > SLOW_READ:
+            advice = (f"a servo read takes {1e3 * self.read_time.mean:.1f} ms on average (about 1.2 ms through a "
+                      "USB adapter whose latency timer is 1 ms): set the adapter's latency timer to 1 ms "
+                      "(tools/install_udev_rule.sh, docs/hardware.md) and the servos' return delay to 0")
+        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean, advice, asks_again=True)
+
+    def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
+        now = budget.now if budget is not None else None
+        begin = now() if now else 0.0
         self.bus.write_goals(self.ids, self.map.to_servo(goals).tolist())
-        reads = []
-        for _ in range(self.reads_per_tick):
-            reads.append(self._read(self.ids[self._next_read]))
-            self._next_read = (self._next_read + 1) % len(self.ids)
+        queue, self._ask_again = self._ask_again, []
+        reads = [self._timed_read(now, queue)]
+        if budget is None or not self._timed():
+            while len(reads) < self.fixed_reads:
+                reads.append(self._timed_read(now, queue))
+        else:
+            while len(reads) < len(self.ids) and now() - begin + self.read_time.upper <= budget.seconds:
+                reads.append(self._timed_read(now, queue))
+        self._ask_again = queue + self._ask_again  # asked again ones the budget left out stay first
         return reads
+
+    def _timed(self) -> bool:
+        """Whether the reads so far were timed at more than 0 s (not so on a stepped clock)."""
+        return self.read_time.mean is not None and self.read_time.upper > 1e-9
+
+    def _timed_read(self, now, ask_again: list[int] | None = None) -> JointRead:
+        """The feedback of the first servo to ask again, else of the next in turn; a read
+        answered whole is timed into `read_time` when there is a clock, a failed one asked again."""
+        again = bool(ask_again)
+        if again:
+            servo_id = ask_again.pop(0)
+        else:
+            servo_id = self.ids[self._next_read]
+            self._next_read = (self._next_read + 1) % len(self.ids)
+        start = now() if now else 0.0
+        read = self._read(servo_id)
+        if read.failure is not None:
+            if ask_again is not None and not again and servo_id not in self._ask_again:
+                self._ask_again.append(servo_id)
+        elif now:
+            self.read_time.add(now() - start)
+        return read
 
     def disable_torque(self) -> list[int]:
         """Broadcast torque off (it reaches a silent servo too), then confirm servo by servo.

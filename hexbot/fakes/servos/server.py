@@ -2,7 +2,7 @@
 
 It hands each instruction packet to the servos it addresses (broadcast and SYNC_WRITE included),
 applies the faults, and sends the answers: at once, or in wire-time mode when a 1 Mbps bus would
-have delivered them.
+have delivered them; behind an emulated USB-serial adapter, when its latency timer lets them go.
 
 The servos sit on the fake robot as a `Mounting` (hexbot.fakes.mounting) says: horn offsets and
 mirrored servos make the physical joint angles differ from what the robot file assumes.
@@ -28,7 +28,15 @@ from hexbot.fakes.pty import PtyServer
 from hexbot.fakes.servos.faults import Faults, ScheduledFault
 from hexbot.fakes.servos.packets import Packet, PacketParser, encode_packet, split_sync_write
 from hexbot.fakes.servos.servo import Counts, Servo, Status
-from hexbot.fakes.servos.timing import BusTimeline, Outgoing, wait_until
+from hexbot.fakes.servos.timing import BusTimeline, LatencyTimer, Outgoing, wait_until
+
+
+ADAPTER_SPIN = 0.0025
+"""s: behind an emulated adapter, spin this long before a held reply is due instead of sleeping.
+A reply waits up to the latency, and a sleep of ~15 ms overshoots by 0.7 ms at p90 and 2.2 ms at
+p99 on a shared 2-core machine (time.sleep measured there): the reply would be that late. At
+16 ms this costs about an eighth of a core; at 1 ms, where replies follow each other, the
+emulator spins through the tick's reads as it does in wire-time mode."""
 
 
 class ServoEmulator(PtyServer):
@@ -44,8 +52,10 @@ class ServoEmulator(PtyServer):
     clock: time for the plant and for scheduled faults; inject a fake one in tests.
     schedule: faults to switch on later (see parse_fault), timed from `start()`.
     seed: seeds the random drops of `faults.drop_rate`, so a run can be repeated.
-    poll: with wire_time, busy-poll the pty so replies are not late by a wake-up; only for an
-        emulator in a process of its own (`hexbot emulate servos` sets it).
+    adapter_latency: s, hold every answer as an FTDI USB-serial adapter with this latency timer
+        would (timing.LatencyTimer; the chip allows 1 to 255 ms, 16 by default); 0: no adapter.
+    poll: with wire_time (and no adapter_latency), busy-poll the pty so replies are not late by a
+        wake-up; only for an emulator in a process of its own (`hexbot emulate servos` sets it).
     mounting: how the servos sit on the robot (hexbot.fakes.mounting), for the physical joint
         angles; None for servos on no particular robot.
     """
@@ -64,13 +74,19 @@ class ServoEmulator(PtyServer):
         seed: int = 0,
         poll: bool = False,
         mounting: Mounting | None = None,
+        adapter_latency: float = 0.0,
     ):
         self.ids = tuple(ids)
         if not self.ids or len(set(self.ids)) != len(self.ids) or not all(0 <= i <= ax12.MAX_ID for i in self.ids):
             raise ValueError(f"servo ids must be distinct integers 0..{ax12.MAX_ID}, got {self.ids}")
         self.plant = plant if plant is not None else KinematicPlant(self.ids)
+        if not adapter_latency >= 0:
+            raise ValueError(f"adapter_latency must be 0 or more seconds, got {adapter_latency!r}")
         self.wire_time = wire_time
-        self.poll = poll and wire_time
+        self.adapter_latency = adapter_latency
+        # Behind an adapter a reply waits for its timer anyway: a wake-up's delay hardly ever
+        # matters then, and a spinning emulator would take a core from the run it serves.
+        self.poll = poll and wire_time and not adapter_latency
         self.faults = faults if faults is not None else Faults()
         self.mounting = mounting
         self.counts = Counts()
@@ -84,11 +100,14 @@ class ServoEmulator(PtyServer):
         self._readdress()
         self._parser = PacketParser()
         self._bus = BusTimeline()
+        self._adapter = LatencyTimer(adapter_latency, time.perf_counter()) if adapter_latency else None
         self._lock = threading.Lock()  # the serving thread and the test accessors share the servos
         self._started_at = now
 
     def _on_start(self) -> None:
         self._started_at = self._clock()  # scheduled faults count from here
+        if self._adapter is not None:
+            self._adapter.last_transfer = time.perf_counter()
 
     def table(self, servo_id: int) -> bytes:
         """A copy of the servo's 50-byte control table, feedback as of now."""
@@ -164,6 +183,8 @@ class ServoEmulator(PtyServer):
             outgoing = [Outgoing(arrival, data)] if self.faults.echo else []
             for packet in self._parser.feed(data):
                 outgoing.extend(self._handle(packet, arrival, now))
+        if self._adapter is not None:
+            outgoing = [packet for item in outgoing for packet in self._adapter.deliver(item.data, item.due)]
         for item in outgoing:
             self._send(item)
 
@@ -178,6 +199,8 @@ class ServoEmulator(PtyServer):
             return []
         servo, status = answer
         due = self._bus.reply(servo.return_delay(), len(status))
+        if not self.wire_time:
+            due = arrival  # instant answers: only an adapter, if any, holds them
         if self._rng.random() < self.faults.drop_rate:
             return []  # lost on the way, though it kept the bus busy all the same
         return [Outgoing(due, status)]
@@ -237,7 +260,9 @@ class ServoEmulator(PtyServer):
         return raw
 
     def _send(self, item: Outgoing) -> None:
-        if self.wire_time:
+        if self._adapter is not None:
+            wait_until(item.due, ADAPTER_SPIN)
+        elif self.wire_time:
             wait_until(item.due)
         try:
             os.write(self._master, item.data)

@@ -1,9 +1,11 @@
 """The wire time of a 1 Mbps half-duplex bus, for the emulator's wire-time mode: when the bus is
 free and an answer has fully arrived (`BusTimeline`), the bytes waiting for that moment
-(`Outgoing`), and waiting for it to the microsecond (`wait_until`)."""
+(`Outgoing`), and waiting for it to the microsecond (`wait_until`); and when a USB-serial
+adapter's latency timer would hand those bytes to the host (`LatencyTimer`)."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -29,11 +31,11 @@ class BusTimeline:
         return self.busy_until
 
 
-def wait_until(deadline: float) -> None:
-    """Sleep, then spin on perf_counter, until `deadline` (a perf_counter time)."""
+def wait_until(deadline: float, spin: float = _SPIN_BEFORE) -> None:
+    """Sleep, then spin on perf_counter for the last `spin` s, until `deadline` (a perf_counter time)."""
     remaining = deadline - time.perf_counter()
-    if remaining > _SPIN_BEFORE:
-        time.sleep(remaining - _SPIN_BEFORE)
+    if remaining > spin:
+        time.sleep(remaining - spin)
     while time.perf_counter() < deadline:
         pass
 
@@ -44,3 +46,49 @@ class Outgoing:
 
     due: float
     data: bytes
+
+
+FTDI_PAYLOAD = 62
+"""User bytes in one FTDI USB packet to the host (64 bytes, 2 of them status): a full buffer is sent at once."""
+
+
+class LatencyTimer:
+    """When an FTDI USB-serial adapter hands received bytes to the host (FTDI AN232B-04).
+
+    The chip holds what it receives until its 62-byte payload buffer is full or its latency timer
+    times out. The timer measures the time since data was last sent to the host and restarts at
+    every transfer; when it times out the chip sends its status bytes and whatever it holds, even
+    nothing, so it restarts then too. The timer therefore ticks every `latency` seconds from the
+    last transfer, and a short reply waits for the next tick: between 0 and `latency` after its
+    last byte, `latency` at worst (docs/facts.md).
+    """
+
+    def __init__(self, latency: float, start: float):
+        if not latency > 0:
+            raise ValueError(f"latency must be positive, got {latency!r}")
+        self.latency = latency
+        self.last_transfer = start  # perf_counter time of the last packet to the host
+
+    def deliver(self, data: bytes, last_byte_at: float) -> list[Outgoing]:
+        """The USB packets that carry `data` to the host, whose last byte came off the wire at
+        `last_byte_at` (one byte every 10 us before it); packets must be fed in time order."""
+        byte = ax12.SECONDS_PER_BYTE_AT_1MBPS
+        first_byte_at = last_byte_at - (len(data) - 1) * byte
+        packets, start = [], 0
+        while start < len(data):
+            expiry = self._expiry_after(first_byte_at + start * byte)
+            full = start + FTDI_PAYLOAD
+            full_at = first_byte_at + (full - 1) * byte
+            if full <= len(data) and full_at < expiry:
+                end, sent_at = full, full_at  # the buffer fills before the timer runs out
+            else:
+                end = min(len(data), start + FTDI_PAYLOAD, int((expiry - first_byte_at) / byte) + 1)
+                sent_at = expiry
+            packets.append(Outgoing(sent_at, data[start:end]))
+            self.last_transfer, start = sent_at, end
+        return packets
+
+    def _expiry_after(self, t: float) -> float:
+        """The first time-out of the timer at or after `t` (empty time-outs keep its phase)."""
+        ticks = max(1, math.ceil((t - self.last_transfer) / self.latency - 1e-9))
+        return self.last_transfer + ticks * self.latency
