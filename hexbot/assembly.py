@@ -161,6 +161,7 @@ class FakeBackend:
             self.video = RunVideo.prepare(spec.video, spec.camera)
 
     def start(self, stack: ExitStack) -> Ports:
+        from hexbot.drivers.dynamixel import REPLY_TIMEOUT
         from hexbot.fakes.process import EmulatorProcess
 
         spec = self.spec
@@ -180,9 +181,10 @@ class FakeBackend:
         imu_args = ["--baudrate", str(spec.imu_baudrate), "--rate", str(spec.imu_rate),
                     "--sway", f"{1.0 / self.gait.period:.4f}"]
         imu = stack.enter_context(EmulatorProcess("imu", imu_args))
-        # A reply held by the emulated adapter is late by up to its latency timer, as on the robot:
-        # the bus waits that long on top of its own timeout before it counts a reply lost.
-        timeout = _bus_timeout() + spec.adapter_latency if spec.adapter_latency else None
+        # A reply held by the emulated adapter is late by up to its latency timer, as on the robot,
+        # where the bus reads the timer from Linux and waits that long on top of its own timeout;
+        # a pseudo-terminal has no timer to read, so the emulated one is told.
+        timeout = REPLY_TIMEOUT + spec.adapter_latency if spec.adapter_latency else None
         return Ports(servos.device, imu.device, FAKE_IMU_BODY, servo_timeout=timeout)
 
     def on_phase(self, phase: str) -> None:
@@ -195,15 +197,6 @@ class FakeBackend:
             return AfterRun()
         film, lines = self.video.render()
         return AfterRun(lines, film)
-
-
-def _bus_timeout() -> float:
-    """The servo bus's own reply timeout (s), as Ax12Bus defaults it."""
-    import inspect
-
-    from hexbot.drivers.dynamixel import Ax12Bus
-
-    return inspect.signature(Ax12Bus).parameters["timeout"].default
 
 
 SIM_IMU_BODY = "simulated: the MuJoCo trunk's own motion, with the MTi-30's noise figures"
@@ -249,6 +242,7 @@ class SimBackend:
         self.walk: dict[str, float] = {}
 
     def start(self, stack: ExitStack) -> Ports:
+        from hexbot.drivers.dynamixel import REPLY_TIMEOUT
         from hexbot.fakes.process import EmulatorProcess
 
         spec = self.spec

@@ -121,6 +121,12 @@ class RuntimeConfig:
     # waits 4 ms for it, plus an adapter's latency). The bus gets what the tick's own work (gait,
     # safety, observers), as measured, leaves of it.
     bus_share: float = 0.5
+    # Each servo is read at least this many times within the silence timeout, however a tick's
+    # reads are timed (a read the budget would leave out is made anyway): it takes that many
+    # lost replies in a row to stop a run, not a few reads made slow by a loaded computer.
+    # 8 at 50 Hz and 0.5 s is 6 reads a tick for 18 servos. A bus too slow for it makes what
+    # fits (one at least), and the start says what that leaves of the bound.
+    reads_per_silence: int = 8
 
 
 def ramp(start: np.ndarray, end: np.ndarray, config: RuntimeConfig) -> Callable[[float], np.ndarray | None]:
@@ -312,6 +318,7 @@ class Runtime:
         self.on_tick = on_tick
         self.warn = warn  # hears, at start, what the user should change (e.g. a slow adapter)
         self.work_time = DurationEstimate()  # a tick's own work besides the bus, on self.clock
+        self._least_reads = 1  # reads a tick makes whatever they cost, planned at start (_check_reads)
         self.stop_reason: str | None = None
         self.stopped_on_fault = False
         self.safety = SafetyFilter.for_robot(robot, self.period)
@@ -368,7 +375,10 @@ class Runtime:
         read often enough for the silence bound: raises HexbotError when it cannot be, returns
         the warnings (a bound one lost reply would break, a slow bus and what to change)."""
         plan = self.hardware.plan_reads(self._budget())
-        revisit, bound = plan.revisit_s(self.period), self.config.silence_timeout
+        bound = self.config.silence_timeout
+        wanted = math.ceil(plan.servos * self.config.reads_per_silence * self.period / bound)
+        self._least_reads = max(1, min(wanted, plan.reads_per_tick, plan.servos))
+        revisit = plan.revisit_s(self.period)
         timed = f"a read takes {1e3 * plan.read_s:.1f} ms, " if plan.read_s is not None else ""
         pace = (f"{timed}{plan.reads_per_tick} of {plan.servos} servos are read a tick at {self.config.rate:g} Hz, "
                 f"so each is read every {revisit:.2f} s")
@@ -387,7 +397,7 @@ class Runtime:
         """The bus's share of the next tick: bus_share of the period, less the tick's own work
         (its typical time: a tick preempted now and then is what the rest of the period is for)."""
         work = self.work_time.mean or 0.0
-        return BusBudget(self.config.bus_share * self.period - work, self.clock.now)
+        return BusBudget(self.config.bus_share * self.period - work, self.clock.now, self._least_reads)
 
     def _run_phases(self, present: np.ndarray, duration: float, report: RunReport) -> None:
         loop = RateLoop(self.period, self.clock)

@@ -60,7 +60,7 @@ class FakeHardware:
         self.refuse: Exception | None = None
         self.read_time: float | None = None
         self.advice: str | None = None
-        self.budgets: list[float] = []
+        self.budgets: list[BusBudget] = []
         self.planned = 0  # plan_reads() calls
         self._next_read = 0
 
@@ -96,7 +96,7 @@ class FakeHardware:
 
     def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
         if budget is not None:
-            self.budgets.append(budget.seconds)
+            self.budgets.append(budget)
         if self.lose_bus_after is not None and self.clock.now() > self.lose_bus_after:
             raise BusError("the serial port went away")
         self.clock.spend(self.cost)

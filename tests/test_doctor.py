@@ -269,6 +269,16 @@ def test_an_adapter_that_holds_replies_16_ms_is_slow_not_missing_servos(servos, 
     assert_nothing_written(servos, before)
 
 
+def test_reads_held_16_ms_are_put_down_to_the_adapter_even_with_the_factory_return_delay(capsys):
+    # 500 us of return delay cannot make a read take 16 ms: the fix is the adapter's timer.
+    with ServoEmulator(ROBOT.servo_ids, adapter_latency=0.016) as factory_fresh:
+        code, verdicts = doctor(capsys, "--port", factory_fresh.device, "--no-strangers")
+    assert code == 1 and fails(verdicts) == ["return delay"]
+    cycle = verdicts["bus cycle"]
+    assert cycle["status"] == "warn" and "the adapter holds each reply" in cycle["found"]
+    assert cycle["fix"].startswith("sudo tools/install_udev_rule.sh")
+
+
 def test_an_imu_at_another_baud_rate_is_found_and_its_rate_given(capsys):
     with ImuEmulator(baudrate=921_600) as imu, LineAtBaudrate(imu.device, 921_600) as line:
         code, verdicts = doctor(capsys, "--imu-port", line.device)

@@ -515,3 +515,25 @@ def test_a_spinning_bus_reads_and_times_out_like_a_sleeping_one(emulator):
             bus.read_feedback(SERVO, retries=0)
         emulator.faults.silent.discard(SERVO)
         assert bus.read_register(SERVO, "id") == SERVO
+
+
+def test_the_reply_timeout_waits_out_the_latency_timer_linux_shows(tmp_path, monkeypatch):
+    # Behind a 16 ms latency timer every reply comes up to 16 ms late: 4 ms alone would lose it.
+    with ServoEmulator(IDS, adapter_latency=0.016) as emulator:
+        with Ax12Bus(emulator.device, echo=False) as bus:
+            assert bus.reply_timeout == dynamixel.REPLY_TIMEOUT
+            lost = 0
+            for _ in range(5):  # a reply can come early, in the timer's phase: not all five
+                try:
+                    bus.read_feedback(SERVO, retries=0)
+                except ServoTimeout:
+                    lost += 1
+            assert lost
+        adapter = tmp_path / os.path.basename(os.path.realpath(emulator.device))
+        adapter.mkdir()
+        (adapter / "latency_timer").write_text("16\n")
+        monkeypatch.setattr(dynamixel, "USB_SERIAL_DEVICES", tmp_path)
+        with Ax12Bus(emulator.device, echo=False) as bus:
+            assert bus.reply_timeout == pytest.approx(dynamixel.REPLY_TIMEOUT + 0.016)
+            for _ in range(5):
+                assert bus.read_feedback(SERVO, retries=0).servo_id == SERVO

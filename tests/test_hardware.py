@@ -152,6 +152,43 @@ def test_a_cycle_reads_once_even_when_a_read_is_longer_than_its_budget(bus):
     assert [[r.servo_id for r in joints.cycle(STAND, budget)] for _ in range(3)] == [[IDS[0]], [IDS[1]], [IDS[2]]]
 
 
+def test_a_cycle_makes_its_least_reads_even_when_they_overrun_the_budget(bus):
+    timed = TimedBus(bus, read_cost=0.003)  # a loaded computer: reads twice as slow as planned
+    joints = Ax12Joints(ROBOT, timed)
+    joints.plan_reads(BusBudget(0.012, timed.now))
+    begin = timed.now()
+    reads = joints.cycle(STAND, BusBudget(0.004, timed.now, least=6))
+    assert [r.servo_id for r in reads] == IDS[:6] and timed.now() - begin == pytest.approx(0.018)
+
+
+def test_a_servo_failing_again_when_asked_again_waits_for_its_turn_and_the_round_goes_on(bus, emulator):
+    timed = TimedBus(bus, read_cost=0.016)
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.012, timed.now)
+    joints.plan_reads(budget)
+    emulator.faults.silent.add(IDS[1])  # gone for good
+    order = [[(r.servo_id, r.failure) for r in joints.cycle(STAND, budget)] for _ in range(21)]
+    assert order[:4] == [[(IDS[0], None)], [(IDS[1], "silent")], [(IDS[1], "silent")], [(IDS[2], None)]]
+    assert [tick[0][0] for tick in order[4:]] == IDS[3:] + IDS[:2]  # a whole round, then its turn again
+
+
+def test_slow_reads_are_put_down_to_an_adapter_holding_replies_only_on_evidence(bus):
+    class Latency(TimedBus):
+        def __init__(self, bus, read_cost, latency_timer_ms):
+            super().__init__(bus, read_cost)
+            self.latency_timer_ms = latency_timer_ms
+
+    def advice(read_cost, latency_timer_ms):
+        timed = Latency(bus, read_cost, latency_timer_ms)
+        return Ax12Joints(ROBOT, timed).plan_reads(BusBudget(0.010, timed.now)).advice
+
+    assert advice(0.0013, None) is None  # a pseudo-terminal on a loaded computer, no adapter
+    assert advice(0.0011, 1) is None  # an FTDI adapter at 1 ms: as fast as it gets
+    assert "latency timer to 1 ms" in advice(0.004, None)  # held, by no timer Linux shows
+    assert advice(0.016, 16) is None  # Linux shows a 16 ms timer: the run says so already
+    assert "latency timer is 1 ms: run 'hexbot doctor'" in advice(0.003, 1)  # something else holds them
+
+
 def test_a_cycle_reads_each_servo_once_at_most_however_fast_the_bus(bus):
     timed = TimedBus(bus, read_cost=1e-4)
     joints = Ax12Joints(ROBOT, timed)

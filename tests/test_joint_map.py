@@ -157,6 +157,6 @@ def test_the_pose_read_from_the_servos_is_the_joint_angles_worked_out_by_hand(se
 def test_the_feedback_of_a_tick_is_the_joint_angles_worked_out_by_hand(servos_at_hand_ticks):
     # A tick's reads go their own way through the calibration, apart from read_pose's.
     _, bus = servos_at_hand_ticks
-    reads = Ax12Joints(ROBOT, bus, reads_per_tick=18).cycle(pose(20, 0, -90))  # limp: the servos stay put
+    reads = Ax12Joints(ROBOT, bus, fixed_reads=18).cycle(pose(20, 0, -90))  # limp: the servos stay put
     fed_back = {ROBOT.servo_names[r.servo_id]: round(math.degrees(r.feedback.position), 2) for r in reads}
     assert off_by_hand(fed_back, PRESENT_DEG, tolerance=TICK_DEG / 2) == []

@@ -337,9 +337,22 @@ def test_the_bus_gets_the_share_of_the_period_that_the_ticks_own_work_leaves():
     runtime.on_tick = lambda record: clock.spend(0.003)  # an observer that takes 3 ms of every tick
     runtime.run(duration=0.5)
     share = RuntimeConfig().bus_share * 0.02
-    assert hardware.budgets[0] == pytest.approx(share)  # the work is not known before the first tick
-    assert all(budget <= share for budget in hardware.budgets)
-    assert hardware.budgets[-1] == pytest.approx(share - 0.003, abs=2e-4)
+    seconds = [budget.seconds for budget in hardware.budgets]
+    assert seconds[0] == pytest.approx(share)  # the work is not known before the first tick
+    assert all(budget <= share for budget in seconds)
+    assert seconds[-1] == pytest.approx(share - 0.003, abs=2e-4)
+
+
+@pytest.mark.parametrize("fits, rate, least", [
+    (18, 50.0, 6),  # 18 servos x 8 reads in 0.5 s at 50 Hz: 5.76 reads a tick, so 6
+    (18, 100.0, 3),  # twice the ticks in the same bound: half the reads each
+    (2, 50.0, 2),  # a slow bus: what fits, and the start says what that leaves of the bound
+])
+def test_every_tick_makes_the_reads_the_silence_bound_was_planned_on_whatever_they_cost(fits, rate, least):
+    runtime, hardware, _ = make(config=RuntimeConfig(rate=rate))
+    hardware.reads_per_tick = fits
+    runtime.run(duration=0.3)
+    assert {budget.least for budget in hardware.budgets} == {least}
 
 
 def test_a_servo_that_cannot_be_read_within_the_silence_bound_is_refused_before_torque():

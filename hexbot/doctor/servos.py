@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from hexbot.calibrate import eeprom
 from hexbot.doctor.verdict import Verdict, fail, ok, warn
 from hexbot.drivers import ax12
-from hexbot.drivers.dynamixel import Ax12Bus, Feedback, ServoInfo
+from hexbot.drivers.dynamixel import HELD_READ, Ax12Bus, Feedback, ServoInfo
 from hexbot.errors import ServoCorrupt, ServoError, ServoTimeout
 from hexbot.robot import Robot
 
@@ -282,10 +282,10 @@ def check_bus_cycle(bus: Ax12Bus, found: BusSurvey, latency_ms: int | None, comm
                     "check the cables and connectors of the daisy chain")
     if room < len(ids):
         text += f", fewer than the {len(ids)} servos: each is read only every few ticks"
-        if any(s["return_delay_time"] for s in found.settings.values()):
+        # A return delay adds 0.5 ms at most: reads this slow wait elsewhere, in the adapter
+        # (an FTDI adapter's latency timer; its sysfs file says how long, when there is one).
+        if per_read < HELD_READ and any(s["return_delay_time"] for s in found.settings.values()):
             return warn(check, text, commands.hexbot("servo setup"))
-        # Return delay 0 and still slow: the adapter holds the replies. An FTDI adapter's
-        # latency timer does (its sysfs file says how long, when the kernel has one to show).
         held = f"its latency timer is {latency_ms} ms" if latency_ms else "check its latency timer"
         return warn(check, text + f"; the adapter holds each reply ({held})",
                     "sudo tools/install_udev_rule.sh (an FTDI adapter's latency timer at 1 ms), or an adapter "

@@ -198,12 +198,28 @@ class Ax12Port(PortHandler):
         return os.read(self._fd, length) if ready else b""
 
 
+REPLY_TIMEOUT = 0.004
+"""s a transaction's first attempt waits for its reply beyond the wire time, by default: an AX-12A
+answers within its return delay (0.5 ms at most as the runtime sets it, 0.5 ms from the factory);
+the rest is for a busy computer. A USB adapter's latency timer, when Linux shows one, comes on top."""
+
+
+HELD_READ = 0.002
+"""s: feedback reads whose mean is this long or longer wait on their way back. At 1 Mbps a read
+is 0.16 ms on the wire (0.66 ms with the factory return delay of 0.5 ms); through a USB adapter
+whose latency timer is 1 ms, about 1 ms; on a pseudo-terminal 0.1-0.3 ms, about 1.3 ms at worst
+on a loaded 2-core machine (docs/facts.md). What holds a reply for 2 ms or more is, as a rule, an
+FTDI adapter's latency timer (16 ms as shipped)."""
+
+
 class Ax12Bus:
     """A serial bus of AX-12A servos, Protocol 1.0.
 
     Every call is one or a few transactions on the bus, each bounded: at most `retries` + 1
-    attempts, the first waiting `timeout` seconds for its reply (plus wire time) and each retry
-    twice as long as the one before, then ServoTimeout or ServoCorrupt.
+    attempts, the first waiting `reply_timeout` seconds for its reply (plus wire time) and each
+    retry twice as long as the one before, then ServoTimeout or ServoCorrupt. `reply_timeout` is
+    `timeout` plus the adapter's latency timer where Linux shows it (an FTDI adapter holds every
+    reply up to that long: at the chip's factory 16 ms, a 4 ms wait alone would lose them all).
     Transactions never interleave: each runs under the bus's lock. Use the bus as a context
     manager, or open() and close(); close() switches the torque of every servo off if this bus
     ever switched it on or sent goals.
@@ -218,7 +234,7 @@ class Ax12Bus:
         self,
         port: str,
         baudrate: int = 1_000_000,
-        timeout: float = 0.004,
+        timeout: float = REPLY_TIMEOUT,
         retries: int = 2,
         names: Mapping[int, str] | None = None,
         echo: bool | None = None,
@@ -231,6 +247,7 @@ class Ax12Bus:
         self.port = port
         self.baudrate = baudrate
         self.timeout = timeout
+        self.reply_timeout = timeout  # and the adapter's latency timer, known once open
         self.retries = retries
         self.names = dict(names or {})
         self.stats = BusStats()
@@ -248,7 +265,8 @@ class Ax12Bus:
         """Open the serial port (exclusively) and find out whether the adapter echoes."""
         if self._port is not None:
             return
-        port = Ax12Port(self.port, self.baudrate, self.timeout, self.spin)
+        self.reply_timeout = self.timeout + (self.latency_timer_ms or 0) / 1000.0
+        port = Ax12Port(self.port, self.baudrate, self.reply_timeout, self.spin)
         if not port.openPort():
             raise BusError(
                 f"{self.port}: dynamixel-sdk cannot set {self.baudrate} baud; use 1000000, the AX-12A default"
@@ -482,7 +500,7 @@ class Ax12Bus:
             self.stats.transactions += 1
             if attempt:
                 self.stats.retries += 1
-            payload, result, error = self._exchange(exchange, self.timeout * 1000.0 * 2 ** attempt)
+            payload, result, error = self._exchange(exchange, self.reply_timeout * 1000.0 * 2 ** attempt)
             if result == COMM_SUCCESS:
                 break
             if result == COMM_RX_TIMEOUT:
@@ -516,7 +534,7 @@ class Ax12Bus:
         if result == COMM_RX_TIMEOUT:
             return ServoTimeout(
                 servo_id,
-                f"{who} did not answer on {self.port} within {_waits(self.timeout, attempts)} ({tries}); "
+                f"{who} did not answer on {self.port} within {_waits(self.reply_timeout, attempts)} ({tries}); "
                 "check power and wiring",
             )
         if result == COMM_TX_FAIL:

@@ -56,7 +56,8 @@ class JointRead:
 
 @dataclass(frozen=True)
 class BusBudget:
-    """How long one cycle may keep the bus (s), timed on the runtime's own clock.
+    """How long one cycle may keep the bus (s), timed on the runtime's own clock, and the reads it
+    makes whatever they cost (`least`: what the runtime's silence bound was planned on).
 
     The clock is the runtime's so that the budget and the reads are measured alike: on a clock
     that stands still while the loop works (the simulator's stepped clock) every read takes 0 s.
@@ -64,6 +65,7 @@ class BusBudget:
 
     seconds: float
     now: Callable[[], float] = time.perf_counter
+    least: int = 1
 
 
 @dataclass(frozen=True)
@@ -139,8 +141,8 @@ class Hardware(Protocol):
         ...
 
     def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> Sequence[JointRead]:
-        """Send every joint its goal (rad) and return the feedback read this tick: at least one
-        read, more while they fit `budget` (None: the implementation's fixed count), round robin."""
+        """Send every joint its goal (rad) and return the feedback read this tick, round robin:
+        `budget.least` reads, more while they fit `budget` (None: the implementation's fixed count)."""
         ...
 
     def disable_torque(self) -> list[int]:

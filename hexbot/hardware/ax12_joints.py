@@ -12,6 +12,7 @@ from typing import Protocol, Sequence
 import numpy as np
 
 from hexbot.drivers import ax12
+from hexbot.drivers.dynamixel import HELD_READ
 from hexbot.errors import HexbotError, ServoError, ServoTimeout
 from hexbot.hardware import BusBudget, DurationEstimate, JointFeedback, JointRead, ReadPlan
 from hexbot.hardware.joint_map import JointMap
@@ -25,12 +26,6 @@ FIXED_READS_PER_TICK = 6
 still while the loop works (the simulator's stepped clock, where every read takes 0 s). Six is
 what a 20 ms tick fits on an adapter whose latency timer is 1 ms, with room to spare, and each
 servo is then read every 3 ticks."""
-
-SLOW_READ = 0.0025
-"""s: a feedback read whose typical duration (mean + one deviation) is above this waits in a USB
-adapter: at 1 Mbps a read is 0.16 ms on the wire, 0.66 ms with the factory return delay, and an
-adapter whose latency timer is 1 ms adds about 1 ms (docs/facts.md)."""
-
 
 class ServoBus(Protocol):
     """What Ax12Joints needs of hexbot.drivers.dynamixel.Ax12Bus (tests may wrap one)."""
@@ -53,13 +48,15 @@ class Ax12Joints:
 
     Every cycle() sends all goals in one SYNC_WRITE, then reads servos' feedback round robin, as
     many as fit its BusBudget: AX-12A firmware has no SYNC_READ, and reading all 18 servos every
-    20 ms does not fit on a USB adapter (docs/facts.md). It reads once at least, then again while
-    the time spent so far plus a read's `upper` estimate stays within the budget; the estimate
-    follows every read it times that was answered whole (a lost or broken reply costs the bus's
-    timeout, not a read's time). A read never retries within its cycle: a failed read is
-    reported, and that servo is asked first in the next cycle, once, before the round robin goes
-    on, so that one lost reply costs it a tick rather than a whole round. Without a budget, or when the clock times every
-    read at 0 s, a cycle makes `fixed_reads` reads.
+    20 ms does not fit on a USB adapter (docs/facts.md). It makes the budget's `least` reads
+    whatever they cost (the floor the runtime's silence bound rests on), then reads again while the
+    time spent so far plus a read's `upper` estimate stays within the budget; the estimate follows
+    every read answered whole (a lost or broken reply costs the bus's timeout, not a read's time).
+    A read never retries within its cycle: a failed read is reported, and the first servo that
+    failed in turn is asked first in the next cycle, once, so that one lost reply costs it a tick
+    rather than a whole round (a servo failing again waits for its turn: the round robin cannot
+    stall). Without a budget, or when the clock times every read at 0 s, a cycle makes
+    `fixed_reads` reads.
     """
 
     def __init__(self, robot: Robot, bus: ServoBus, fixed_reads: int = FIXED_READS_PER_TICK):
@@ -71,7 +68,7 @@ class Ax12Joints:
         self.read_time = DurationEstimate()  # a feedback read, timed on the runtime's clock
         self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         self._next_read = 0
-        self._ask_again: list[int] = []  # servos whose last read failed, asked first next cycle
+        self._ask_again: int | None = None  # a servo whose read in turn failed, asked first next cycle
 
     def read_pose(self) -> np.ndarray:
         angles, missing = [], []
@@ -96,54 +93,61 @@ class Ax12Joints:
         self.bus.set_torque(self.ids, True)
 
     def plan_reads(self, budget: BusBudget) -> ReadPlan:
-        """Read every servo once, timed, and tell how many reads a cycle of `budget` will fit."""
+        """Read every servo once, timed, and tell how many reads a cycle of `budget` will fit (by
+        the reads' mean: what the cycles will make on average)."""
         for _ in self.ids:
-            self._timed_read(budget.now)
+            self._read_in_turn(budget.now)
         if not self._timed():
             return ReadPlan(len(self.ids), self.fixed_reads, asks_again=True)
-        fits = int(budget.seconds // self.read_time.upper) if self.read_time.upper > 0 else len(self.ids)
-        typical = self.read_time.mean + self.read_time.deviation
-        advice = None
-        if typical > SLOW_READ:
-            advice = (f"a servo read takes {1e3 * self.read_time.mean:.1f} ms on average (about 1.2 ms through a "
-                      "USB adapter whose latency timer is 1 ms): set the adapter's latency timer to 1 ms "
-                      "(tools/install_udev_rule.sh, docs/hardware.md) and the servos' return delay to 0")
-        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean, advice, asks_again=True)
+        fits = int(budget.seconds // self.read_time.mean)
+        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean,
+                        self._held_replies_advice(), asks_again=True)
+
+    def _held_replies_advice(self) -> str | None:
+        """What to change when the reads timed so far waited on their way back, or None. An
+        adapter whose latency timer Linux shows above 1 ms is told of by the run already."""
+        latency = getattr(self.bus, "latency_timer_ms", None)
+        if self.read_time.mean < HELD_READ or (latency is not None and latency > 1):
+            return None
+        took = f"servo reads take {1e3 * self.read_time.mean:.1f} ms each, 0.2 ms of it on the wire"
+        if latency is not None:  # 1 ms already: the adapter is not what holds them
+            return f"{took}, though the adapter's latency timer is {latency} ms: run 'hexbot doctor'"
+        return (f"{took}: the replies wait on the way back, as an FTDI USB adapter's latency timer holds them "
+                "(16 ms as shipped): set its latency timer to 1 ms (sudo tools/install_udev_rule.sh, docs/hardware.md); "
+                "'hexbot doctor' checks the rest")
 
     def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
         now = budget.now if budget is not None else None
         begin = now() if now else 0.0
         self.bus.write_goals(self.ids, self.map.to_servo(goals).tolist())
-        queue, self._ask_again = self._ask_again, []
-        reads = [self._timed_read(now, queue)]
-        if budget is None or not self._timed():
-            while len(reads) < self.fixed_reads:
-                reads.append(self._timed_read(now, queue))
-        else:
-            while len(reads) < len(self.ids) and now() - begin + self.read_time.upper <= budget.seconds:
-                reads.append(self._timed_read(now, queue))
-        self._ask_again = queue + self._ask_again  # asked again ones the budget left out stay first
+        reads = []
+        if self._ask_again is not None:
+            servo_id, self._ask_again = self._ask_again, None
+            reads.append(self._timed_read(servo_id, now))
+        budgeted = budget is not None and self._timed()
+        least = budget.least if budgeted else self.fixed_reads
+        while len(reads) < len(self.ids) and (len(reads) < least or (
+                budgeted and now() - begin + self.read_time.upper <= budget.seconds)):
+            read = self._read_in_turn(now)
+            if read.failure is not None and self._ask_again is None:
+                self._ask_again = read.servo_id
+            reads.append(read)
         return reads
 
     def _timed(self) -> bool:
         """Whether the reads so far were timed at more than 0 s (not so on a stepped clock)."""
         return self.read_time.mean is not None and self.read_time.upper > 1e-9
 
-    def _timed_read(self, now, ask_again: list[int] | None = None) -> JointRead:
-        """The feedback of the first servo to ask again, else of the next in turn; a read
-        answered whole is timed into `read_time` when there is a clock, a failed one asked again."""
-        again = bool(ask_again)
-        if again:
-            servo_id = ask_again.pop(0)
-        else:
-            servo_id = self.ids[self._next_read]
-            self._next_read = (self._next_read + 1) % len(self.ids)
+    def _read_in_turn(self, now) -> JointRead:
+        servo_id = self.ids[self._next_read]
+        self._next_read = (self._next_read + 1) % len(self.ids)
+        return self._timed_read(servo_id, now)
+
+    def _timed_read(self, servo_id: int, now) -> JointRead:
+        """The servo's feedback; timed into `read_time` when there is a clock and it answered whole."""
         start = now() if now else 0.0
         read = self._read(servo_id)
-        if read.failure is not None:
-            if ask_again is not None and not again and servo_id not in self._ask_again:
-                self._ask_again.append(servo_id)
-        elif now:
+        if read.failure is None and now:
             self.read_time.add(now() - start)
         return read
 
