@@ -276,6 +276,7 @@ class ServoHealth:
         if read.feedback is None:
             self.record(read.servo_id, read.failure, t)
             return
+        now = read.asked_at if read.asked_at is not None else now  # a split read's reading is as old as its asking
         self.last_good[self._column[read.servo_id]] = now
         feedback, first = read.feedback, self.max_temperature is None
         self.max_temperature = feedback.temperature if first else max(self.max_temperature, feedback.temperature)

@@ -537,3 +537,23 @@ def test_the_reply_timeout_waits_out_the_latency_timer_linux_shows(tmp_path, mon
             assert bus.reply_timeout == pytest.approx(dynamixel.REPLY_TIMEOUT + 0.016)
             for _ in range(5):
                 assert bus.read_feedback(SERVO, retries=0).servo_id == SERVO
+
+
+def test_a_feedback_read_split_in_two_answers_as_one_behind_a_holding_adapter():
+    with ServoEmulator(IDS, adapter_latency=0.016) as emulator:
+        with Ax12Bus(emulator.device, timeout=0.020, echo=False) as bus:
+            whole = bus.read_feedback(SERVO)
+            bus.request_feedback(SERVO)
+            assert bus.requested == SERVO
+            time.sleep(0.020)  # what the runtime does meanwhile: the reply comes in the adapter's time
+            assert bus.collect_feedback() == whole and bus.requested is None
+            # Another call between the two drops the request: nothing stale is taken for it.
+            bus.request_feedback(SERVO)
+            bus.read_feedback(SERVO + 1)
+            assert bus.requested is None
+            with pytest.raises(ValueError):
+                bus.collect_feedback()
+            emulator.faults.silent.add(SERVO)
+            bus.request_feedback(SERVO)
+            with pytest.raises(ServoTimeout):
+                bus.collect_feedback()

@@ -162,14 +162,34 @@ def test_a_cycle_makes_its_least_reads_even_when_they_overrun_the_budget(bus):
 
 
 def test_a_servo_failing_again_when_asked_again_waits_for_its_turn_and_the_round_goes_on(bus, emulator):
-    timed = TimedBus(bus, read_cost=0.016)
+    timed = TimedBus(bus, read_cost=0.0019)  # longer than the budget, not yet held by an adapter
     joints = Ax12Joints(ROBOT, timed)
-    budget = BusBudget(0.012, timed.now)
+    budget = BusBudget(0.0015, timed.now)
     joints.plan_reads(budget)
     emulator.faults.silent.add(IDS[1])  # gone for good
     order = [[(r.servo_id, r.failure) for r in joints.cycle(STAND, budget)] for _ in range(21)]
     assert order[:4] == [[(IDS[0], None)], [(IDS[1], "silent")], [(IDS[1], "silent")], [(IDS[2], None)]]
     assert [tick[0][0] for tick in order[4:]] == IDS[3:] + IDS[:2]  # a whole round, then its turn again
+
+
+def test_behind_a_holding_adapter_each_cycle_asks_the_next_servo_and_takes_its_reply_in_the_next(bus, emulator):
+    timed = TimedBus(bus, read_cost=0.016)  # only a whole READ costs the clock: asked and taken apart, nothing
+    joints = Ax12Joints(ROBOT, timed)
+    budget = BusBudget(0.010, timed.now)
+    joints.plan_reads(budget)  # 16 ms a read: the replies wait in an adapter
+    first = joints.cycle(STAND, budget)  # nothing asked before it: one read within the cycle
+    assert [(r.servo_id, r.asked_at) for r in first] == [(IDS[0], None)]
+    emulator.faults.silent.add(IDS[5])
+    ticks, costs = [], []
+    for _ in range(8):
+        begin = timed.now()
+        ticks.append([(r.servo_id, r.failure) for r in joints.cycle(STAND, budget)])
+        costs.append(timed.now() - begin)
+    assert ticks == [[(IDS[1], None)], [(IDS[2], None)], [(IDS[3], None)], [(IDS[4], None)], [(IDS[5], "silent")],
+                     [(IDS[6], None), (IDS[5], "silent")],  # the lost one asked again, within the cycle
+                     [(IDS[7], None)], [(IDS[8], None)]]
+    # No cycle waited for a reply (it came while the loop slept), but the one asking again.
+    assert costs == [0.0] * 5 + [pytest.approx(0.016)] + [0.0] * 2
 
 
 def test_slow_reads_are_put_down_to_an_adapter_holding_replies_only_on_evidence(bus):

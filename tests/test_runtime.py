@@ -15,7 +15,8 @@ import pytest
 from fake_hardware import FakeClock, FakeHardware
 from hexbot.errors import HexbotError, ServoTimeout
 from hexbot.robot import load_robot
-from hexbot.runtime import RateLoop, RunReport, Runtime, RuntimeConfig
+from hexbot.hardware import JointFeedback, JointRead
+from hexbot.runtime import RateLoop, RunReport, Runtime, RuntimeConfig, ServoHealth
 from hexbot.safety import SafetyFilter
 
 ROBOT = load_robot()
@@ -385,3 +386,13 @@ def test_slow_reads_are_told_with_their_fix_even_when_the_bound_holds():
     runtime.warn = heard.append
     runtime.run(duration=0.2)
     assert heard == ["set the adapter's latency timer to 1 ms"]
+
+
+def test_a_reading_asked_a_tick_before_it_was_taken_counts_as_old_as_its_asking():
+    # A split read (asked at the end of one tick, taken at the start of the next) is not fresh.
+    servo = ROBOT.servo_ids[0]
+    health = ServoHealth(ROBOT, 0.5, 0.0)
+    health.observe(JointRead(servo, JointFeedback(0.0, 0.0, 0.0, 12.0, 35.0), asked_at=0.98), t=1.0, now=1.0)
+    health.tick_done(1.0)
+    assert health.ages[-1][0] == pytest.approx(0.02)
+    assert health.last_clean[servo] == 0.98  # the silence bound counts from then too

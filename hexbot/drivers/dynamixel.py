@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import TypeVar
 
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, COMM_TX_FAIL, PacketHandler, PortHandler
-from dynamixel_sdk.protocol1_packet_handler import PKT_LENGTH, PKT_PARAMETER0
+from dynamixel_sdk.protocol1_packet_handler import PKT_ERROR, PKT_ID, PKT_LENGTH, PKT_PARAMETER0
 
 from hexbot.drivers import ax12
 from hexbot.drivers.serial_port import LOST_PORT_ERRORS, lost_port, open_exclusive
@@ -258,6 +258,7 @@ class Ax12Bus:
         self._port: Ax12Port | None = None
         self._torque_ever_enabled = False
         self._port_lost = False  # a call found the port gone (adapter unplugged): nothing reaches the servos
+        self._requested: int | None = None  # the servo whose feedback READ was sent, its reply not yet taken
 
     # --- connection ---------------------------------------------------------------------------
 
@@ -376,16 +377,62 @@ class Ax12Bus:
         `retries` overrides the bus's retry count for this read.
         """
         data, error = self._read(servo_id, ax12.FEEDBACK_ADDRESS, ax12.FEEDBACK_SIZE, retries)
-        position, speed, load, voltage, temperature = _FEEDBACK_LAYOUT.unpack(bytes(data))
-        return Feedback(
-            servo_id=servo_id,
-            position=ax12.ticks_to_angle(position),
-            speed=ax12.signed_from_word(speed) * ax12.RAD_S_PER_SPEED_UNIT,
-            load=ax12.signed_from_word(load) / ax12.LOAD_FULL_SCALE,
-            voltage=voltage * ax12.VOLTS_PER_UNIT,
-            temperature=float(temperature),
-            errors=ax12.decode_errors(error),
-        )
+        return _feedback(servo_id, data, error)
+
+    def request_feedback(self, servo_id: int) -> None:
+        """Send read_feedback's READ and return at once: `collect_feedback` takes the reply later.
+
+        Through a USB adapter that holds every reply until its latency timer runs out (an FTDI
+        chip, 16 ms as shipped), the wait then passes while the caller does something else: the
+        runtime asks at the end of a tick and collects at the start of the next, so one read
+        costs the tick no waiting. The bus itself is free again as soon as the servo has answered
+        on the wire (0.2 ms); the reply waits in the adapter. Any other call before the collection
+        drops the request (its reply, if it comes, is flushed or skipped as another's).
+        """
+        servo_id = _check_id(servo_id)
+        instruction = [0xFF, 0xFF, servo_id, 4, ax12.READ, ax12.FEEDBACK_ADDRESS, ax12.FEEDBACK_SIZE, 0]
+
+        def send(port: Ax12Port) -> int:
+            result = self._packets.txPacket(port, instruction)
+            port.setPacketTimeout(ax12.FEEDBACK_SIZE + 6)  # the reply's deadline counts from now
+            return result
+
+        self.stats.transactions += 1
+        result = self._exchange(send, self.reply_timeout * 1000.0)
+        if result != COMM_SUCCESS:
+            self.stats.corrupt += 1
+            raise self._failure(servo_id, result, 1)
+        self._requested = servo_id
+
+    @property
+    def requested(self) -> int | None:
+        """The servo whose request_feedback awaits its collect_feedback, if any."""
+        return self._requested
+
+    def collect_feedback(self) -> Feedback:
+        """The reply to the last request_feedback, waited for until the reply timeout counted from
+        the request (no longer, however late it is collected); ServoTimeout or ServoCorrupt."""
+        servo_id = self._requested
+        if servo_id is None:
+            raise ValueError("collect_feedback without a request_feedback before it")
+
+        def receive(port: Ax12Port) -> tuple[list[int], int, int]:
+            while True:  # a late reply of another servo may come first: the SDK's rule, skip it
+                status, result = self._packets.rxPacket(port)
+                if result != COMM_SUCCESS or status[PKT_ID] == servo_id:
+                    break
+            if result != COMM_SUCCESS:
+                return [], result, 0
+            if status[PKT_LENGTH] != ax12.FEEDBACK_SIZE + 2:
+                return [], COMM_RX_CORRUPT, status[PKT_ERROR]
+            return status[PKT_PARAMETER0 : PKT_PARAMETER0 + ax12.FEEDBACK_SIZE], result, status[PKT_ERROR]
+
+        data, result, error = self._exchange(receive, self.reply_timeout * 1000.0)
+        if result != COMM_SUCCESS:
+            self.stats.timeouts += result == COMM_RX_TIMEOUT
+            self.stats.corrupt += result != COMM_RX_TIMEOUT
+            raise self._failure(servo_id, result, 1)
+        return _feedback(servo_id, data, error)
 
     def read_register(self, servo_id: int, name: str) -> int:
         """Read a control-table register by its ax12.REGISTERS name, in raw servo units.
@@ -512,11 +559,14 @@ class Ax12Bus:
         return payload, result, error
 
     def _exchange(self, call: Callable[[Ax12Port], T], reply_timeout_ms: float) -> T:
-        """Run one SDK call on the port, under the bus lock, waiting up to `reply_timeout_ms` for a reply."""
+        """Run one SDK call on the port, under the bus lock, waiting up to `reply_timeout_ms` for a reply.
+
+        It ends a pending request_feedback: a collection takes it, any other call drops it."""
         port = self._port
         if port is None:
             raise BusError(f"{self.port}: the bus is not open; call open() or use it in a with block")
         with self._lock:
+            self._requested = None  # a collection takes it; any other call drops it
             port.reply_timeout_ms = reply_timeout_ms  # under the lock: another thread's retry may wait longer
             try:
                 return call(port)
@@ -566,6 +616,20 @@ class Ax12Bus:
 
 def _tries(attempts: int) -> str:
     return f"{attempts} {'try' if attempts == 1 else 'tries'}"
+
+
+def _feedback(servo_id: int, data: Sequence[int], error: int) -> Feedback:
+    """A feedback READ's data bytes (ax12.FEEDBACK_ADDRESS on) and error byte, in SI units."""
+    position, speed, load, voltage, temperature = _FEEDBACK_LAYOUT.unpack(bytes(data))
+    return Feedback(
+        servo_id=servo_id,
+        position=ax12.ticks_to_angle(position),
+        speed=ax12.signed_from_word(speed) * ax12.RAD_S_PER_SPEED_UNIT,
+        load=ax12.signed_from_word(load) / ax12.LOAD_FULL_SCALE,
+        voltage=voltage * ax12.VOLTS_PER_UNIT,
+        temperature=float(temperature),
+        errors=ax12.decode_errors(error),
+    )
 
 
 def _waits(timeout: float, attempts: int) -> str:

@@ -47,6 +47,7 @@ class JointRead:
     servo_id: int
     feedback: JointFeedback | None
     failure: str | None = None  # "silent" (no reply) or "corrupt" (broken replies) when feedback is None
+    asked_at: float | None = None  # runtime clock time the servo was asked, when before this cycle (a split read)
 
     @property
     def alarms(self) -> tuple[str, ...]:

@@ -69,6 +69,8 @@ class Ax12Joints:
         self._index = {servo_id: i for i, servo_id in enumerate(self.ids)}
         self._next_read = 0
         self._ask_again: int | None = None  # a servo whose read in turn failed, asked first next cycle
+        self.split = False  # end each budgeted cycle with a split read (plan_reads: when replies are held)
+        self._asked: tuple[int, float] | None = None  # the split read's servo and when it was asked
 
     def read_pose(self) -> np.ndarray:
         angles, missing = [], []
@@ -100,6 +102,7 @@ class Ax12Joints:
         if not self._timed():
             return ReadPlan(len(self.ids), self.fixed_reads, asks_again=True)
         fits = int(budget.seconds // self.read_time.mean)
+        self.split = self.read_time.mean >= HELD_READ
         return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean,
                         self._held_replies_advice(), asks_again=True)
 
@@ -119,29 +122,48 @@ class Ax12Joints:
     def cycle(self, goals: np.ndarray, budget: BusBudget | None = None) -> list[JointRead]:
         now = budget.now if budget is not None else None
         begin = now() if now else 0.0
+        # The last cycle's split read first: the SYNC_WRITE would flush its waiting reply.
+        reads = [self._collect()] if self._asked is not None else []
         self.bus.write_goals(self.ids, self.map.to_servo(goals).tolist())
-        reads = []
-        if self._ask_again is not None:
-            servo_id, self._ask_again = self._ask_again, None
-            reads.append(self._timed_read(servo_id, now))
+        asked_again = self._ask_again
+        if asked_again is not None:
+            self._ask_again = None
+            reads.append(self._timed_read(asked_again, now))
         budgeted = budget is not None and self._timed()
         least = budget.least if budgeted else self.fixed_reads
         while len(reads) < len(self.ids) and (len(reads) < least or (
                 budgeted and now() - begin + self.read_time.upper <= budget.seconds)):
-            read = self._read_in_turn(now)
-            if read.failure is not None and self._ask_again is None:
+            reads.append(self._read_in_turn(now))
+        if budgeted and self.split:  # its reply waits in the adapter while the loop sleeps
+            servo_id = self._next_in_turn()
+            try:
+                self.bus.request_feedback(servo_id)
+                self._asked = (servo_id, now())
+            except ServoError:
+                reads.append(JointRead(servo_id, None, "corrupt"))
+        for read in reads:
+            if read.failure is not None and self._ask_again is None and read.servo_id != asked_again:
                 self._ask_again = read.servo_id
-            reads.append(read)
         return reads
+
+    def _collect(self) -> JointRead:
+        """The reply to the last cycle's split read (request_feedback), in joint terms."""
+        (servo_id, asked_at), self._asked = self._asked, None
+        if self.bus.requested != servo_id:  # another call came between and dropped it
+            return JointRead(servo_id, None, "silent", asked_at)
+        return self._read(servo_id, self.bus.collect_feedback, asked_at)
 
     def _timed(self) -> bool:
         """Whether the reads so far were timed at more than 0 s (not so on a stepped clock)."""
         return self.read_time.mean is not None and self.read_time.upper > 1e-9
 
     def _read_in_turn(self, now) -> JointRead:
+        return self._timed_read(self._next_in_turn(), now)
+
+    def _next_in_turn(self) -> int:
         servo_id = self.ids[self._next_read]
         self._next_read = (self._next_read + 1) % len(self.ids)
-        return self._timed_read(servo_id, now)
+        return servo_id
 
     def _timed_read(self, servo_id: int, now) -> JointRead:
         """The servo's feedback; timed into `read_time` when there is a clock and it answered whole."""
@@ -169,13 +191,15 @@ class Ax12Joints:
                 break
         return unconfirmed
 
-    def _read(self, servo_id: int) -> JointRead:
+    def _read(self, servo_id: int, fetch=None, asked_at: float | None = None) -> JointRead:
+        """The servo's feedback in joint terms, or how its read failed. `fetch` gets it from the
+        bus (default: one READ now); `asked_at` is when it was asked if not now (a split read)."""
         try:
-            servo = self.bus.read_feedback(servo_id, retries=0)
+            servo = fetch() if fetch else self.bus.read_feedback(servo_id, retries=0)
         except ServoTimeout:
-            return JointRead(servo_id, None, "silent")
+            return JointRead(servo_id, None, "silent", asked_at)
         except ServoError:
-            return JointRead(servo_id, None, "corrupt")
+            return JointRead(servo_id, None, "corrupt", asked_at)
         i = self._index[servo_id]
         direction, offset = self.map.direction[i], self.map.offset[i]
         return JointRead(servo_id, JointFeedback(
@@ -185,7 +209,7 @@ class Ax12Joints:
             voltage=servo.voltage,
             temperature=servo.temperature,
             flags=servo.errors,
-        ))
+        ), asked_at=asked_at)
 
     def _torque_is_off(self, servo_id: int) -> bool:
         try:
