@@ -192,6 +192,25 @@ def test_behind_a_holding_adapter_each_cycle_asks_the_next_servo_and_takes_its_r
     assert costs == [0.0] * 5 + [pytest.approx(0.016)] + [0.0] * 2
 
 
+def test_a_few_reads_stalled_at_start_do_not_plan_the_run_as_behind_a_slow_adapter(bus):
+    class Stalling(TimedBus):
+        """0.2 ms a read, but three of the first round stalled 30 ms by a busy computer."""
+
+        def __init__(self, bus):
+            super().__init__(bus, read_cost=0.0002)
+            self.reads = 0
+
+        def read_feedback(self, servo_id, retries=None):
+            self.reads += 1
+            self.t += 0.030 if self.reads in (2, 9, 14) else 0.0
+            return super().read_feedback(servo_id, retries)
+
+    timed = Stalling(bus)
+    joints = Ax12Joints(ROBOT, timed)
+    plan = joints.plan_reads(BusBudget(0.010, timed.now))
+    assert (plan.reads_per_tick, plan.read_s, plan.advice, joints.split) == (18, pytest.approx(0.0002), None, False)
+
+
 def test_slow_reads_are_put_down_to_an_adapter_holding_replies_only_on_evidence(bus):
     class Latency(TimedBus):
         def __init__(self, bus, read_cost, latency_timer_ms):

@@ -95,24 +95,32 @@ class Ax12Joints:
         self.bus.set_torque(self.ids, True)
 
     def plan_reads(self, budget: BusBudget) -> ReadPlan:
-        """Read every servo once, timed, and tell how many reads a cycle of `budget` will fit (by
-        the reads' mean: what the cycles will make on average)."""
+        """Read every servo once, timed, and tell how many reads a cycle of `budget` will fit, by
+        the median read: what the cycles will make as a rule. The median, not the mean: a few
+        reads that the computer stalled must not make the whole run read as if behind a slow
+        adapter (one read a tick, and a warning to set a timer that is set already)."""
+        durations = []
         for _ in self.ids:
-            self._read_in_turn(budget.now)
-        if not self._timed():
+            start = budget.now()
+            if self._read(self._next_in_turn()).failure is None:
+                durations.append(budget.now() - start)
+        typical = float(np.median(durations)) if durations else 0.0
+        if typical <= 1e-9:  # no read timed, or a clock that stands still while the loop works
             return ReadPlan(len(self.ids), self.fixed_reads, asks_again=True)
-        fits = int(budget.seconds // self.read_time.mean)
-        self.split = self.read_time.mean >= HELD_READ
-        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), self.read_time.mean,
-                        self._held_replies_advice(), asks_again=True)
+        self.read_time = DurationEstimate()
+        self.read_time.add(typical)  # the cycles' reads refine it from there
+        self.split = typical >= HELD_READ
+        fits = int(budget.seconds // typical)
+        return ReadPlan(len(self.ids), max(1, min(fits, len(self.ids))), typical,
+                        self._held_replies_advice(typical), asks_again=True)
 
-    def _held_replies_advice(self) -> str | None:
-        """What to change when the reads timed so far waited on their way back, or None. An
-        adapter whose latency timer Linux shows above 1 ms is told of by the run already."""
+    def _held_replies_advice(self, typical: float) -> str | None:
+        """What to change when reads of `typical` s waited on their way back, or None. An adapter
+        whose latency timer Linux shows above 1 ms is told of by the run already."""
         latency = getattr(self.bus, "latency_timer_ms", None)
-        if self.read_time.mean < HELD_READ or (latency is not None and latency > 1):
+        if typical < HELD_READ or (latency is not None and latency > 1):
             return None
-        took = f"servo reads take {1e3 * self.read_time.mean:.1f} ms each, 0.2 ms of it on the wire"
+        took = f"servo reads take {1e3 * typical:.1f} ms each, 0.2 ms of it on the wire"
         if latency is not None:  # 1 ms already: the adapter is not what holds them
             return f"{took}, though the adapter's latency timer is {latency} ms: run 'hexbot doctor'"
         return (f"{took}: the replies wait on the way back, as an FTDI USB adapter's latency timer holds them "
