@@ -557,3 +557,13 @@ def test_a_feedback_read_split_in_two_answers_as_one_behind_a_holding_adapter():
             bus.request_feedback(SERVO)
             with pytest.raises(ServoTimeout):
                 bus.collect_feedback()
+
+
+def test_a_timeout_changed_on_an_open_bus_is_the_one_its_next_transaction_waits(emulator):
+    # The doctor's scan of unknown ids waits less than the robot's reads: set between calls.
+    with Ax12Bus(emulator.device, echo=False) as bus:
+        bus.timeout = 0.001
+        assert bus.reply_timeout == pytest.approx(0.001)
+        emulator.faults.silent.add(SERVO)
+        with pytest.raises(ServoTimeout, match="within 1 ms"):
+            bus.read_feedback(SERVO, retries=0)

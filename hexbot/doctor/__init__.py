@@ -83,7 +83,7 @@ def servo_checks(options: DoctorOptions) -> Iterator[Verdict]:
         return
     commands = servos.Commands(options.port, f" --robot {options.robot}" if options.robot else "")
     try:
-        found = servos.survey(bus, robot, strangers=options.strangers, latency_ms=latency)
+        found = servos.survey(bus, robot, strangers=options.strangers)
         yield servos.check_ids(found, robot, commands)
         if not found.found:
             yield skip(", ".join(SERVO_CHECKS[1:]), "no servo of the robot answered")

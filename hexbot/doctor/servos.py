@@ -59,10 +59,10 @@ class Commands:
         return " ".join(["hexbot", command, f"--port {self.port}{self.robot_option}", *rest])
 
 
-def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True, latency_ms: int | None = None) -> BusSurvey:
+def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True) -> BusSurvey:
     """Ping every servo of the robot file (with the bus's retries), then, with `strangers`, every
-    other ID once, waiting STRANGER_TIMEOUT plus the adapter's latency timer (an absent ID costs
-    one timeout: ~1 s for the whole range).
+    other ID once, waiting STRANGER_TIMEOUT plus the adapter's latency timer (the bus adds it; an
+    absent ID costs one timeout: ~1 s for the whole range).
 
     Two servos on one ID answer at the same instant and the host gets a garbled packet: the
     driver's ServoCorrupt after its retries is what tells them.
@@ -76,7 +76,7 @@ def survey(bus: Ax12Bus, robot: Robot, strangers: bool = True, latency_ms: int |
         except ServoCorrupt:
             result.garbled.append(servo_id)
     if strangers:
-        robot_timeout, bus.timeout = bus.timeout, STRANGER_TIMEOUT + (latency_ms or 0) / 1000
+        robot_timeout, bus.timeout = bus.timeout, STRANGER_TIMEOUT  # the bus adds the adapter's latency timer
         try:
             for servo_id in range(ax12.MAX_ID + 1):
                 if servo_id in robot.servo_ids:

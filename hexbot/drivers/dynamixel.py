@@ -247,7 +247,7 @@ class Ax12Bus:
         self.port = port
         self.baudrate = baudrate
         self.timeout = timeout
-        self.reply_timeout = timeout  # and the adapter's latency timer, known once open
+        self._held = 0.0  # s the adapter may hold a reply: its latency timer, known once open
         self.retries = retries
         self.names = dict(names or {})
         self.stats = BusStats()
@@ -266,7 +266,7 @@ class Ax12Bus:
         """Open the serial port (exclusively) and find out whether the adapter echoes."""
         if self._port is not None:
             return
-        self.reply_timeout = self.timeout + (self.latency_timer_ms or 0) / 1000.0
+        self._held = (self.latency_timer_ms or 0) / 1000.0
         port = Ax12Port(self.port, self.baudrate, self.reply_timeout, self.spin)
         if not port.openPort():
             raise BusError(
@@ -300,6 +300,12 @@ class Ax12Bus:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
+
+    @property
+    def reply_timeout(self) -> float:
+        """s a first attempt waits for its reply beyond the wire time: `timeout`, which a caller
+        may change between calls, plus the adapter's latency timer where Linux shows it."""
+        return self.timeout + self._held
 
     @property
     def echo(self) -> bool | None:
