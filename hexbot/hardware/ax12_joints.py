@@ -34,6 +34,13 @@ class ServoBus(Protocol):
 
     def read_feedback(self, servo_id: int, retries: int | None = None): ...
 
+    def request_feedback(self, servo_id: int) -> None: ...
+
+    def collect_feedback(self): ...
+
+    @property
+    def requested(self) -> int | None: ...
+
     def set_torque(self, ids: Sequence[int], enabled: bool) -> None: ...
 
     def write_register(self, servo_id: int, name: str, value: int) -> None: ...
@@ -56,7 +63,9 @@ class Ax12Joints:
     failed in turn is asked first in the next cycle, once, so that one lost reply costs it a tick
     rather than a whole round (a servo failing again waits for its turn: the round robin cannot
     stall). Without a budget, or when the clock times every read at 0 s, a cycle makes
-    `fixed_reads` reads.
+    `fixed_reads` reads. When plan_reads found the replies held (an adapter's latency timer),
+    each budgeted cycle also ends with a split read: it asks the next servo, and the next cycle
+    takes the reply first, so that the adapter's wait falls in the loop's sleep (`split`).
     """
 
     def __init__(self, robot: Robot, bus: ServoBus, fixed_reads: int = FIXED_READS_PER_TICK):
