@@ -205,11 +205,11 @@ the rest is for a busy computer. A USB adapter's latency timer, when Linux shows
 
 
 HELD_READ = 0.002
-"""s: feedback reads whose mean is this long or longer wait on their way back. At 1 Mbps a read
-is 0.16 ms on the wire (0.66 ms with the factory return delay of 0.5 ms); through a USB adapter
-whose latency timer is 1 ms, about 1 ms; on a pseudo-terminal 0.1-0.3 ms, about 1.3 ms at worst
-on a loaded 2-core machine (docs/facts.md). What holds a reply for 2 ms or more is, as a rule, an
-FTDI adapter's latency timer (16 ms as shipped)."""
+"""s: feedback reads whose median is this long or longer wait on their way back. At 1 Mbps a
+read is 0.16 ms on the wire (0.66 ms with the factory return delay of 0.5 ms); through a USB
+adapter whose latency timer is 1 ms, about 1 ms; over a pseudo-terminal about 0.2 ms, however
+loaded the machine, though single reads then take a few ms (docs/facts.md, section 2). What
+holds replies for 2 ms or more is, as a rule, an FTDI adapter's latency timer (16 ms as shipped)."""
 
 
 class Ax12Bus:
