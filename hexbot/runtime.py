@@ -319,7 +319,7 @@ class Runtime:
         self.on_tick = on_tick
         self.warn = warn  # hears, at start, what the user should change (e.g. a slow adapter)
         self.work_time = DurationEstimate()  # a tick's own work besides the bus, on self.clock
-        self._least_reads = 1  # reads a tick makes whatever they cost, planned at start (_check_reads)
+        self._least_reads = 1  # reads a tick makes whatever they cost, planned at start (_plan_reads)
         self.stop_reason: str | None = None
         self.stopped_on_fault = False
         self.safety = SafetyFilter.for_robot(robot, self.period)
@@ -340,7 +340,7 @@ class Runtime:
         report = RunReport(gait=gait_name, rate_hz=self.config.rate, duration_s=duration)
         cpu0, wall0 = time.process_time(), time.perf_counter()
         present = self.hardware.read_pose()
-        report.warnings = self._check_reads()
+        report.warnings = self._plan_reads()
         for warning in report.warnings:
             if self.warn is not None:
                 self.warn(warning)
@@ -371,10 +371,11 @@ class Runtime:
             report.peak_rss_mb = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         return report
 
-    def _check_reads(self) -> list[str]:
-        """Time the feedback reads before torque comes on, and tell whether each servo will be
-        read often enough for the silence bound: raises HexbotError when it cannot be, returns
-        the warnings (a bound one lost reply would break, a slow bus and what to change)."""
+    def _plan_reads(self) -> list[str]:
+        """Time the feedback reads before torque comes on, set the floor of reads every tick makes
+        (`_least_reads`), and tell whether each servo will be read often enough for the silence
+        bound: raises HexbotError when it cannot be, returns the warnings (a bound one lost reply
+        would break, a slow bus and what to change)."""
         plan = self.hardware.plan_reads(self._budget())
         bound = self.config.silence_timeout
         wanted = math.ceil(plan.servos * self.config.reads_per_silence * self.period / bound)

@@ -41,6 +41,9 @@ class ServoBus(Protocol):
     @property
     def requested(self) -> int | None: ...
 
+    @property
+    def latency_timer_ms(self) -> int | None: ...
+
     def set_torque(self, ids: Sequence[int], enabled: bool) -> None: ...
 
     def write_register(self, servo_id: int, name: str, value: int) -> None: ...
@@ -126,7 +129,7 @@ class Ax12Joints:
     def _held_replies_advice(self, typical: float) -> str | None:
         """What to change when reads of `typical` s waited on their way back, or None. An adapter
         whose latency timer Linux shows above 1 ms is told of by the run already."""
-        latency = getattr(self.bus, "latency_timer_ms", None)
+        latency = self.bus.latency_timer_ms
         if typical < HELD_READ or (latency is not None and latency > 1):
             return None
         took = f"servo reads take {1e3 * typical:.1f} ms each, 0.2 ms of it on the wire"
