@@ -23,7 +23,8 @@ from typing import ClassVar, Protocol
 from hexbot.errors import HexbotError
 from hexbot.gaits import Gait, make_gait
 from hexbot.robot import Robot, load_robot
-from hexbot.runtime import Clock, RunReport
+from hexbot.command import CommandSource
+from hexbot.runtime import Clock, RunReport, TickRecord
 from hexbot.vision.film import Film
 
 
@@ -37,7 +38,7 @@ class RunSpec:
     port: str | None = None  # the servo bus (hardware)
     robot: Path | None = None  # the robot file (None: the shipped one)
     baudrate: int | None = None  # the servo bus speed (None: the robot file's)
-    duration: float = 10.0  # s of walking, ramps not included
+    duration: float | None = 10.0  # s of walking, ramps not included (None: until asked to stop)
     rate: float = 50.0  # Hz
     log: Path | None = None  # an MCAP run log
     imu_port: str | None = None  # the MTi (hardware; the fake backend always emulates one)
@@ -334,14 +335,20 @@ class RunOutcome:
         path.write_text(json.dumps(self.summary, indent=2) + "\n")
 
 
-def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], None] | None = None) -> RunOutcome:
+def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], None] | None = None,
+        on_tick: Callable[[TickRecord], None] | None = None,
+        commands: Callable[[Gait], CommandSource] | None = None) -> RunOutcome:
     """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.
 
     Every option a user can get wrong is refused before anything starts (one-line HexbotError);
     torque is off when this returns or raises. `warn` hears what the user should know at once
     (a slow USB adapter). `on_phase`, if given, is told "gait" and "stop" as those phases begin,
     between two ticks, like a backend's (it must return at once): e.g. a live camera that
-    measures the walk only.
+    measures the walk only. `on_tick` hears every tick's record after the log (it must return
+    at once too): e.g. a status line. `commands` makes the run's command source from the gait
+    (it may refuse the gait with a HexbotError); a source that is a context manager is entered
+    for the run and left however it ends (a socket closed, a terminal restored). Without it the
+    gait walks its default command.
     """
     from hexbot.drivers.dynamixel import Ax12Bus
     from hexbot.hardware.ax12_joints import Ax12Joints
@@ -356,6 +363,9 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
     backend = BACKENDS[spec.backend](spec, robot, gait)
 
     with ExitStack() as stack:
+        source = commands(gait) if commands else None
+        if hasattr(source, "__enter__"):
+            source = stack.enter_context(source)
         ports = backend.start(stack)
         timeout = {"timeout": ports.servo_timeout} if ports.servo_timeout else {}
         bus = stack.enter_context(Ax12Bus(ports.servos, spec.baudrate or robot.baudrate, names=robot.servo_names,
@@ -377,8 +387,15 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
             for listener in listeners:
                 listener(phase)
 
+        tick_listeners = [listener for listener in (log.put if log else None, on_tick) if listener is not None]
+
+        def tell_tick(record: TickRecord) -> None:
+            for listener in tick_listeners:
+                listener(record)
+
         runtime = Runtime(robot, gait, Ax12Joints(robot, bus), RuntimeConfig(rate=spec.rate), clock=ports.clock,
-                          on_phase=tell_phase, on_tick=log.put if log else None, warn=warn)
+                          on_phase=tell_phase, on_tick=tell_tick if tick_listeners else None, warn=warn,
+                          commands=source)
         with stop_on_signals(runtime):
             report = runtime.run(spec.duration, gait_name=spec.gait)
         if stability:

@@ -1,6 +1,6 @@
 """The gait runtime: a fixed-rate loop that takes a gait to the servos, safely.
 
-Each tick: gait -> joint targets -> safety (clamp to limits, cap joint speed) -> the hardware
+Each tick: command source -> the command in force -> gait step -> joint targets -> safety (clamp to limits, cap joint speed) -> the hardware
 boundary (hexbot.hardware: one cycle() sends every goal and returns the feedback read this tick,
 as many reads as fit the bus's share of the period: `bus_share` of it, less the tick's own work
 as measured).
@@ -9,7 +9,8 @@ hardware implementation knows.
 
 A run has three phases. start: read the present pose, time the feedback reads (servos that
 cannot be read within the silence bound stop the run here, before any torque), enable torque,
-ramp to the gait's first pose. gait: step the gait for the requested duration. stop: ramp to the
+ramp to the gait's first pose. gait: step the gait under the source's commands for the requested
+duration (or until asked to stop, with no duration). stop: ramp to the
 rest pose (sitting on the belly), then disable torque. A stop request (Ctrl-C, SIGTERM) or a
 persistent servo fault ends the start or gait phase early; the stop phase always runs, and torque
 is disabled on every exit path.
@@ -30,6 +31,7 @@ from typing import Callable, Iterator, Protocol, Sequence
 
 import numpy as np
 
+from hexbot.command import Command, CommandSource, Constant
 from hexbot.errors import HexbotError
 from hexbot.gaits import Gait
 from hexbot.hardware import BusBudget, DurationEstimate, Hardware, JointRead
@@ -103,6 +105,7 @@ class TickRecord:
     clamped: bool = False  # the safety filter changed the target
     bus: float = 0.0  # time spent writing goals and reading feedback
     reads: tuple[JointRead, ...] = ()
+    drive: Command | None = None  # the walking command the gait followed this tick (None in the ramps)
 
 
 GIL_SWITCH_INTERVAL = 0.0005  # s, while a run is on; see Runtime.run
@@ -170,7 +173,7 @@ class RunReport:
 
     gait: str
     rate_hz: float
-    duration_s: float
+    duration_s: float | None  # None: walk until asked to stop (`hexbot drive`)
     ticks: int = 0  # gait-phase ticks
     start_ticks: int = 0
     stop_ticks: int = 0
@@ -305,9 +308,12 @@ class Runtime:
                  clock: Clock | None = None, rest_pose: np.ndarray | None = None,
                  on_phase: Callable[[str], None] | None = None,
                  on_tick: Callable[[TickRecord], None] | None = None,
-                 warn: Callable[[str], None] | None = None):
+                 warn: Callable[[str], None] | None = None, commands: CommandSource | None = None):
         self.robot = robot
         self.gait = gait
+        # Asked once a gait tick for the command in force; without one the gait walks its default.
+        self.commands = commands or Constant(gait.default_command)
+        self.drive: Command | None = None  # the command the current tick follows
         self.hardware = hardware
         self.config = config
         self.clock = clock or MonotonicClock()
@@ -331,8 +337,9 @@ class Runtime:
             self.stop_reason = reason
             self.stopped_on_fault = fault
 
-    def run(self, duration: float, gait_name: str = "") -> RunReport:
-        """Start, walk for `duration` seconds, stop; torque is off when this returns or raises.
+    def run(self, duration: float | None, gait_name: str = "") -> RunReport:
+        """Start, walk for `duration` seconds (None: until a stop is requested), stop; torque is off
+        when this returns or raises.
 
         A robot that cannot be started (a servo missing) raises HexbotError before any torque is
         enabled; a bus failure during the run ends it early and is told in `report.ended`.
@@ -406,12 +413,12 @@ class Runtime:
         health = ServoHealth(self.robot, self.config.silence_timeout, self.clock.now())
         self.safety.reset(present)
         try:
-            first = self.gait.angles(0.0)
+            first = self.gait.start(self.commands.command(0.0))
             report.start_ticks = self._drive(loop, "start", ramp(self.safety.last, first, self.config), health)
             if self.stop_reason is None:
                 self._phase("gait")
-                walk = lambda tau: self.gait.angles(tau - self.period) if tau - self.period < duration - 1e-9 else None
-                report.ticks = self._drive(loop, "gait", walk, health)
+                report.ticks = self._drive(loop, "gait", self._walk(duration), health)
+            self.drive = None
             report.ended = self.stop_reason or "completed"
             report.failed = self.stopped_on_fault
             # The stop ramp ignores further stop requests: sitting down is the safe way out.
@@ -429,6 +436,23 @@ class Runtime:
             report.faults = list(health.records.values())
             report.max_temperature_c = health.max_temperature
             report.min_voltage_v = health.min_voltage
+
+    def _walk(self, duration: float | None) -> Callable[[float], np.ndarray | None]:
+        """The gait phase as a motion: each tick asks the source for the command in force and
+        steps the gait from the previous tick under it; the first tick (t = 0) is the start pose."""
+        walked = 0.0
+
+        def motion(tau: float) -> np.ndarray | None:
+            nonlocal walked
+            t = tau - self.period  # the first gait tick is t = 0
+            if duration is not None and t >= duration - 1e-9:
+                return None
+            self.drive = self.commands.command(t)
+            angles = self.gait.step(t - walked, self.drive)
+            walked = t
+            return angles
+
+        return motion
 
     def _phase(self, name: str) -> None:
         if self.on_phase is not None:
@@ -480,8 +504,8 @@ class Runtime:
             health.observe(read, woke.time, end)
         health.tick_done(end)
         self.bus_times.append(end - begin)
-        return replace(woke, command=command, clamped=self.safety.clamped_ticks > clamped, bus=end - begin,
-                       reads=reads)
+        return replace(woke, command=command, drive=self.drive, clamped=self.safety.clamped_ticks > clamped,
+                       bus=end - begin, reads=reads)
 
     def _enable_torque(self, present: np.ndarray) -> None:
         # The servos' own speed limit backs up the software cap; the joints hold where they

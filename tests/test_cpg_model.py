@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from hexbot.command import STAND, Command
 from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
@@ -116,17 +117,19 @@ def test_a_missing_file_is_refused(tmp_path):
 
 def test_the_gait_steps_the_model_in_real_time(model_file):
     model = load_cpg(model_file, ROBOT)
-    gait = CpgGait(model, ROBOT)
+    gait = CpgGait(model, ROBOT, Command(vx=0.17))
     # Reference: the warm-up, then one Euler step per 2 ms of gait time.
     state = model.initial_state()
     with torch.no_grad():
         for _ in range(470):
             state, angles = model(state)
-        np.testing.assert_array_equal(gait.angles(0.0), angles[0].double().numpy())
-        np.testing.assert_array_equal(gait.angles(0.0), angles[0].double().numpy())  # t may repeat
+        np.testing.assert_array_equal(gait.start(STAND), angles[0].double().numpy())
+        np.testing.assert_array_equal(gait.step(0.0, STAND), angles[0].double().numpy())  # no time passes
         for _ in range(10):  # one 50 Hz tick
             state, angles = model(state)
-    np.testing.assert_array_equal(gait.angles(0.02), angles[0].double().numpy())
+    # The command is not followed: the network walks what it learned.
+    np.testing.assert_array_equal(gait.step(0.02, Command(vx=-0.1, wz=0.3)), angles[0].double().numpy())
+    assert gait.limits is None
     assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94)
 
 
@@ -155,6 +158,7 @@ def test_a_model_that_is_not_a_cpg_is_refused_before_torque(tmp_path):
 
 def test_the_cpg_gait_runs_the_shipped_model_without_model():
     gait = make_gait("cpg", ROBOT)  # no model: the one that ships (hexbot/gaits/cpg_default.pt)
-    angles = gait.angles(0.02)
+    gait.start(gait.default_command)
+    angles = gait.step(0.02, gait.default_command)
     assert angles.shape == (18,) and np.isfinite(angles).all()
     assert gait.period == pytest.approx(0.94)

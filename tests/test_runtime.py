@@ -14,6 +14,7 @@ import pytest
 
 from fake_hardware import FakeClock, FakeHardware
 from hexbot.errors import HexbotError, ServoTimeout
+from hexbot.gaits import TimedGait
 from hexbot.robot import load_robot
 from hexbot.hardware import JointFeedback, JointRead
 from hexbot.runtime import RateLoop, RunReport, Runtime, RuntimeConfig, ServoHealth
@@ -23,7 +24,7 @@ ROBOT = load_robot()
 LIMITS = SafetyFilter.for_robot(ROBOT, 0.02)
 
 
-class SwayGait:
+class SwayGait(TimedGait):
     """A small sinusoid around a standing pose: inside every limit, never too fast."""
 
     joint_names = ROBOT.joint_names

@@ -16,6 +16,7 @@ from mcap_ros2.decoder import DecoderFactory
 from fake_hardware import FakeClock, FakeHardware
 from hexbot.errors import HexbotError
 from hexbot.hardware import JointFeedback, JointRead
+from hexbot.gaits import TimedGait
 from hexbot.robot import load_robot
 from hexbot.runtime import Runtime, RuntimeConfig, TickRecord
 from hexbot.safety import SafetyFilter
@@ -49,7 +50,7 @@ class Hardware(FakeHardware):
         return JointFeedback(position, 0.1 * servo_id, -0.05, 12.0 - 0.01 * servo_id, 35.0 + servo_id % 4, flags)
 
 
-class Sway:
+class Sway(TimedGait):
     joint_names = ROBOT.joint_names
     period = 1.0
     params = None

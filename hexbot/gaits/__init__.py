@@ -1,8 +1,11 @@
-"""Gaits: what turns time into joint angles. This is the one place gaits are named.
+"""Gaits: what turns a command and the passing of time into joint angles. This is the one place
+gaits are named.
 
-A gait is anything with `joint_names`, `period` and `angles(t)`; the runtime steps it at a fixed rate and
-never needs to know which gait it runs. Gaits with heavy dependencies (the TorchScript CPG) are
-imported inside make_gait, so running the IK gait never imports torch.
+A gait is a state that `step(dt, command)` advances by one tick under the command in force (the
+`Gait` protocol below); the runtime steps it at a fixed rate and never needs to know which gait it
+runs. A gait that is a pure function of time is the special case that ignores the command. Gaits
+with heavy dependencies (the TorchScript CPG) are imported inside make_gait, so running the IK
+gait never imports torch.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.robot import Robot
 
@@ -22,14 +26,52 @@ GAITS = ("ik", "cpg")
 
 @runtime_checkable
 class Gait(Protocol):
-    """Joint angles as a function of time, in the robot's canonical joint order."""
+    """Joint angles, tick by tick, under a command; in the robot's canonical joint order."""
 
     joint_names: tuple[str, ...]
     period: float  # s, one gait cycle; what moves with the gait (the fake IMU's sway) takes it from here
+    # What the gait can follow (hexbot.command); None: it walks its own way whatever the command
+    # (a CPG trained on one gait), and a run refuses a command source for it.
+    limits: CommandLimits | None
+    default_command: Command  # what `hexbot run` walks without a command of its own
+
+    def start(self, command: Command) -> np.ndarray:
+        """Begin again: the joint angles (18,), radians, where walking `command` begins (the
+        runtime ramps there from the present pose before the first step)."""
+        ...
+
+    def step(self, dt: float, command: Command) -> np.ndarray:
+        """Advance `dt` s (0 is allowed: no time passes) under `command`; the joint angles then."""
+        ...
+
+
+class TimedGait:
+    """A gait that is a function of time alone, `angles(t)`: the special case of a step that
+    ignores the command. A subclass sets `joint_names` and `period` and defines `angles(t)`."""
+
+    limits = None
+    default_command = STAND
+    _time = 0.0
 
     def angles(self, t: float) -> np.ndarray:
-        """Joint angles (18,), radians, in the order of joint_names, at time t (s)."""
-        ...
+        """Joint angles (18,), radians, `t` s after the start."""
+        raise NotImplementedError
+
+    def start(self, command: Command) -> np.ndarray:
+        self._time = 0.0
+        return self.angles(0.0)
+
+    def step(self, dt: float, command: Command) -> np.ndarray:
+        self._time += dt
+        return self.angles(self._time)
+
+
+def play(gait: Gait, command: Command, dt: float, ticks: int) -> np.ndarray:
+    """The joint angles (ticks, 18) of a walk under one command, `dt` s apart, from the start:
+    what the runtime's gait phase sends, before its safety filter."""
+    angles = [gait.start(command)]
+    angles += [gait.step(dt, command) for _ in range(ticks - 1)]
+    return np.array(angles[:ticks])
 
 
 def make_gait(name: str, robot: Robot, **params) -> Gait:

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, CPGStep, initial_state
 from hexbot.robot import Robot
@@ -149,27 +150,41 @@ def _check_step(model, where: str, joints: int) -> None:
 
 
 class CpgGait:
-    """A CPG model as a gait: angles(t) steps the network to wall time t (s, non-decreasing).
+    """A CPG model as a gait: each step runs the network for the tick's share of wall time.
 
-    The network is run from its restart state through `warmup_steps` at construction, so angles(0)
-    is already on the limit cycle and the runtime's start ramp leads smoothly into it.
+    The network is run from its restart state through `warmup_steps` at construction, so the
+    start pose is already on the limit cycle and the runtime's start ramp leads smoothly into it.
+    It walks the gait it learned whatever the command (`limits` is None: a run refuses a command
+    source for it); its default command is the one of the IK gait it imitates.
     """
 
-    def __init__(self, model, robot: Robot):
+    limits = None
+
+    def __init__(self, model, robot: Robot, default_command: Command):
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
+        self.default_command = default_command
         self.period = float(model.period)
         self.steps_per_second = float(model.steps_per_second)
         self._state = model.initial_state()
         self._step(max(1, int(model.warmup_steps)))
+        self._time = 0.0  # s of walking since the start
         self._steps_done = 0
         # torch brings ~160k long-lived Python objects, whose full collection takes ~75 ms: the
         # runtime moves them out of the collector's reach before its loop starts (Runtime.run).
 
-    def angles(self, t: float) -> np.ndarray:
-        """Joint angles (18,) in radians at time t since the gait began."""
-        target = int(round(t * self.steps_per_second))
+    def start(self, command: Command) -> np.ndarray:
+        """The pose the network is in: a walk goes on from where the last one left the network."""
+        self._time, self._steps_done = 0.0, 0
+        return self._angles
+
+    def step(self, dt: float, command: Command) -> np.ndarray:
+        """Joint angles (18,) in radians after `dt` more seconds; the command is not followed."""
+        self._time += dt
+        # Steps are counted from the start, not added up a tick at a time, so the network keeps
+        # wall time exactly whatever the rate: its Euler step need not divide the tick.
+        target = int(round(self._time * self.steps_per_second))
         if target > self._steps_done:
             self._step(target - self._steps_done)  # one call for the whole tick
             self._steps_done = target
@@ -187,4 +202,6 @@ def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:
     if model is None and not path.is_file():
         raise HexbotError(f"the CPG model shipped with hexbot is missing ({path}): reinstall hexbot, "
                           "or train one with 'hexbot train' and pass it with --model FILE.pt")
-    return CpgGait(load_cpg(path, robot), robot)
+    from hexbot.gaits.tripod import TripodParams
+
+    return CpgGait(load_cpg(path, robot), robot, Command(vx=TripodParams().speed))

@@ -78,6 +78,24 @@ class TripodGait:
             feet[i, 2] += lift
         return feet
 
+    @property
+    def limits(self):
+        from hexbot.command import CommandLimits, neutral_xy
+        return CommandLimits(self.params.speed, neutral_xy(self.neutral), (-0.02, 0.02), 0.14)
+
+    @property
+    def default_command(self):
+        from hexbot.command import Command
+        return Command(vx=self.params.speed)
+
+    def start(self, command) -> np.ndarray:
+        self._t = 0.0
+        return self.angles(0.0)
+
+    def step(self, dt: float, command) -> np.ndarray:
+        self._t += dt
+        return self.angles(self._t)
+
     def angles(self, t: float) -> np.ndarray:
         """Joint angles (18,), radians, canonical order (self.joint_names), at time t (s)."""
         return body_ik(self.robot, self.feet(t))

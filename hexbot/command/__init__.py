@@ -1,0 +1,169 @@
+"""What the robot is asked to do: walk with a body velocity, hold a body pose.
+
+A `Command` is a twist in the body frame (forward and sideways speed, turn rate) and a pose
+offset of the body over its feet (height, roll, pitch), in SI units. A steerable gait takes one at
+every tick (hexbot.gaits: `Gait.step(dt, command)`); the gait's `CommandLimits` say what it can
+follow, and `clip` brings any command within them and says what it changed.
+
+Where commands come from is a `CommandSource`: a constant (`--cmd`), a timed script, the keyboard
+(`hexbot drive`), or newline-delimited JSON from another program (hexbot.command.sources and its
+neighbours). The runtime asks its source once a tick and never waits on it.
+
+Conventions: x forward, y left, z up (the robot file's body frame); wz positive turns left
+(counter-clockwise seen from above); roll positive lowers the right side, pitch positive lowers
+the nose (right-handed rotations about x and y).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, fields, replace
+from typing import Protocol, Sequence
+
+from hexbot.errors import HexbotError
+
+
+class CommandError(HexbotError):
+    """A command that cannot be followed at all (not a number, not finite): refused, not clipped."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """A body velocity and a body pose offset. The default is standing still at the gait's pose."""
+
+    vx: float = 0.0  # m/s, forward
+    vy: float = 0.0  # m/s, to the left
+    wz: float = 0.0  # rad/s, turning left
+    height: float = 0.0  # m, the body raised above the gait's stance height (negative: lowered)
+    roll: float = 0.0  # rad, about the body's x axis (positive: right side down)
+    pitch: float = 0.0  # rad, about the body's y axis (positive: nose down)
+
+    def __post_init__(self):
+        for field in fields(self):
+            value = getattr(self, field.name)
+            # bool is a numbers.Real too, but {"vx": true} is a mistake, not a speed.
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+                raise CommandError(f"command {field.name} must be a finite number, got {value!r}")
+            object.__setattr__(self, field.name, float(value))
+
+    @property
+    def walking(self) -> bool:
+        """Whether it asks the body to move over the ground (a pose alone does not)."""
+        return self.vx != 0.0 or self.vy != 0.0 or self.wz != 0.0
+
+    def line(self) -> str:
+        """The command in one short line, for a status line or a message."""
+        text = f"vx {self.vx:+.3f} m/s, vy {self.vy:+.3f} m/s, wz {self.wz:+.2f} rad/s"
+        if self.height or self.roll or self.pitch:
+            text += (f", height {1e3 * self.height:+.0f} mm, roll {math.degrees(self.roll):+.1f} deg, "
+                     f"pitch {math.degrees(self.pitch):+.1f} deg")
+        return text
+
+    @classmethod
+    def parse(cls, text: str) -> Command:
+        """`vx,vy,wz` or `vx,vy,wz,height,roll,pitch` (m/s, rad/s, m, rad), as `--cmd` takes it."""
+        parts = [part.strip() for part in text.split(",")]
+        names = [field.name for field in fields(cls)]
+        if len(parts) not in (3, len(names)):
+            raise CommandError(f"command {text!r}: give vx,vy,wz (m/s, m/s, rad/s), or those and height,roll,pitch "
+                               "(m, rad)")
+        try:
+            values = [float(part) for part in parts]
+        except ValueError:
+            raise CommandError(f"command {text!r}: every part must be a number") from None
+        return cls(**dict(zip(names, values)))
+
+
+STAND = Command()
+"""Standing still at the gait's own pose: what a lost command source falls back to."""
+
+
+@dataclass(frozen=True)
+class CommandLimits:
+    """What a gait can follow, derived by the gait from its legs' reach and the joint speed cap.
+
+    The walking part is bounded by one figure, the fastest a planted foot may slide under the body
+    (`foot_speed`): a twist moves the foot at (x, y) at (vx - wz y, vy + wz x), and a foot faster
+    than that would need a longer stance than the leg reaches, or a swing faster than the servos.
+    The pose part is bounded axis by axis.
+    """
+
+    foot_speed: float  # m/s, the fastest a stance foot moves relative to the body
+    feet: tuple[tuple[float, float], ...]  # (x, y) of each neutral foot, m, body frame
+    height: tuple[float, float]  # m, the lowest and highest body offset
+    tilt: float  # rad, the largest roll and the largest pitch
+
+    @property
+    def max_speed(self) -> float:
+        """m/s, the fastest straight walk in any direction (no turn)."""
+        return self.foot_speed
+
+    @property
+    def max_turn(self) -> float:
+        """rad/s, the fastest turn on the spot: the farthest foot sets it."""
+        return self.foot_speed / max(math.hypot(x, y) for x, y in self.feet)
+
+    def foot_speed_of(self, command: Command) -> float:
+        """m/s, the fastest stance foot under the command's twist."""
+        return max(math.hypot(command.vx - command.wz * y, command.vy + command.wz * x) for x, y in self.feet)
+
+    def clip(self, command: Command) -> tuple[Command, list[str]]:
+        """The command brought within the limits, and a sentence for each change (none: unchanged).
+
+        A twist too fast is scaled down whole, so it keeps its direction and its arc's radius; a
+        pose offset beyond its range is clamped on that axis alone.
+        """
+        said: list[str] = []
+        fastest = self.foot_speed_of(command)
+        if fastest > self.foot_speed * (1 + 1e-9):
+            scale = self.foot_speed / fastest
+            scaled = replace(command, vx=command.vx * scale, vy=command.vy * scale, wz=command.wz * scale)
+            said.append(f"the walk asks a foot to slide at {fastest:.3f} m/s, the gait's feet reach "
+                        f"{self.foot_speed:.3f} m/s: scaled by {scale:.2f} to vx {scaled.vx:+.3f} m/s, "
+                        f"vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s")
+            command = scaled
+        low, high = self.height
+        if not low <= command.height <= high:
+            height = min(max(command.height, low), high)
+            said.append(f"height {1e3 * command.height:+.0f} mm is outside [{1e3 * low:+.0f}, {1e3 * high:+.0f}] mm: "
+                        f"held at {1e3 * height:+.0f} mm")
+            command = replace(command, height=height)
+        for axis in ("roll", "pitch"):
+            angle = getattr(command, axis)
+            if abs(angle) > self.tilt:
+                held = math.copysign(self.tilt, angle)
+                said.append(f"{axis} {math.degrees(angle):+.1f} deg is beyond +-{math.degrees(self.tilt):.1f} deg: "
+                            f"held at {math.degrees(held):+.1f} deg")
+                command = replace(command, **{axis: held})
+        return command, said
+
+    def line(self) -> str:
+        """The limits in one line, for `hexbot drive` and the docs."""
+        low, high = self.height
+        return (f"walk up to {self.max_speed:.3f} m/s, turn up to {self.max_turn:.2f} rad/s on the spot, "
+                f"height {1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch up to "
+                f"{math.degrees(self.tilt):.1f} deg")
+
+
+class CommandSource(Protocol):
+    """Where a run's commands come from. The runtime asks once a tick, so it must return at once."""
+
+    def command(self, t: float) -> Command:
+        """The command in force `t` s after the walk began (run clock)."""
+        ...
+
+
+class Constant:
+    """One command for the whole walk (`hexbot run --cmd`, or the gait's default)."""
+
+    def __init__(self, command: Command):
+        self._command = command
+
+    def command(self, t: float) -> Command:
+        return self._command
+
+
+def neutral_xy(feet: Sequence[Sequence[float]]) -> tuple[tuple[float, float], ...]:
+    """The (x, y) of each foot of a (n, 3) array of feet, as CommandLimits keeps them."""
+    return tuple((float(foot[0]), float(foot[1])) for foot in feet)
