@@ -34,6 +34,7 @@ class RunSpec:
 
     gait: str = "ik"
     model: Path | None = None  # --gait cpg: the TorchScript file (None: the shipped model)
+    pattern: str | None = None  # --gait ik: tripod, ripple or wave (None: the gait's default, tripod)
     backend: str = "fake"
     port: str | None = None  # the servo bus (hardware)
     robot: Path | None = None  # the robot file (None: the shipped one)
@@ -300,6 +301,8 @@ class SimBackend:
             return AfterRun(["simulator truth: the run stopped before it walked"], summary={"sim": section})
         truth = walk_truth(read_truth_rows(self.records / "truth.csv"), self.walk["start"], self.walk["end"])
         section["truth"] = truth.to_dict()
+        section["walk"] = dict(self.walk)  # on the clock of the simulator's records (records: where they are)
+        section["records"] = str(self.records) if self.video else None
         lines = [truth.line()]
         if self.spec.fast:
             factor = self.clock.real_time_factor()
@@ -357,7 +360,10 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
     robot = load_robot(spec.robot)
     if spec.model and spec.gait != "cpg":
         raise HexbotError("--model applies to --gait cpg only")
-    gait = make_gait(spec.gait, robot, **({"model": spec.model} if spec.model else {}))
+    if spec.pattern and spec.gait != "ik":
+        raise HexbotError("--pattern applies to --gait ik only")
+    settings = {"model": spec.model} if spec.model else ({"pattern": spec.pattern} if spec.pattern else {})
+    gait = make_gait(spec.gait, robot, **settings)
     if spec.backend not in BACKENDS:
         raise HexbotError(f"unknown backend {spec.backend!r}; choose one of: {', '.join(BACKENDS)}")
     backend = BACKENDS[spec.backend](spec, robot, gait)

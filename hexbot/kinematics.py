@@ -52,6 +52,27 @@ def leg_ik(geometry: Geometry, leg: Leg, foot) -> np.ndarray:
     return np.array(_solve(geometry, leg, x, y, z))
 
 
+def leg_ik_many(geometry: Geometry, leg: Leg, feet) -> np.ndarray:
+    """Joint angles (n, 3) for many body-frame foot targets (n, 3) at once, NaN rows where a target
+    is out of reach (the same rules and knee-up solution as leg_ik, in numpy): for checking a
+    whole range of motion at construction, not for the 50 Hz path."""
+    feet = np.asarray(feet, dtype=np.float64).reshape(-1, 3)
+    dx, dy, z = feet[:, 0] - leg.x, feet[:, 1] - leg.y, feet[:, 2]
+    ahead = dx * math.cos(leg.yaw) + dy * math.sin(leg.yaw)
+    coxa = np.remainder(np.arctan2(dy, dx) - leg.yaw + math.pi, math.tau) - math.pi
+    u = np.hypot(dx, dy) - geometry.coxa
+    d = np.hypot(u, z)
+    femur_len, tibia_len = geometry.femur, geometry.tibia
+    reachable = (ahead > 0.0) & (d <= femur_len + tibia_len + _TOLERANCE) & (d >= abs(femur_len - tibia_len) - _TOLERANCE)
+    cos_tibia = (d * d - femur_len * femur_len - tibia_len * tibia_len) / (2.0 * femur_len * tibia_len)
+    tibia = -np.arccos(np.clip(cos_tibia, -1.0, 1.0))
+    femur = np.arctan2(z, u) - np.arctan2(tibia_len * np.sin(tibia), femur_len + tibia_len * np.cos(tibia))
+    femur = np.remainder(femur + math.pi, math.tau) - math.pi
+    angles = np.stack([coxa, femur, tibia], axis=1)
+    angles[~reachable] = np.nan
+    return angles
+
+
 def body_fk(robot: Robot, angles) -> np.ndarray:
     """Feet (n_legs, 3) in the body frame for joint angles (3 * n_legs,) in canonical order."""
     angles = np.asarray(angles, dtype=np.float64)

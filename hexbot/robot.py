@@ -102,6 +102,9 @@ class Robot:
     max_joint_speed: float  # rad/s
     rest: RestPose
     mass: MassProperties | None = None  # None: the file has no [mass] section (only the simulator needs it)
+    # How much longer a stance the gaits command than the body travels in it ([walk] stride_gain):
+    # the servos lag their goals and the planted feet creep. 1.0: the file does not say.
+    stride_gain: float = 1.0
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -215,7 +218,9 @@ class _Reader:
         )
         legs = self.legs(data)
         joints = self.joints(data, legs)
-        return Robot(name, self.source, geometry, legs, joints, baudrate, max_speed, rest, self.mass(data))
+        walk = self.table(data, "walk") if "walk" in data else {"stride_gain": 1.0}
+        stride_gain = self.number(walk, "stride_gain", "walk", 1.0, 2.0)
+        return Robot(name, self.source, geometry, legs, joints, baudrate, max_speed, rest, self.mass(data), stride_gain)
 
     def mass(self, data: dict) -> MassProperties | None:
         """The optional [mass] section; every key is required once the section is there."""

@@ -24,11 +24,13 @@ def test_behind_a_16_ms_adapter_the_run_reads_once_a_tick_and_says_to_set_the_ti
     warning = next(line for line in result.stderr.splitlines() if "latency timer to 1 ms" in line)
     assert warning.startswith("hexbot: warning: ") and report["warnings"]
     assert report["ended"] == "completed" and report["torque_off"]
-    # A read back to back takes the whole 16 ms: no second one fits a 20 ms tick's budget.
+    # A read waits up to 16 ms for the adapter's timer: about one read a tick. A second one fits
+    # a tick's budget only after a run of reads that happened to meet the timer early (it ticks
+    # every 16 ms from its last transfer, the loop every 20 ms), so now and then.
     ticks = report["start_ticks"] + report["ticks"] + report["stop_ticks"]
-    assert report["reads_per_s"] == 50.0 and ticks > 0
+    assert 50.0 <= report["reads_per_s"] <= 55.0 and ticks > 0
     assert len(report["feedback_age"]) == 18
-    assert "50 reads/s, feedback age p99" in result.stdout
+    assert f"{report['reads_per_s']:.0f} reads/s, feedback age p99" in result.stdout
 
 
 def test_an_adapter_latency_is_refused_where_it_cannot_apply():

@@ -13,23 +13,25 @@ from waiting import read_line, wait_until
 
 from hexbot.fakes.body import (TRAJECTORY_FIELDS, LegOdometry, TrajectoryRecorder, level_tilt, planar_motion,
                                read_trajectory, support_feet)
-from hexbot.gaits.tripod import TripodGait, TripodParams
+from hexbot.gaits import play
+from hexbot.gaits.ik import IkGait, IkParams
 from hexbot.kinematics import body_ik, standing_feet
 from hexbot.robot import load_robot
 
 ROBOT = load_robot(None)
 
 
-def walk(gait: TripodGait, cycles: float, rate: float) -> LegOdometry:
+def walk(gait: IkGait, cycles: float, rate: float) -> LegOdometry:
     body = LegOdometry(ROBOT)
-    for k in range(int(round(cycles * gait.period * rate)) + 1):
-        body.update(k / rate, gait.angles(k / rate))
+    ticks = int(round(cycles * gait.period * rate)) + 1
+    for k, angles in enumerate(play(gait, gait.default_command, 1 / rate, ticks)):
+        body.update(k / rate, angles)
     return body
 
 
 @pytest.mark.parametrize("rate", [100.0, 137.0])  # on the gait's half-period grid, and off it
 def test_ik_tripod_walks_forward_at_its_nominal_speed_and_straight(rate):
-    gait = TripodGait(ROBOT)
+    gait = IkGait(ROBOT)
     cycles = 6
     s = walk(gait, cycles, rate).state
     speed = s.x / s.t
@@ -41,18 +43,18 @@ def test_ik_tripod_walks_forward_at_its_nominal_speed_and_straight(rate):
 
 
 def test_speed_follows_the_gait_parameters():
-    params = TripodParams(step_length=0.05, period=1.2)
-    gait = TripodGait(ROBOT, params)
+    params = IkParams(step_length=0.05, period=1.2)
+    gait = IkGait(ROBOT, params)
     s = walk(gait, 4, 100.0).state
     assert s.x / s.t == pytest.approx(0.05 / 0.6, rel=0.01)
 
 
 def test_a_tripod_carries_the_body_and_the_swinging_feet_do_not():
-    gait = TripodGait(ROBOT)
+    gait = IkGait(ROBOT)
     body = LegOdometry(ROBOT)
     # Over the first quarter cycle the first tripod stands and the second swings.
-    for k in range(24):
-        state = body.update(k / 100, gait.angles(k / 100))
+    for k, angles in enumerate(play(gait, gait.default_command, 1 / 100, 24)):
+        state = body.update(k / 100, angles)
     legs = [leg.name for leg in ROBOT.legs]
     on_ground = {name for name, flag in zip(legs, state.support) if flag == "1"}
     assert on_ground == {"front_left", "middle_right", "rear_left"}
@@ -104,14 +106,15 @@ def test_tilt_of_feet_on_a_slope():
 
 
 def test_recorder_writes_a_row_per_sample_and_reads_back(tmp_path):
-    gait = TripodGait(ROBOT)
+    gait = IkGait(ROBOT)
+    gait.start(gait.default_command)
     clock = iter(np.arange(0, 100, 0.01))
     times = []
 
     def sample():
         t = next(clock)
         times.append(t)
-        return t, gait.angles(t)
+        return t, gait.step(0.01 if len(times) > 1 else 0.0, gait.default_command)
 
     path = tmp_path / "trajectory.csv"
     with TrajectoryRecorder(sample, LegOdometry(ROBOT), path, rate=1000.0) as recorder:

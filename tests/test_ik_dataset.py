@@ -10,7 +10,8 @@ import pytest
 
 from hexbot.errors import HexbotError
 from hexbot.gaits.ik_dataset import IkDataset, Recording, record_ik
-from hexbot.gaits.tripod import TRIPODS, TripodGait, TripodParams
+from hexbot.gaits import play
+from hexbot.gaits.ik import TRIPODS, IkGait
 from hexbot.robot import load_robot
 
 ROBOT = load_robot()
@@ -36,9 +37,8 @@ def test_signals_are_normalized_per_joint(dataset):
 
 
 def test_undoing_the_normalization_gives_the_gait_angles(dataset):
-    gait = TripodGait(ROBOT, TripodParams())
-    times = np.arange(dataset.signals.shape[0]) * dataset.sample_dt
-    expected = np.array([gait.angles(t) for t in times])
+    gait = IkGait(ROBOT)
+    expected = play(gait, gait.default_command, dataset.sample_dt, dataset.signals.shape[0])
     recovered = dataset.to_angles(dataset.signals)
     error = np.abs(recovered - expected)
     # The Gaussian (12 ms) only rounds the corners of the gait: a small error on average.

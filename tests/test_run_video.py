@@ -14,7 +14,7 @@ from hexbot.vision.intrinsics import CameraCalibration
 from hexbot.fakes.body import read_trajectory
 from hexbot.fakes.run_video import RunVideo
 from hexbot.vision.synthetic import read_truth
-from hexbot.gaits.tripod import TripodParams
+from hexbot.gaits.ik import IkParams
 from hexbot.vision.velocity import window_velocities
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
@@ -43,7 +43,7 @@ def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path
     track_line = run.stdout.strip().splitlines()[-1]
     assert track_line.startswith("track it: hexbot track ")
     height = float(track_line.split("--tag-height ")[1])
-    assert height == pytest.approx(TripodParams().stance_height + 0.03, abs=1e-3)  # the tag on the top plate
+    assert height == pytest.approx(IkParams().stance_height + 0.03, abs=1e-3)  # the tag on the top plate
 
     tracked = hexbot("track", "--source", str(video), "--camera", str(camera), "--tag-id", "0", "--tag-size", "0.08",
                      "--tag-height", str(height), "--json")
@@ -65,9 +65,9 @@ def test_a_fake_run_films_a_video_whose_tracked_speed_is_the_body_truth(tmp_path
     # The tracker must still agree with the truth (above), and the robot must still have walked.
     missed = json.loads(report.read_text())["missed_deadlines"]
     if missed <= 2:
-        assert true_speed == pytest.approx(TripodParams().speed, rel=0.06)
+        assert true_speed == pytest.approx(IkParams().speed, rel=0.06)
     else:
-        assert 0.5 * TripodParams().speed < true_speed < 1.06 * TripodParams().speed, missed
+        assert 0.5 * IkParams().speed < true_speed < 1.06 * IkParams().speed, missed
 
 
 def test_video_needs_the_fake_backend_and_a_known_format(tmp_path):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from hexbot.vision.synthetic import read_truth
-from hexbot.gaits.tripod import TripodParams
+from hexbot.gaits.ik import IkParams
 from hexbot.vision.velocity import window_velocities
 
 
@@ -56,7 +56,7 @@ def main() -> None:
     vx, vy = window_velocities(t, x, y, np.ones(len(t), dtype=bool))
     truth_speed = float(np.nanmean(np.hypot(vx, vy)))
     truth_distance = math.hypot(x[-1] - x[0], y[-1] - y[0])
-    nominal = TripodParams().speed
+    nominal = IkParams().speed
     r = json.loads(report.read_text())
 
     print("\n| figure | speed m/s | distance m |\n|---|---|---|")

@@ -14,7 +14,7 @@ import argparse
 
 import numpy as np
 
-from hexbot.gaits import make_gait
+from hexbot.gaits import make_gait, play
 from hexbot.kinematics import body_fk
 from hexbot.robot import load_robot
 
@@ -32,7 +32,7 @@ def main() -> None:
     t = np.arange(0.0, args.seconds, dt)
     for name in args.gaits.split(","):
         gait = make_gait(name, robot)
-        angles = np.array([gait.angles(x) for x in t])
+        angles = play(gait, gait.default_command, dt, len(t))
         joint_acc = np.diff(angles, 2, axis=0) / dt ** 2
         z = np.array([body_fk(robot, a) for a in angles])[:, :, 2]  # feet heights, (ticks, legs)
         vz = np.gradient(z, dt, axis=0)

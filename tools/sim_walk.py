@@ -130,7 +130,8 @@ def main() -> int:
     driver.torque_on = True
     driver.send(safety.last)
     t = 0.0
-    for target in ramp(safety.last, gait.angles(0.0)):
+    first = gait.start(gait.default_command)
+    for target in ramp(safety.last, first):
         driver.send(safety(target))
         t += 1.0 / RATE
         driver.advance(t, record=False)
@@ -139,7 +140,7 @@ def main() -> int:
     begin = world.truth()
     ticks = round(args.duration * RATE)
     for k in range(ticks):
-        driver.send(safety(gait.angles(k / RATE)))
+        driver.send(safety(gait.step(1.0 / RATE if k else 0.0, gait.default_command)))
         t += 1.0 / RATE
         driver.advance(t, record=True)
     end = world.truth()

@@ -83,30 +83,67 @@ STAND = Command()
 class CommandLimits:
     """What a gait can follow, derived by the gait from its legs' reach and the joint speed cap.
 
-    The walking part is bounded by one figure, the fastest a planted foot may slide under the body
-    (`foot_speed`): a twist moves the foot at (x, y) at (vx - wz y, vy + wz x), and a foot faster
-    than that would need a longer stance than the leg reaches, or a swing faster than the servos.
+    A twist moves the foot at (x, y) over the ground at (vx - wz y, vy + wz x) relative to the
+    body; how fast a leg can keep up depends on the direction (a middle leg stepping along its
+    length folds its knee faster than one stepping across) and on the body's pose (a tilted
+    body brings some feet closer). So the walking part is bounded per pose level, per foot and
+    per direction of that motion: `foot_speeds[l][i][k]` is how fast foot i may go when the body
+    moves over it in direction k * 360 / K deg from straight ahead, at pose level l / (L - 1)
+    (0: the nominal pose, 1: a pose offset at its limit on some axis), interpolated between.
     The pose part is bounded axis by axis.
     """
 
-    foot_speed: float  # m/s, the fastest a stance foot moves relative to the body
     feet: tuple[tuple[float, float], ...]  # (x, y) of each neutral foot, m, body frame
+    foot_speeds: tuple[tuple[tuple[float, ...], ...], ...]  # m/s per pose level, per foot, per direction
     height: tuple[float, float]  # m, the lowest and highest body offset
     tilt: float  # rad, the largest roll and the largest pitch
 
+    @classmethod
+    def uniform(cls, foot_speed: float, feet: Sequence[Sequence[float]], height: tuple[float, float],
+                tilt: float) -> CommandLimits:
+        """The same foot speed in every direction and at every pose."""
+        return cls(neutral_xy(feet), ((tuple((float(foot_speed),) for _ in feet)),), height, tilt)
+
+    def pose_level(self, command: Command) -> float:
+        """How far the command's pose is toward its limits: 0 nominal, 1 at a limit on some axis."""
+        low, high = self.height
+        height = command.height / high if command.height > 0 else (command.height / low if command.height < 0 else 0.0)
+        tilt = max(abs(command.roll), abs(command.pitch)) / self.tilt if self.tilt > 0 else 0.0
+        return min(1.0, max(height, tilt))
+
+    def load(self, command: Command) -> float:
+        """How much of the walking limit the command's twist takes at its pose: 1 at the limit."""
+        levels = len(self.foot_speeds)
+        position = self.pose_level(command) * (levels - 1)
+        below = min(int(position), levels - 2) if levels > 1 else 0
+        share = position - below
+        worst = 0.0
+        for i, (x, y) in enumerate(self.feet):
+            ux, uy = command.vx - command.wz * y, command.vy + command.wz * x
+            speed = math.hypot(ux, uy)
+            if speed == 0.0:
+                continue
+            direction = math.atan2(uy, ux)
+            limit = _around(self.foot_speeds[below][i], direction)
+            if levels > 1:
+                limit = (1.0 - share) * limit + share * _around(self.foot_speeds[below + 1][i], direction)
+            worst = max(worst, speed / limit) if limit > 0 else math.inf
+        return worst
+
     @property
     def max_speed(self) -> float:
-        """m/s, the fastest straight walk in any direction (no turn)."""
-        return self.foot_speed
+        """m/s, the fastest straight walk forward (or backward: the slower of the two), at the nominal pose."""
+        return 1.0 / max(self.load(Command(vx=1.0)), self.load(Command(vx=-1.0)))
+
+    @property
+    def max_sideways(self) -> float:
+        """m/s, the fastest walk to either side."""
+        return 1.0 / max(self.load(Command(vy=1.0)), self.load(Command(vy=-1.0)))
 
     @property
     def max_turn(self) -> float:
-        """rad/s, the fastest turn on the spot: the farthest foot sets it."""
-        return self.foot_speed / max(math.hypot(x, y) for x, y in self.feet)
-
-    def foot_speed_of(self, command: Command) -> float:
-        """m/s, the fastest stance foot under the command's twist."""
-        return max(math.hypot(command.vx - command.wz * y, command.vy + command.wz * x) for x, y in self.feet)
+        """rad/s, the fastest turn on the spot, either way."""
+        return 1.0 / max(self.load(Command(wz=1.0)), self.load(Command(wz=-1.0)))
 
     def clip(self, command: Command) -> tuple[Command, list[str]]:
         """The command brought within the limits, and a sentence for each change (none: unchanged).
@@ -115,14 +152,6 @@ class CommandLimits:
         pose offset beyond its range is clamped on that axis alone.
         """
         said: list[str] = []
-        fastest = self.foot_speed_of(command)
-        if fastest > self.foot_speed * (1 + 1e-9):
-            scale = self.foot_speed / fastest
-            scaled = replace(command, vx=command.vx * scale, vy=command.vy * scale, wz=command.wz * scale)
-            said.append(f"the walk asks a foot to slide at {fastest:.3f} m/s, the gait's feet reach "
-                        f"{self.foot_speed:.3f} m/s: scaled by {scale:.2f} to vx {scaled.vx:+.3f} m/s, "
-                        f"vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s")
-            command = scaled
         low, high = self.height
         if not low <= command.height <= high:
             height = min(max(command.height, low), high)
@@ -136,14 +165,33 @@ class CommandLimits:
                 said.append(f"{axis} {math.degrees(angle):+.1f} deg is beyond +-{math.degrees(self.tilt):.1f} deg: "
                             f"held at {math.degrees(held):+.1f} deg")
                 command = replace(command, **{axis: held})
+        load = self.load(command)  # at the pose as held: a posed body walks slower
+        if load > 1.0 + 1e-9:
+            scale = 1.0 / load
+            scaled = replace(command, vx=command.vx * scale, vy=command.vy * scale, wz=command.wz * scale)
+            said.append(f"vx {command.vx:+.3f} m/s, vy {command.vy:+.3f} m/s, wz {command.wz:+.2f} rad/s is "
+                        f"{load:.2f} times what the legs can follow{' at this pose' if self.pose_level(command) else ''}: "
+                        f"scaled to vx {scaled.vx:+.3f} m/s, vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s")
+            command = scaled
         return command, said
 
     def line(self) -> str:
         """The limits in one line, for `hexbot drive` and the docs."""
         low, high = self.height
-        return (f"walk up to {self.max_speed:.3f} m/s, turn up to {self.max_turn:.2f} rad/s on the spot, "
-                f"height {1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch up to "
-                f"{math.degrees(self.tilt):.1f} deg")
+        return (f"forward up to {self.max_speed:.3f} m/s, sideways up to {self.max_sideways:.3f} m/s, turn up to "
+                f"{self.max_turn:.2f} rad/s on the spot (at the nominal pose; less with the body posed), height "
+                f"{1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch up to {math.degrees(self.tilt):.1f} deg")
+
+
+def _around(values: Sequence[float], angle: float) -> float:
+    """Linear interpolation in a table of values evenly spaced around the circle from angle 0."""
+    k = len(values)
+    if k == 1:
+        return values[0]
+    position = (angle % math.tau) / math.tau * k
+    below = int(position) % k
+    share = position - int(position)
+    return (1.0 - share) * values[below] + share * values[(below + 1) % k]
 
 
 class CommandSource(Protocol):

@@ -20,7 +20,8 @@ from hexbot.errors import HexbotError
 from hexbot.robot import Robot
 
 GAITS = ("ik", "cpg")
-"""Gait names make_gait accepts: "ik" is the inverse-kinematics tripod gait, "cpg" a learned CPG
+"""Gait names make_gait accepts: "ik" is the inverse-kinematics gait that follows a command
+(setting `pattern`: tripod, the default, ripple or wave; hexbot.gaits.ik), "cpg" a learned CPG
 (a TorchScript file; setting `model`, default the model shipped with hexbot)."""
 
 
@@ -77,10 +78,10 @@ def play(gait: Gait, command: Command, dt: float, ticks: int) -> np.ndarray:
 def make_gait(name: str, robot: Robot, **params) -> Gait:
     """Build the gait called `name` (one of GAITS) for robot; params are that gait's settings."""
     if name == "ik":
-        from hexbot.gaits.tripod import TripodGait, TripodParams
+        from hexbot.gaits.ik import IkGait, IkParams
 
-        _check_params(name, TripodParams, params)
-        return TripodGait(robot, TripodParams(**params))
+        _check_params(name, IkParams, params)
+        return IkGait(robot, IkParams(**params))
     if name == "cpg":
         from hexbot.gaits.cpg_model import make_cpg_gait
 

@@ -33,7 +33,7 @@ from torch import Tensor
 
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, STEPS_PER_SAMPLE, oscillation_period
-from hexbot.gaits.tripod import TRIPODS
+from hexbot.gaits.ik import TRIPODS
 
 StepFunction = Callable[[Tensor], tuple[Tensor, Tensor]]
 """One Euler step of a batch of networks: state (B, 4N) -> (next state, [0, 1] outputs (B, J))."""

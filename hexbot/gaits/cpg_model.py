@@ -202,6 +202,6 @@ def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:
     if model is None and not path.is_file():
         raise HexbotError(f"the CPG model shipped with hexbot is missing ({path}): reinstall hexbot, "
                           "or train one with 'hexbot train' and pass it with --model FILE.pt")
-    from hexbot.gaits.tripod import TripodParams
+    from hexbot.gaits.ik import IkParams
 
-    return CpgGait(load_cpg(path, robot), robot, Command(vx=TripodParams().speed))
+    return CpgGait(load_cpg(path, robot), robot, IkParams().default_command(robot))

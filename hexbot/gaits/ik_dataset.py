@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from hexbot.errors import HexbotError
-from hexbot.gaits.tripod import TripodGait, TripodParams
+from hexbot.gaits import play
+from hexbot.gaits.ik import IkGait, IkParams
 from hexbot.robot import Robot
 from hexbot.safety import SafetyFilter
 
@@ -50,7 +51,7 @@ class IkDataset:
     upper: np.ndarray
     sample_dt: float
     period: float
-    gait: TripodParams
+    gait: IkParams
     recording: Recording
 
     @property
@@ -86,7 +87,7 @@ class IkDataset:
                     upper=data["upper"],
                     sample_dt=float(data["sample_dt"]),
                     period=float(data["period"]),
-                    gait=TripodParams(**meta["gait"]),
+                    gait=IkParams(**meta["gait"]),
                     recording=Recording(**meta["recording"]),
                 )
         except FileNotFoundError:
@@ -95,11 +96,11 @@ class IkDataset:
             raise HexbotError(f"{path}: not a hexbot IK dataset ({e})") from None
 
 
-def record_ik(robot: Robot, gait: TripodParams = TripodParams(), recording: Recording = Recording()) -> IkDataset:
+def record_ik(robot: Robot, gait: IkParams = IkParams(), recording: Recording = Recording()) -> IkDataset:
     """Record the IK tripod gait's joint signals and preprocess them (see the module doc)."""
     duration = recording.cycles * gait.period
     dt = duration / recording.points
-    angles = _commanded_angles(robot, TripodGait(robot, gait), dt, recording.points)
+    angles = _commanded_angles(robot, IkGait(robot, gait), dt, recording.points)
     lower, upper = angles.min(axis=0), angles.max(axis=0)
     span = np.where(upper > lower, upper - lower, 1.0)  # a joint that never moves stays at 0
     normalized = (angles - lower) / span
@@ -116,11 +117,12 @@ def record_ik(robot: Robot, gait: TripodParams = TripodParams(), recording: Reco
     )
 
 
-def _commanded_angles(robot: Robot, gait: TripodGait, dt: float, points: int) -> np.ndarray:
+def _commanded_angles(robot: Robot, gait: IkGait, dt: float, points: int) -> np.ndarray:
     """The joint angles the runtime would send at each sample, safety filter included."""
+    angles = play(gait, gait.default_command, dt, points)
     safety = SafetyFilter.for_robot(robot, dt)
-    safety.reset(gait.angles(0.0))
-    return np.array([safety(gait.angles(k * dt)) for k in range(points)])
+    safety.reset(angles[0])
+    return np.array([safety(a) for a in angles])
 
 
 def _gaussian_smooth_periodic(signals: np.ndarray, sigma: float) -> np.ndarray:

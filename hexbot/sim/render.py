@@ -43,7 +43,7 @@ import math
 import os
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +98,39 @@ class CameraPlacement:
             # MuJoCo's free camera takes its azimuth from the horizontal part of the view.
             raise HexbotError("a camera looking straight up or down has no azimuth: tilt it a little")
 
+    def framing(self, path: np.ndarray) -> CameraPlacement:
+        """This camera, moved to hold a walk's trunk path (n, 2) in view, world frame, m.
+
+        A path within the stretch this placement holds (VIEW_ALONG along its walk line, from
+        where it looks, and VIEW_ACROSS either side) keeps it as it is, so a straight walk is
+        filmed as it always was. Another (a walk sideways, an arc, a script) gets the same camera
+        turned about the vertical to the path's longest extent and centred on its middle, and
+        drawn back and up in proportion where the path is wider than the view (the tag smaller
+        in the image, the whole walk in it)."""
+        path = np.asarray(path, dtype=float).reshape(-1, 2)
+        look = np.array(self.look_at[:2])
+        offset = np.array(self.position[:2]) - look  # where the camera stands from what it looks at
+        axis = np.array([-offset[1], offset[0]]) / np.linalg.norm(offset)  # its walk line, at a right angle
+        if _fits(path, look, axis):
+            return self
+        centred = path - path.mean(axis=0)
+        if len(path) > 1 and np.ptp(centred, axis=0).max() > 1e-6:
+            direction = np.linalg.svd(centred, full_matrices=False)[2][0]  # the longest extent
+        else:
+            direction = axis
+        along, across = centred @ direction, centred @ np.array([-direction[1], direction[0]])
+        middle = path.mean(axis=0) + direction * 0.5 * (along.max() + along.min()) + \
+            np.array([-direction[1], direction[0]]) * 0.5 * (across.max() + across.min())
+        # How much wider than the view: the camera backs off by as much.
+        scale = max(1.0, np.ptp(along) / (VIEW_ALONG[1] - VIEW_ALONG[0]), np.ptp(across) / (2 * VIEW_ACROSS))
+        turn = math.atan2(direction[1], direction[0]) - math.atan2(axis[1], axis[0])
+        c, s = math.cos(turn), math.sin(turn)
+        turned = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]])
+        height = self.position[2] - self.look_at[2]
+        position = (*(middle + scale * turned), self.look_at[2] + scale * height)
+        return replace(self, position=tuple(map(float, position)), look_at=(float(middle[0]), float(middle[1]),
+                                                                             self.look_at[2]))
+
     @property
     def focal_px(self) -> float:
         """The focal length in pixels: half the image height over tan(fovy / 2), square pixels."""
@@ -120,6 +153,18 @@ class CameraPlacement:
         camera.azimuth = math.degrees(math.atan2(d[1], d[0]))
         camera.elevation = math.degrees(math.atan2(d[2], math.hypot(d[0], d[1])))
         return camera
+
+
+VIEW_ALONG = (-1.25, 1.3)
+VIEW_ACROSS = 0.15
+"""What the default placement holds in view, in metres from the point it looks at along its walk
+line (-0.15 to 2.4 m from the origin) and either side of it (CameraPlacement's docstring)."""
+
+
+def _fits(path: np.ndarray, look: np.ndarray, axis: np.ndarray) -> bool:
+    relative = path - look
+    along, across = relative @ axis, relative @ np.array([-axis[1], axis[0]])
+    return bool(np.all((along >= VIEW_ALONG[0]) & (along <= VIEW_ALONG[1]) & (np.abs(across) <= VIEW_ACROSS)))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ class SimVideo:
         if inside.sum() < 2:
             return None, [f"no video: the walk lasted less than two frames (states in {records})"]
         frames = [(t - walk["start"], q) for t, q in zip(times[inside], states[inside])]
-        placement = CameraPlacement()
+        placement = CameraPlacement().framing(states[inside][:, :2])  # the trunk's free joint: x, y first
         if self.camera is not None:
             # The renderer is an ideal pinhole: the file's size and vertical focal length, no distortion.
             from hexbot.vision.intrinsics import load_calibration
