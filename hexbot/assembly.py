@@ -18,7 +18,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import ClassVar, Protocol
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 from hexbot.errors import HexbotError
 from hexbot.gaits import Gait, make_gait
@@ -26,6 +26,9 @@ from hexbot.robot import Robot, load_robot
 from hexbot.command import CommandSource
 from hexbot.runtime import Clock, RunReport, TickRecord
 from hexbot.vision.film import Film
+
+if TYPE_CHECKING:
+    from hexbot.sim.measured import Measure, Measured
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,11 @@ class Backend(Protocol):
         """What the backend adds once the run is over (e.g. the video it filmed)."""
         ...
 
+    def measured(self) -> Measured | None:
+        """The trunk's motion over the last second, where the backend knows it (the simulator's
+        truth), else None. Asked from the loop's thread once a second at most: it returns at once."""
+        ...
+
 
 @dataclass
 class AfterRun:
@@ -123,6 +131,9 @@ class HardwareBackend:
 
     def after_run(self) -> AfterRun:
         return AfterRun()
+
+    def measured(self) -> None:
+        return None  # the robot's own motion is measured by a camera afterwards ('hexbot track'), not live
 
 
 def _check_emulated(spec: RunSpec) -> None:
@@ -199,6 +210,9 @@ class FakeBackend:
         film, lines = self.video.render()
         return AfterRun(lines, film)
 
+    def measured(self) -> None:
+        return None  # the fake robot's body is a scripted sway, not a walk: nothing to measure
+
 
 SIM_IMU_BODY = "simulated: the MuJoCo trunk's own motion, with the MTi-30's noise figures"
 STEPPED_SERVO_TIMEOUT = 0.05  # s of wall time a stepped simulator's servo may take to answer (Ports.servo_timeout)
@@ -241,10 +255,14 @@ class SimBackend:
             self.records = Path(self._tmp.name)
         self.clock = None
         self.walk: dict[str, float] = {}
+        self._truth_tail = None  # the trunk's recent motion, once the simulator writes its truth
 
     def start(self, stack: ExitStack) -> Ports:
+        import time
+
         from hexbot.drivers.dynamixel import REPLY_TIMEOUT
         from hexbot.fakes.process import EmulatorProcess
+        from hexbot.sim.measured import TruthTail
 
         spec = self.spec
         args = ["--seed", str(spec.seed), "--record", str(self.records),
@@ -272,6 +290,8 @@ class SimBackend:
             self.clock = SteppedClock(ours)
             stack.callback(ours.close)  # before the simulator is stopped: its stepping thread sees the end
         servos, imu = simulator.devices
+        # On the clock the simulator stamps its truth with, like on_phase's.
+        self._truth_tail = TruthTail(self.records / "truth.csv", now=self.clock.now if self.clock else time.monotonic)
         # Stepped, the MTi emulator's clock is the world's (its SampleTimeFine starts at 0 with the world).
         stepped = self.clock is not None
         return Ports(servos, imu, SIM_IMU_BODY, clock=self.clock, imu_zero=0.0 if stepped else None,
@@ -286,6 +306,10 @@ class SimBackend:
             self.walk["start"] = now
         elif phase == "stop" and "start" in self.walk:
             self.walk["end"] = now
+
+    def measured(self) -> Measured | None:
+        # The tail of the truth CSV, read at most once a second (TruthTail): a few kB, well under a ms.
+        return self._truth_tail() if self._truth_tail is not None else None
 
     def after_run(self) -> AfterRun:
         import json
@@ -337,7 +361,8 @@ class RunOutcome:
 
 def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], None] | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
-        commands: Callable[[Gait], CommandSource] | None = None) -> RunOutcome:
+        commands: Callable[[Gait], CommandSource] | None = None,
+        status: Callable[[Measure], Callable[[TickRecord], None]] | None = None) -> RunOutcome:
     """Check the spec, start the backend, run the gait with Ctrl-C and SIGTERM stopping it safely.
 
     Every option a user can get wrong is refused before anything starts (one-line HexbotError);
@@ -348,7 +373,9 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
     at once too): e.g. a status line. `commands` makes the run's command source from the gait
     (it may refuse the gait with a HexbotError); a source that is a context manager is entered
     for the run and left however it ends (a socket closed, a terminal restored). Without it the
-    gait walks its default command.
+    gait walks its default command. `status`, if given, makes a live status line from the backend's
+    measure of the walk (Backend.measured; hexbot.cli.status.status_for): it hears every tick after
+    `on_tick`, and one that is a context manager is left as the run ends, before its devices close.
     """
     from hexbot.drivers.dynamixel import Ax12Bus
     from hexbot.hardware.ax12_joints import Ax12Joints
@@ -387,7 +414,10 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
             for listener in listeners:
                 listener(phase)
 
-        tick_listeners = [listener for listener in (log.put if log else None, on_tick) if listener is not None]
+        line = status(backend.measured) if status else None
+        if hasattr(line, "__enter__"):
+            line = stack.enter_context(line)  # left first as the run ends: the line's newline before anything else
+        tick_listeners = [listener for listener in (log.put if log else None, on_tick, line) if listener is not None]
 
         def tell_tick(record: TickRecord) -> None:
             for listener in tick_listeners:

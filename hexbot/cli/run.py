@@ -61,6 +61,7 @@ def register(commands) -> None:
 
 def cmd_run(args) -> int:
     from hexbot.assembly import RunSpec, run
+    from hexbot.cli.status import status_for
 
     check_parent("--report", args.report)
     check_parent("--log", args.log)
@@ -70,7 +71,7 @@ def cmd_run(args) -> int:
                    faults=tuple(args.fault), wire_time=args.wire_time, mounting=args.mounting,
                    adapter_latency=args.adapter_latency / 1000.0,
                    video=args.video, camera=args.camera, fast=args.fast, seed=args.seed)
-    outcome = run(spec, warn=warn)
+    outcome = run(spec, warn=warn, status=status_for())  # the live line on stderr, when it is a terminal
     for message in outcome.warnings:
         warn(message)
     if args.report:
