@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from fake_hardware import FakeClock, FakeHardware
+from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.hardware import JointFeedback, JointRead
 from hexbot.gaits import TimedGait
@@ -22,7 +23,7 @@ from hexbot.runtime import Runtime, RuntimeConfig, TickRecord
 from hexbot.safety import SafetyFilter
 from hexbot.telemetry import schemas
 from hexbot.telemetry.reader import read_log
-from hexbot.telemetry.summary import FROM_TICKS, summarize, tick_figures
+from hexbot.telemetry.summary import FROM_TICKS, command_changes, summarize, tick_figures
 from hexbot.telemetry.writer import TelemetryLog, open_run_log
 
 ROBOT = load_robot()
@@ -59,12 +60,12 @@ class Sway(TimedGait):
         return np.clip(STAND + 0.1 * np.sin(2 * np.pi * t), LIMITS.lower, LIMITS.upper)
 
 
-def logged_run(path, duration=2.0, **faults):
+def logged_run(path, duration=2.0, commands=None, **faults):
     """A run on the in-process hardware with its log; returns (report dict, log)."""
     clock = new_clock()
     log = open_run_log(path, ROBOT, "sway", Sway(), rate_hz=50.0, duration_s=duration, backend="test", port="none")
     runtime = Runtime(ROBOT, Sway(), Hardware(clock, **faults), RuntimeConfig(), clock=clock, rest_pose=REST,
-                      on_tick=log.put)
+                      on_tick=log.put, commands=commands)
     report = runtime.run(duration, gait_name="sway").to_dict()
     report.update(backend="test", port="none", robot=ROBOT.source)
     log.close(report)
@@ -252,3 +253,52 @@ def test_plot_makes_the_folder_it_is_given_and_refuses_a_file_in_one_line(tmp_pa
         err = capsys.readouterr().err
         assert err.startswith(f"hexbot: --out {where}: {says}") and err.count("\n") == 1
     assert taken.read_text() == "a file, where the figures were to go"
+
+
+class Timetable:
+    """A command source that changes its command at set times of the walk, as a script would."""
+
+    CHANGES = ((0.0, Command(vx=0.05)), (0.5, Command(vx=0.05, wz=0.3)), (1.2, Command(vy=-0.02, height=0.01)))
+
+    def command(self, t):
+        return [command for start, command in self.CHANGES if t >= start - 1e-9][-1]
+
+
+def test_the_log_holds_each_gait_ticks_command_beside_the_tick_and_report_lists_the_changes(tmp_path, capsys):
+    from hexbot.cli import main
+
+    path = tmp_path / "run.mcap"
+    report, _ = logged_run(path, duration=2.0, commands=Timetable())
+    log = read_log(path)
+    gait_ticks = [m for m in log.topic(schemas.LOOP_TICKS) if m.msg.phase == "gait" and m.msg.ticked]
+    assert len(gait_ticks) == report["ticks"] == 100
+    walk_began = gait_ticks[0].msg.time
+    commands = log.commands()
+    # One command a gait tick, none in the ramps, each on its tick's index, time and stamp.
+    assert [c.tick for c in commands] == [m.msg.index for m in gait_ticks]
+    assert [c.time for c in commands] == [m.msg.time for m in gait_ticks]
+    assert [m.log_time for m in log.topic(schemas.WALK_COMMANDS)] == [m.log_time for m in gait_ticks]
+    for logged in commands:
+        assert logged.command == Timetable().command(logged.time - walk_began)
+    changes = command_changes(log)
+    assert [c.command for c in changes] == [command for _, command in Timetable.CHANGES]
+    assert [round(c.time - walk_began, 6) for c in changes] == [start for start, _ in Timetable.CHANGES]
+    assert summarize(log) == report  # the report's figures are untouched by the commands
+
+    assert main(["report", str(path)]) == 0
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("command from")]
+    assert lines == [f"command from {c.time:.2f} s: {c.command.line()}" for c in changes]
+    assert "height +10 mm" in lines[-1]
+
+
+def test_a_ramp_tick_has_no_command_message_and_a_gait_tick_has_its_own(tmp_path):
+    from hexbot.telemetry.messages import TickMessages, TimeBase
+
+    convert = TickMessages(ROBOT, TimeBase(epoch_ns=10**18, monotonic=0.0))
+    ramp = TickRecord("start", 3, 0.06, 0.06, 0.0001, 0, np.zeros(18))
+    assert "/cmd" not in {channel.topic for channel, *_ in convert(ramp)}
+    walk = TickRecord("gait", 9, 0.18, 0.18, 0.0001, 0, np.zeros(18), drive=Command(0.1, -0.02, 0.4, 0.01, 0.05, -0.03))
+    (message, ns), = [(m, ns) for channel, m, ns, _ in convert(walk) if channel.topic == "/cmd"]
+    assert ns == 10**18 + 180_100_000 and message["tick"] == 9 and message["time"] == 0.18
+    assert {k: message[k] for k in ("vx", "vy", "wz", "height", "roll", "pitch")} == {
+        "vx": 0.1, "vy": -0.02, "wz": 0.4, "height": 0.01, "roll": 0.05, "pitch": -0.03}

@@ -16,6 +16,7 @@ REPORT_DESCRIPTION = (
     "tick jitter and bus time percentiles, faults, how the run ended. The timing and fault figures are "
     "recomputed from the logged ticks, so a log cut short by a crash or kill -9 still gives them, up to "
     "its last flush (at most a second before the end); such a log is reported as truncated.")
+COMMANDS_SHOWN = 10  # changes of the walking command `hexbot report` prints
 PLOT_HELP = "draw the figures of a run log (.mcap) as PNG files (needs matplotlib)"
 PLOT_DESCRIPTION = (
     "Draw a run log's figures: joint commands against measured positions for each leg, phase portraits "
@@ -38,7 +39,7 @@ def cmd_report(args) -> int:
     """`hexbot report`: the run's summary from its log."""
     from hexbot.runtime import FaultRecord, RunReport
     from hexbot.telemetry.reader import read_log
-    from hexbot.telemetry.summary import SUMMARY_TOPICS, disagreements, summarize
+    from hexbot.telemetry.summary import SUMMARY_TOPICS, command_changes, disagreements, summarize
 
     log = read_log(args.log, topics=SUMMARY_TOPICS)
     if log.run.get("kind") == "track":
@@ -65,6 +66,11 @@ def cmd_report(args) -> int:
             print(f"  the IMU's body: {imu['body']}")
     for f in summary["faults"]:
         print(f"fault: servo {f['servo']} ({f['joint']}) {f['kind']} x{f['count']}, first at {f['first_s']} s")
+    changes = command_changes(log)
+    for change in changes[:COMMANDS_SHOWN]:
+        print(f"command from {change.time:.2f} s: {change.command.line()}")
+    if len(changes) > COMMANDS_SHOWN:  # a joystick's stream changes it every tick: /cmd has them all
+        print(f"  and {len(changes) - COMMANDS_SHOWN} more changes of the command (all in /cmd)")
     written = (log.report or {}).get("log")
     if written and written.get("dropped"):
         print(f"warning: the run dropped {written['dropped']} records its log's writer fell too far behind to take")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from hexbot.drivers.ax12 import encode_errors
 from hexbot.telemetry import schemas
@@ -50,7 +50,8 @@ Message = tuple[Channel, dict, int, int]  # channel, message, log time (ns), seq
 
 
 class TickMessages:
-    """A loop tick (runtime.TickRecord) as /loop/tick, /joint_commands, /joint_states, /servo_health."""
+    """A loop tick (runtime.TickRecord) as /loop/tick, /cmd (gait ticks only: the ramps follow no
+    command), /joint_commands, /joint_states, /servo_health."""
 
     def __init__(self, robot, time_base: TimeBase):
         self.time_base = time_base
@@ -64,6 +65,9 @@ class TickMessages:
         out: list[Message] = [(schemas.LOOP_TICKS, {
             "header": header, "index": tick.index, "time": tick.time, "phase": tick.phase, "ticked": ticked,
             "jitter": tick.jitter, "bus": tick.bus, "missed": tick.missed, "clamped": tick.clamped}, ns, tick.index)]
+        if tick.drive is not None:
+            out.append((schemas.WALK_COMMANDS, {"header": header, "tick": tick.index, "time": tick.time,
+                                                **asdict(tick.drive)}, ns, tick.index))
         if not ticked:
             return out
         out.append((schemas.JOINT_COMMANDS, {

@@ -22,6 +22,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 
+from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.telemetry import schemas
 
@@ -36,6 +37,15 @@ class LoggedMessage:
     log_time: int
     sequence: int
     msg: object
+
+
+@dataclass(frozen=True)
+class TickCommand:
+    """The walking command one gait tick followed, as the log holds it (/cmd)."""
+
+    tick: int  # the /loop/tick index
+    time: float  # s, the tick's time since the loop started
+    command: Command
 
 
 @dataclass
@@ -54,6 +64,12 @@ class RunLog:
 
     def topic(self, channel: schemas.Channel) -> list[LoggedMessage]:
         return self.messages.get(channel.topic, [])
+
+    def commands(self) -> list[TickCommand]:
+        """Each gait tick's command, in tick order (read with the /cmd topic; the ramps have none)."""
+        return [TickCommand(m.msg.tick, m.msg.time, Command(m.msg.vx, m.msg.vy, m.msg.wz, m.msg.height,
+                                                            m.msg.roll, m.msg.pitch))
+                for m in self.topic(schemas.WALK_COMMANDS)]
 
     @property
     def run(self) -> dict:

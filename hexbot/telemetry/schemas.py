@@ -4,7 +4,8 @@ Messages are ROS 2 messages in CDR, with their definitions embedded in the log (
 "ros2msg"): Foxglove decodes and plots them without plugins, the ROS 2 tools (`ros2 bag` with the
 MCAP storage plugin) read them, and the standard types (sensor_msgs/JointState, sensor_msgs/Imu,
 geometry_msgs/PoseStamped, ...) light up the panels that know them. The two hexbot_msgs types
-exist because no standard message says what a loop tick or an AX-12A status reply holds.
+exist because no standard message says what a loop tick, an AX-12A status reply or a walking
+command with a body pose holds.
 
 Conventions: SI units (rad, rad/s, m, m/s, s, V, degrees C for servo temperatures, as the servo
 reports them); joint names and order as in the robot description; header stamps are host time
@@ -123,6 +124,21 @@ float64[] temperature  # degrees C (NaN without a reply)
 float64[] load         # Present Load, signed fraction of the maximum torque, -1..1, positive toward increasing joint angle: the drive level, not a measured torque
 """ + _HEADER
 
+WALK_COMMAND = """\
+# The walking command the gait followed on one gait tick (hexbot.command.Command): a twist and a
+# pose offset in the body frame (x forward, y left, z up). Ticks of the start and stop ramps
+# follow no command and have no message. header.stamp: the tick's wake-up, as on /loop/tick.
+std_msgs/Header header
+uint64 tick      # the /loop/tick index of the tick that followed it
+float64 time     # s, that tick's time since the loop started
+float64 vx       # m/s, forward
+float64 vy       # m/s, to the left
+float64 wz       # rad/s, turning left (counter-clockwise seen from above)
+float64 height   # m, the body raised above the gait's stance height (negative: lowered)
+float64 roll     # rad, about the body's x axis (positive: right side down)
+float64 pitch    # rad, about the body's y axis (positive: nose down)
+""" + _HEADER
+
 RESULT_CODES = {None: 0, "silent": 1, "corrupt": 2}
 """ServoHealth.result: how a read ended (hardware.JointRead.failure)."""
 RESULT_NAMES = {code: name for name, code in RESULT_CODES.items()}
@@ -146,6 +162,9 @@ SERVO_HEALTH_CHANNEL = Channel("/servo_health", "hexbot_msgs/ServoHealth", SERVO
                                "the same reads: result, error bits, voltage, temperature, load")
 LOOP_TICKS = Channel("/loop/tick", "hexbot_msgs/LoopTick", LOOP_TICK,
                      "every wake-up of the loop: phase, jitter, bus time, missed deadlines")
+WALK_COMMANDS = Channel("/cmd", "hexbot_msgs/WalkCommand", WALK_COMMAND,
+                        "the command each gait tick followed: vx, vy m/s, wz rad/s, height m, roll, pitch rad "
+                        "(none in the ramps)")
 IMU_DATA = Channel("/imu", "sensor_msgs/Imu", IMU,
                    "IMU samples: orientation (body to ENU), rate of turn, acceleration (gravity included)")
 IMU_FREE_ACCELERATION = Channel("/imu/free_acceleration", "geometry_msgs/Vector3Stamped", VECTOR3_STAMPED,
@@ -155,7 +174,7 @@ TRACKED_POSE = Channel("/tracking/pose", "geometry_msgs/PoseStamped", POSE_STAMP
 TRACKED_VELOCITY = Channel("/tracking/velocity", "geometry_msgs/TwistStamped", TWIST_STAMPED,
                            "hexbot track: the windowed velocity on the floor frame")
 
-CHANNELS = (JOINT_COMMANDS, JOINT_STATES, SERVO_HEALTH_CHANNEL, LOOP_TICKS, IMU_DATA,
+CHANNELS = (JOINT_COMMANDS, JOINT_STATES, SERVO_HEALTH_CHANNEL, LOOP_TICKS, WALK_COMMANDS, IMU_DATA,
             IMU_FREE_ACCELERATION, TRACKED_POSE, TRACKED_VELOCITY)
 
 RUN_METADATA = "hexbot.run"

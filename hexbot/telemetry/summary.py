@@ -6,6 +6,9 @@ ticks, servo faults, hottest servo, lowest voltage) is recomputed from /loop/tic
 flush. What only the end of a run tells (how it ended, torque off, CPU time, the bus counters,
 the IMU indicators) comes from the report the run wrote as it closed the log; a truncated log
 has none, and its IMU indicators are computed from the logged samples of the walk.
+
+The commands the walk followed (/cmd) are told apart from the report: `command_changes` gives
+the first and each change, with its tick's time.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from hexbot.drivers.ax12 import decode_errors
 from hexbot.hardware import ALARMS
 from hexbot.runtime import FaultRecord, percentiles_ms
 from hexbot.telemetry import schemas
-from hexbot.telemetry.reader import RunLog
+from hexbot.telemetry.reader import RunLog, TickCommand
 
 FROM_TICKS = ("ticks", "start_ticks", "stop_ticks", "missed_deadlines", "tick_jitter_ms", "bus_cycle_ms",
               "clamped_ticks", "faults", "max_temperature_c", "min_voltage_v")
@@ -25,8 +28,8 @@ FROM_END = ("ended", "failed", "torque_off", "torque_unconfirmed", "wall_s", "cp
 """Report fields only the run's end tells: taken from the report record written at close, like any
 other field it holds that the ticks and the run metadata do not give."""
 
-SUMMARY_TOPICS = (schemas.LOOP_TICKS.topic, schemas.SERVO_HEALTH_CHANNEL.topic, schemas.IMU_DATA.topic,
-                  schemas.IMU_FREE_ACCELERATION.topic)
+SUMMARY_TOPICS = (schemas.LOOP_TICKS.topic, schemas.SERVO_HEALTH_CHANNEL.topic, schemas.WALK_COMMANDS.topic,
+                  schemas.IMU_DATA.topic, schemas.IMU_FREE_ACCELERATION.topic)
 
 
 def tick_figures(log: RunLog) -> dict:
@@ -65,6 +68,16 @@ def tick_figures(log: RunLog) -> dict:
             "missed_deadlines": missed, "tick_jitter_ms": percentiles_ms(jitter), "bus_cycle_ms": percentiles_ms(bus),
             "clamped_ticks": clamped, "faults": [vars(f) for f in faults.values()],
             "max_temperature_c": hottest, "min_voltage_v": lowest}
+
+
+def command_changes(log: RunLog) -> list[TickCommand]:
+    """The walk's commands as they changed: the first gait tick's, then each tick whose command
+    differs from the tick before's (a constant command is one entry; a log without /cmd, none)."""
+    changes: list[TickCommand] = []
+    for logged in log.commands():
+        if not changes or logged.command != changes[-1].command:
+            changes.append(logged)
+    return changes
 
 
 def summarize(log: RunLog) -> dict:
