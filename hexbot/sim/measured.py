@@ -100,13 +100,13 @@ class TruthTail:
         # unless the read began at the file's start, is the end of a row cut by the seek.
         lines = lines[:-1] if start == 0 else lines[1:-1]
         rows = []
-        for line in lines:
+        for line in reversed(lines):  # newest first, down to the window's oldest row
             parts = line.split(b",")
             try:
-                rows.append((float(parts[_T]), float(parts[_X]), float(parts[_Y]), float(parts[_YAW])))
+                row = (float(parts[_T]), float(parts[_X]), float(parts[_Y]), float(parts[_YAW]))
             except (ValueError, IndexError):
-                continue  # the header row
-        if not rows:
-            return []
-        newest = rows[-1][0]
-        return [row for row in rows if row[0] >= newest - self.window - 1e-9]
+                break  # the header row: the file holds less than a window
+            if rows and row[0] < rows[0][0] - self.window - 1e-9:
+                break
+            rows.append(row)
+        return rows[::-1]
