@@ -144,15 +144,19 @@ def test_a_stream_that_breaks_never_raises_into_the_loop_and_writing_stops():
 
 def test_a_measure_that_fails_silences_the_line_not_the_run():
     terminal = Terminal()
+    answers = [Measured(0.05, 0.0, 0.0, 1.0, 0.0)]
 
     def measured():
-        raise RuntimeError("the truth file went away")
+        if not answers:
+            raise RuntimeError("the truth file went away")
+        return answers.pop()
 
     line = StatusLine(terminal, measured)
     for record in ticks(3.0):
         line(record)
     line.close()
-    assert terminal.getvalue() == "" and "went away" in line.stopped
+    assert len(rewrites(terminal.getvalue())) == 1 and "went away" in line.stopped
+    assert terminal.getvalue().endswith("\n")  # the line it wrote is still ended
 
 
 def test_a_line_wider_than_the_terminal_is_cut_so_it_never_wraps():

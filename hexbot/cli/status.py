@@ -50,10 +50,11 @@ class TickCounts:
     hottest: float | None = None  # degrees C, the hottest servo read since the last rewrite
 
     def add(self, record: TickRecord) -> None:
-        self.phase, self.time, self.drive = record.phase, record.time, record.drive
+        self.phase, self.time = record.phase, record.time
         self.missed += record.missed
-        if record.command is not None and record.phase == "gait":
-            self.ticks += 1
+        if record.command is not None:  # a wake-up that ended its phase sent nothing and followed nothing
+            self.drive = record.drive
+            self.ticks += record.phase == "gait"
         for read in record.reads:
             if read.feedback is None:
                 self.faults += 1
@@ -133,7 +134,8 @@ class StatusLine:
             self._rewrite()
 
     def close(self) -> None:
-        """Show the last state and end the line; nothing when no line was ever written."""
+        """Show the last state and end the line (also after the line went quiet on a failed
+        measure); nothing when no line was ever written or the stream broke."""
         if self._closed:
             return
         self._closed = True
@@ -169,13 +171,13 @@ class StatusLine:
             self.stream.flush()
         except (OSError, ValueError) as e:  # closed (ValueError), or the terminal went away
             self._stop(f"the status stream broke: {e}")
+            self._written = False  # nothing more goes to it, not even the newline
             return False
         return True
 
     def _stop(self, reason: str) -> None:
         self.stopped = reason
         self.live = False
-        self._written = False
 
 
 def status_for(stream: TextIO | None = None) -> Callable[[Measure | None], StatusLine] | None:
