@@ -1,7 +1,7 @@
 """How the simulated trunk is moving now, read off the truth CSV while the simulator writes it.
 
 The simulator appends the trunk's true pose to truth.csv at TRUTH_RATE (hexbot.sim.recording);
-`TruthTail` reads only the file's last few kilobytes, at most once a `every` seconds, and turns
+`TruthTail` reads only the file's last few kilobytes, at most once every `every` seconds, and turns
 the rows of the last `window` seconds into the trunk's velocity in its own frame: what the walk
 does, to show beside the command it was asked (the live status line of `hexbot run`).
 
