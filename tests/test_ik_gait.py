@@ -121,6 +121,24 @@ def test_a_zero_command_settles_into_standing_with_every_foot_down(pattern):
 
 
 @pytest.mark.parametrize("pattern", list(PATTERNS))
+def test_the_robot_stands_within_the_settle_time_of_a_stop_whenever_it_comes(pattern):
+    gait = IkGait(ROBOT, IkParams(pattern=pattern))
+    limits = gait.limits
+    rng = np.random.default_rng(7)
+    dt = 0.02
+    for _ in range(12):
+        walking = Command(vx=rng.uniform(-1, 1) * limits.max_speed, vy=rng.uniform(-0.5, 0.5) * limits.max_sideways,
+                          wz=rng.uniform(-0.5, 0.5) * limits.max_turn)
+        walk(gait, [(walking, rng.uniform(0.3, 3.0))], dt)  # from standing, stopped at any point of the cycle
+        ticks = 0
+        while not gait.standing:
+            gait.step(dt, STAND)
+            ticks += 1
+        assert ticks * dt <= gait.settle_time + dt
+        assert gait.down.all()
+
+
+@pytest.mark.parametrize("pattern", list(PATTERNS))
 def test_a_command_from_standing_starts_walking_without_a_jolt(pattern):
     gait = IkGait(ROBOT, IkParams(pattern=pattern))
     command = Command(vx=gait.limits.max_speed)

@@ -239,6 +239,13 @@ class IkGait:
         return ~self._air
 
     @property
+    def settle_time(self) -> float:
+        """s, the longest from a command that stops walking to standing: the body slows to a halt
+        within a stance, then every leg off its neutral point steps there at its turn, within a
+        cycle."""
+        return self.stance_time + self.period
+
+    @property
     def standing(self) -> bool:
         """Whether the cycle has stopped with every foot down on its neutral point."""
         return self._standing
