@@ -20,7 +20,8 @@ from importlib import import_module
 
 from hexbot.cli.options import EXIT_ABORTED, EXIT_FAULT, EXIT_USAGE, Parser
 
-COMMAND_MODULES = ("run", "experiment", "servo", "calibrate", "train", "imu", "camera", "logs", "doctor", "emulate")
+COMMAND_MODULES = ("run", "drive", "experiment", "servo", "calibrate", "train", "imu", "camera", "logs", "doctor",
+                   "emulate")
 """The modules of hexbot.cli that declare commands, in the order `hexbot --help` lists them."""
 
 
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hexbot: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        done = "; torque disabled" if args.command == "run" else ""
+        done = "; torque disabled" if args.command in ("run", "drive") else ""
         print(f"hexbot: stopped at once{done}", file=sys.stderr)
         return EXIT_ABORTED
     except BrokenPipeError:
