@@ -157,7 +157,10 @@ class Keyboard:
     def _give_back(self) -> None:
         """The terminal as it was (keys typed but not read are dropped, not left to the shell), the signals too."""
         if self._saved is not None:
-            termios.tcsetattr(self.fd, termios.TCSAFLUSH, self._saved)
+            try:
+                termios.tcsetattr(self.fd, termios.TCSAFLUSH, self._saved)
+            except termios.error:  # the terminal has hung up: there is none left to give back
+                pass
             self._saved = None
         for signum, handler in self._previous_handlers.items():
             signal.signal(signum, handler)

@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import selectors
 import socket
 import stat
@@ -330,6 +331,12 @@ class SocketStream(StreamSource, _Reader):
         except OSError:  # the client gave up before we took it
             return
         connection.settimeout(SEND_TIMEOUT)
+        # A client that closed just before this one connected has left its end behind it: read
+        # what it still had to say and its end, so that a reconnect is not taken for a second client.
+        for _ in range(16):
+            if self._client is None or not select.select([self._client], [], [], 0)[0]:
+                break
+            self._read()
         if self._client is not None:
             _send_line(connection, Reply(error="another client is driving; one client at a time").line())
             connection.close()

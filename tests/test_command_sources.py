@@ -1,0 +1,410 @@
+"""Command sources: timed scripts, JSON lines on stdin and on a Unix socket, and `hexbot run`'s options for them."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import socket
+import stat
+import subprocess
+import sys
+import time
+
+import pytest
+from waiting import read_line, wait_until
+
+from hexbot.command import STAND, Command, CommandLimits
+from hexbot.command.sources import Script, ScriptError
+from hexbot.command.stream import MAX_LINE, Lines, SocketStream, StdinStream, StreamSource, read_message
+from hexbot.errors import HexbotError
+
+HEXBOT = [sys.executable, "-m", "hexbot"]
+
+# A hexagon of feet 0.2 m from the centre: walks up to 0.15 m/s, turns up to 0.75 rad/s on the spot.
+FEET = tuple((0.2 * math.cos(a), 0.2 * math.sin(a)) for a in [math.pi / 6 + k * math.pi / 3 for k in range(6)])
+LIMITS = CommandLimits(foot_speed=0.15, feet=FEET, height=(-0.02, 0.02), tilt=0.14)
+
+
+def within(command: Command) -> bool:
+    return LIMITS.clip(command)[0] == command and not LIMITS.clip(command)[1]
+
+
+def hexbot(*args, **kwargs):
+    return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def assert_one_line_error(result, text):
+    assert result.returncode == 2, result
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert text in lines[0]
+
+
+# --- timed scripts ---------------------------------------------------------------------------
+
+SCRIPT = """\
+# forward, then a turn on the spot
+[[step]]
+vx = 0.1
+seconds = 2
+
+[[step]]
+wz = 0.3
+height = -0.01
+seconds = 1.5
+"""
+
+
+def test_a_script_walks_its_steps_in_order_then_stands(tmp_path):
+    path = tmp_path / "walk.toml"
+    path.write_text(SCRIPT)
+    script = Script.load(path)
+    assert script.duration == 3.5
+    assert script.command(0.0) == Command(vx=0.1)
+    assert script.command(1.999) == Command(vx=0.1)
+    assert script.command(2.0) == Command(wz=0.3, height=-0.01)  # a step owns its start, not its end
+    assert script.command(3.49) == Command(wz=0.3, height=-0.01)
+    assert script.command(3.5) == STAND
+    assert script.command(100.0) == STAND
+
+
+def test_a_step_beyond_the_limits_is_clipped_and_said_once_naming_the_step(tmp_path):
+    path = tmp_path / "fast.toml"
+    path.write_text("[[step]]\nvx = 0.05\nseconds = 1\n[[step]]\nvx = 0.6\nroll = 0.5\nseconds = 1\n")
+    script, said = Script.load(path).within(LIMITS)
+    assert script.command(0.5) == Command(vx=0.05)
+    assert script.command(1.5) == Command(vx=LIMITS.max_speed, roll=LIMITS.tilt)
+    assert len(said) == 2 and all(f"{path} step 2" in sentence for sentence in said)
+    assert "scaled" in said[0] and "roll" in said[1]
+
+
+@pytest.mark.parametrize("text, where", [
+    ("[[step]]\nvx = 0.1\nseconds = \n", "line 3"),  # TOML's own error names the line
+    ("[[step]]\nvx = 0.1\nseconds = 1\n[[step]]\nvz = 0.1\nseconds = 1\n", "step 2: unknown key 'vz'"),
+    ("[[step]]\nvx = 0.1\n", "step 1: give its length"),
+    ("[[step]]\nvx = 0.1\nseconds = -1\n", "step 1: seconds must be a positive number"),
+    ("[[step]]\nvx = 0.1\nseconds = inf\n", "step 1: seconds must be a positive number"),
+    ("[[step]]\nvx = true\nseconds = 1\n", "step 1: command vx must be a finite number"),
+    ("[[step]]\nvx = 'fast'\nseconds = 1\n", "step 1: command vx must be a finite number"),
+    ("[[step]]\nvx = nan\nseconds = 1\n", "step 1: command vx must be a finite number"),
+    ("", "no steps"),
+    ("step = 3\n", "no steps"),
+    ("[walk]\nvx = 1\n", "unknown table or key 'walk'"),
+    ("step = [1]\n", "step 1: not a table"),
+])
+def test_a_malformed_script_is_one_line_naming_the_file_and_where(tmp_path, text, where):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ScriptError) as error:
+        Script.load(path)
+    message = str(error.value)
+    assert str(path) in message and where in message and "\n" not in message
+
+
+def test_a_missing_script_is_a_one_line_error(tmp_path):
+    with pytest.raises(HexbotError, match="cannot read it"):
+        Script.load(tmp_path / "nothing.toml")
+
+
+# --- messages --------------------------------------------------------------------------------
+
+def test_an_accepted_message_is_a_whole_command_and_its_reply_says_it():
+    reply = read_message(b'{"vx": 0.1, "wz": -0.2}', LIMITS)
+    assert reply.ok and reply.command == Command(vx=0.1, wz=-0.2)  # the fields left out are 0
+    assert json.loads(reply.line()) == {"ok": True, "command": {"vx": 0.1, "vy": 0.0, "wz": -0.2, "height": 0.0,
+                                                                "roll": 0.0, "pitch": 0.0}}
+    assert read_message(b"{}", LIMITS).command == STAND
+
+
+REFUSALS = [
+    (b"vx=0.1", "not JSON"),
+    (b'{"vx": 0.1', "not JSON"),
+    (b"\xff\xfe{}", "not UTF-8"),
+    (b"[0.1, 0, 0]", "not a JSON object but an array"),
+    (b'"vx"', "not a JSON object but a string"),
+    (b"0.1", "not a JSON object but a number"),
+    (b"null", "not a JSON object but null"),
+    (b'{"speed": 0.1}', "unknown key 'speed'"),
+    (b'{"vx": 0.1, "vx": 0.2}', "key 'vx' given twice"),
+    (b'{"vx": "0.1"}', "vx must be a number, got a string"),
+    (b'{"vx": true}', "vx must be a number, got a boolean"),
+    (b'{"vx": null}', "vx must be a number, got null"),
+    (b'{"vx": {"value": 0.1}}', "vx must be a number, got an object"),
+    (b'{"vx": [0.1]}', "vx must be a number, got an array"),
+    (b'{"vx": NaN}', "NaN is not a finite number"),
+    (b'{"wz": -Infinity}', "-Infinity is not a finite number"),
+    (b'{"vx": 1e999}', "vx is not a finite number"),
+    (b'{"vx": ' + b"9" * 400 + b"}", "vx is too large"),
+    (b"[" * 2000 + b"]" * 2000, "not JSON"),
+    (b'{"vx": 0.5}', "out of range: the walk asks a foot to slide at 0.500 m/s"),
+    (b'{"wz": 2}', "out of range"),
+    (b'{"height": 0.05}', "out of range: height +50 mm is outside [-20, +20] mm"),
+    (b'{"pitch": -0.3}', "out of range: pitch -17.2 deg is beyond"),
+    (b'{"vx": 0.0}' + b" " * MAX_LINE, "line longer than 4096 bytes"),
+]
+
+
+@pytest.mark.parametrize("line, reason", REFUSALS, ids=[reason[:40] for _, reason in REFUSALS])
+def test_a_message_that_is_not_one_or_asks_too_much_is_refused_with_its_reason(line, reason):
+    reply = read_message(line, LIMITS)
+    assert not reply.ok and reason in reply.error
+    assert json.loads(reply.line()) == {"ok": False, "error": reply.error}
+
+
+def test_a_refused_message_changes_nothing():
+    source = StreamSource(LIMITS, "test", clock=lambda: 0.0)
+    source.handle(b'{"vx": 0.1}')
+    for line in (b"garbage", b'{"vx": 5}', b'{"vx": NaN}', None):
+        assert not source.handle(line).ok
+    assert source.command(0.0) == Command(vx=0.1)
+    assert (source.accepted, source.refused) == (1, 4)
+
+
+def test_blank_lines_are_not_messages():
+    source = StreamSource(LIMITS, "test")
+    assert source.handle(b"") is None and source.handle(b"  \r") is None
+
+
+def test_a_line_over_the_limit_is_cut_off_at_once_and_the_next_line_is_read():
+    lines = Lines()
+    assert lines.feed(b'{"vx"') == []
+    assert lines.feed(b"x" * MAX_LINE) == [None]  # said as soon as it is too long, not at its end
+    assert lines.feed(b"y" * 100_000) == []  # the rest of it is dropped, not held
+    assert lines.feed(b'\n{"vx": 0.1}\n{"vy"') == [b'{"vx": 0.1}']
+    assert lines.feed(b": 0.1}\n") == [b'{"vy": 0.1}']
+    assert lines.feed(b"a" * MAX_LINE + b"\n") == [b"a" * MAX_LINE]  # exactly the limit is a line
+
+
+# --- the fuzz ----------------------------------------------------------------------------------
+
+KEYS = ["vx", "vy", "wz", "height", "roll", "pitch"]
+
+
+def random_value(rng: random.Random, depth: int = 0):
+    kind = rng.randrange(10 if depth < 4 else 6)
+    if kind == 0:
+        return rng.uniform(-0.3, 0.3)  # some in range, some beyond
+    if kind == 1:
+        return rng.choice([0, 1, -1, 10 ** rng.randrange(400), -(10 ** rng.randrange(400)), 1e308, -1e-308, 5e-324])
+    if kind == 2:
+        return rng.choice([True, False, None])
+    if kind == 3:
+        return "".join(chr(rng.randrange(0x20, 0x2FFF)) for _ in range(rng.randrange(8)))
+    if kind == 4:
+        return rng.uniform(-1e6, 1e6)
+    if kind == 5:
+        return rng.gauss(0, 0.05)
+    if kind in (6, 7):
+        return [random_value(rng, depth + 1) for _ in range(rng.randrange(4))]
+    return {rng.choice(KEYS + ["x", "", "VX", "vx "]): random_value(rng, depth + 1) for _ in range(rng.randrange(4))}
+
+
+def random_line(rng: random.Random) -> bytes:
+    kind = rng.randrange(9)
+    if kind == 0:  # random bytes, newlines left out (a line is what comes between them)
+        return bytes(rng.randrange(256) for _ in range(rng.randrange(200))).replace(b"\n", b"")
+    if kind == 1:  # a command, maybe in range
+        return json.dumps({key: rng.gauss(0, 0.05) for key in rng.sample(KEYS, rng.randrange(7))}).encode()
+    if kind == 2:  # NaN and Infinity literals, huge exponents
+        literal = rng.choice(["NaN", "Infinity", "-Infinity", "1e999", "-1e400", "1" + "0" * 350, "1E+9999"])
+        return f'{{"{rng.choice(KEYS)}": {literal}}}'.encode()
+    if kind == 3:  # very long lines, over the limit and just under it
+        size = rng.choice([MAX_LINE - 20, MAX_LINE + 1, 10 * MAX_LINE, rng.randrange(2 * MAX_LINE)])
+        return b'{"vx": 0.01' + b" " * size + b"}"
+    if kind == 4:  # deep nesting
+        depth = rng.randrange(1, 3000)
+        return (b'{"vx": ' * depth)[:MAX_LINE] + b"1" + b"}" * depth
+    if kind == 5:  # a good message cut short or doubled
+        text = json.dumps({"vx": 0.01, "wz": 0.02})
+        return (text[:rng.randrange(len(text))] if rng.random() < 0.5 else text * 2).encode()
+    return json.dumps(random_value(rng)).encode()  # random JSON values, objects nested in them
+
+
+def test_fuzz_no_message_raises_or_leaves_a_command_beyond_the_limits():
+    rng = random.Random(20261220)
+    now = [0.0]
+    source = StreamSource(LIMITS, "fuzz", timeout=1e9, clock=lambda: now[0])
+    tried = accepted = 0
+    for _ in range(6000):
+        line = random_line(rng)
+        # Fed as a byte stream in random pieces, as a pipe or a socket delivers it.
+        stream = line + b"\n"
+        lines, feeder = [], Lines()
+        while stream:
+            cut = rng.randrange(1, len(stream) + 1)
+            lines += feeder.feed(stream[:cut])
+            stream = stream[cut:]
+        for piece in lines:
+            reply = source.handle(piece)
+            tried += 1
+            if reply is None:
+                continue
+            json.loads(reply.line())  # every reply is one valid JSON line
+            assert "\n" not in reply.line()
+            if reply.ok:
+                accepted += 1
+                assert within(reply.command), line[:200]
+            command = source.command(0.0)
+            assert within(command) and all(math.isfinite(getattr(command, key)) for key in KEYS)
+    print(f"fuzz: {tried} messages tried, {accepted} accepted, {source.refused} refused")
+    assert tried >= 6000 and accepted > 100 and source.refused > 3000  # both sides exercised
+
+
+# --- silence -----------------------------------------------------------------------------------
+
+def test_a_silent_source_stands_after_the_timeout_says_so_once_and_resumes_on_the_next_message():
+    now = [100.0]
+    said = []
+    source = StreamSource(LIMITS, "stdin", timeout=0.5, warn=said.append, clock=lambda: now[0])
+    assert source.command(0.0) == STAND  # nothing heard yet: standing, and nothing to say
+    now[0] += 10.0
+    assert source.command(0.0) == STAND and said == []
+    source.handle(b'{"vx": 0.1, "height": 0.01}')
+    now[0] += 0.5
+    assert source.command(0.0) == Command(vx=0.1, height=0.01)  # 0.5 s is not longer than the timeout
+    now[0] += 0.01
+    assert source.command(0.0) == STAND  # the pose offsets too
+    assert source.command(0.02) == STAND
+    assert said == ["no command from stdin for 0.5 s: standing still until the next one"]
+    source.handle(b"garbage")  # a refused message is not talking
+    assert source.command(0.04) == STAND
+    source.handle(b'{"wz": 0.2}')
+    assert source.command(0.06) == Command(wz=0.2)
+    now[0] += 1.0
+    assert source.command(0.08) == STAND and len(said) == 2  # a new silence is said again
+
+
+# --- channels ------------------------------------------------------------------------------------
+
+def test_stdin_stream_replies_to_each_message_on_its_output():
+    input_read, input_write = os.pipe()
+    output_read, output_write = os.pipe()
+    replies = os.fdopen(output_read, "rb", buffering=0)
+    try:
+        with StdinStream(LIMITS, input_fd=input_read, output_fd=output_write) as source:
+            os.write(input_write, b'{"vx": 0.1}\n\nnot json\n{"vy": ')
+            assert json.loads(read_line(replies, "the first reply"))["ok"] is True
+            assert "not JSON" in json.loads(read_line(replies, "the second reply"))["error"]
+            os.write(input_write, b"0.05}\n")
+            assert json.loads(read_line(replies, "the third reply"))["command"]["vy"] == 0.05
+            assert source.command(0.0) == Command(vy=0.05)
+            os.close(input_write)  # the end of the input: the source goes on answering with the last command
+            input_write = None
+            assert source.command(0.0) == Command(vy=0.05)
+    finally:
+        for fd in (input_read, input_write, output_write):
+            if fd is not None:
+                os.close(fd)
+        replies.close()
+
+
+def connect(path) -> socket.socket:
+    client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    client.settimeout(20.0)
+    client.connect(str(path))
+    return client
+
+
+def test_socket_is_the_owners_alone_and_answers_on_the_same_connection(tmp_path):
+    path = tmp_path / "drive.sock"
+    with SocketStream(LIMITS, path) as source:
+        assert stat.S_ISSOCK(os.stat(path).st_mode)
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o600
+        client = connect(path)
+        replies = client.makefile("rb")
+        client.sendall(b'{"vx": 0.05}\n{"vx": 9}\n')
+        assert json.loads(replies.readline())["ok"] is True
+        refused = json.loads(replies.readline())
+        assert refused["ok"] is False and "out of range" in refused["error"]
+        assert source.command(0.0) == Command(vx=0.05)
+        # One client drives at a time: a second one is told so on its own connection.
+        other = connect(path)
+        assert "another client is driving" in json.loads(other.makefile("rb").readline())["error"]
+        other.close()
+        replies.close()
+        client.close()
+        # Once the first has gone, another may drive at once.
+        third = connect(path)
+        third.sendall(b'{"wz": 0.1}\n')
+        assert json.loads(third.makefile("rb").readline())["ok"] is True
+        assert source.command(0.0) == Command(wz=0.1)
+        third.close()
+    assert not path.exists()  # removed at exit
+
+
+def test_socket_mode_can_be_widened(tmp_path):
+    path = tmp_path / "group.sock"
+    with SocketStream(LIMITS, path, mode=0o660):
+        assert stat.S_IMODE(os.stat(path).st_mode) == 0o660
+    assert not path.exists()
+
+
+def test_socket_never_replaces_a_file_or_a_live_socket_but_replaces_a_stale_one(tmp_path):
+    regular = tmp_path / "notes.txt"
+    regular.write_text("keep me")
+    with pytest.raises(HexbotError, match="exists and is not a socket"):
+        SocketStream(LIMITS, regular).__enter__()
+    assert regular.read_text() == "keep me"
+    path = tmp_path / "live.sock"
+    with SocketStream(LIMITS, path):
+        with pytest.raises(HexbotError, match="another program is listening there"):
+            SocketStream(LIMITS, path).__enter__()
+    stale = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    stale.bind(str(path))  # bound, never listening, closed: what a killed program leaves behind
+    stale.close()
+    with SocketStream(LIMITS, path):
+        connect(path).close()
+    assert not path.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["notes.txt"]  # no staging directory left over
+
+
+# --- hexbot run -------------------------------------------------------------------------------
+
+def test_run_on_stdin_replies_to_each_line_and_completes_with_torque_off():
+    lines = b'{"vx": 0.05}\nthis is not json\n{"vx": 7}\n{"vx": 0.03, "wz": 0.1}\n'
+    process = subprocess.Popen([*HEXBOT, "run", "--backend", "fake", "--stdin", "--duration", "3"],
+                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        process.stdin.write(lines)
+        process.stdin.flush()
+        replies = [json.loads(read_line(process.stdout, f"reply {n}")) for n in range(4)]
+        out, err = process.communicate(timeout=120)  # closes stdin: the end of the messages
+    finally:
+        process.kill()
+    assert [reply["ok"] for reply in replies] == [True, False, False, True]
+    assert "not JSON" in replies[1]["error"] and "out of range" in replies[2]["error"]
+    assert replies[3]["command"]["wz"] == 0.1
+    assert process.returncode == 0, err
+    summary = out.decode().strip().splitlines()[-1]
+    assert summary.startswith("completed:") and summary.endswith("torque off")
+    assert b"Traceback" not in err
+
+
+def test_run_refuses_two_sources_and_options_without_their_source(tmp_path):
+    script = tmp_path / "s.toml"
+    script.write_text("[[step]]\nvx = 0.1\nseconds = 1\n")
+    result = hexbot("run", "--cmd", "0.1,0,0", "--script", str(script))
+    assert result.returncode == 2 and "not allowed with argument" in result.stderr
+    assert_one_line_error(hexbot("run", "--listen-mode", "660"), "--listen-mode sets the mode of the --listen socket")
+    assert_one_line_error(hexbot("run", "--cmd", "0.1,0,0", "--command-timeout", "1"),
+                          "--command-timeout applies to --stdin and --listen only")
+    result = hexbot("run", "--listen", str(tmp_path / "s"), "--listen-mode", "644x")
+    assert result.returncode == 2 and "not an octal file mode" in result.stderr
+    result = hexbot("run", "--listen", str(tmp_path / "s"), "--listen-mode", "066")
+    assert result.returncode == 2 and "lock hexbot's own user out" in result.stderr
+
+
+def test_run_refuses_a_bad_script_or_command_before_anything_starts(tmp_path):
+    script = tmp_path / "bad.toml"
+    script.write_text("[[step]]\nvx = 0.1\n")
+    assert_one_line_error(hexbot("run", "--script", str(script)), f"script {script} step 1: give its length")
+    assert_one_line_error(hexbot("run", "--cmd", "fast"), "give vx,vy,wz")
+    assert_one_line_error(hexbot("run", "--listen", str(tmp_path / "no" / "s.sock")), "no such directory")
+
+
+def test_run_refuses_a_command_for_the_cpg_gait():
+    assert_one_line_error(hexbot("run", "--gait", "cpg", "--cmd", "0.1,0,0"),
+                          "--cmd: the CPG gait walks its learned gait and takes no command yet")
