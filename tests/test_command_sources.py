@@ -253,6 +253,31 @@ def test_fuzz_no_message_raises_or_leaves_a_command_beyond_the_limits():
     assert tried >= 6000 and accepted > 100 and source.refused > 3000  # both sides exercised
 
 
+def test_fuzz_the_stdin_reader_survives_any_byte_stream():
+    # Random lines and raw bytes (newlines among them) through a real pipe, in pieces of any size;
+    # then one good message, which the reader must still take.
+    rng = random.Random(7)
+    input_read, input_write = os.pipe()
+    sink = os.open(os.devnull, os.O_WRONLY)
+    sent = 0
+    try:
+        with StdinStream(LIMITS, timeout=1e9, input_fd=input_read, output_fd=sink) as source:
+            for _ in range(1500):
+                piece = random_line(rng) + b"\n" if rng.random() < 0.7 else bytes(
+                    rng.randrange(256) for _ in range(rng.randrange(1, 3000)))
+                os.write(input_write, piece)
+                sent += 1
+                assert within(source.command(0.0))
+            os.write(input_write, b'\n{"vx": 0.0123}\n')
+            wait_until(lambda: source.command(0.0) == Command(vx=0.0123), "the good message after the fuzz")
+            print(f"stream fuzz: {sent} pieces written, {source.accepted} accepted, {source.refused} refused")
+            assert source.accepted + source.refused >= 1000
+    finally:
+        os.close(input_read)
+        os.close(input_write)
+        os.close(sink)
+
+
 # --- silence -----------------------------------------------------------------------------------
 
 def test_a_silent_source_stands_after_the_timeout_says_so_once_and_resumes_on_the_next_message():

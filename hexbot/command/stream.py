@@ -118,11 +118,13 @@ def _no_constant(name: str):
 
 
 def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
-    keys = [key for key, _ in pairs]
-    for key in keys:
-        if keys.count(key) > 1:
+    # JSON lets a key repeat and Python keeps the last: {"vx": 0.1, "vx": 2} is a mistake to refuse.
+    message: dict = {}
+    for key, value in pairs:
+        if key in message:
             raise _Refused(f"key {key[:40]!r} given twice")
-    return dict(pairs)
+        message[key] = value
+    return message
 
 
 def _number(key: str, value: object) -> float:
@@ -271,7 +273,10 @@ class StdinStream(StreamSource, _Reader):
         self._stop()
 
     def _read(self) -> None:
-        data = os.read(self.input_fd, 65536)
+        try:
+            data = os.read(self.input_fd, 65536)
+        except OSError:  # a terminal hung up: as good as the end of the input
+            data = b""
         if not data:
             self._selector.unregister(self.input_fd)
             return
