@@ -408,6 +408,18 @@ def test_run_on_stdin_replies_to_each_line_and_completes_with_torque_off():
     assert b"Traceback" not in err
 
 
+def test_run_walks_a_script_for_its_length_and_says_what_it_clipped(tmp_path):
+    script = tmp_path / "walk.toml"
+    script.write_text("[[step]]\nvx = 0.05\nseconds = 1\n[[step]]\nwz = 5\nseconds = 0.5\n")
+    report = tmp_path / "report.json"
+    result = hexbot("run", "--backend", "fake", "--script", str(script), "--report", str(report))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1].startswith("completed:")
+    assert json.loads(report.read_text())["duration_s"] == 1.5  # the script's length, not run's default 10 s
+    warnings = [line for line in result.stderr.splitlines() if f"{script} step 2" in line]
+    assert len(warnings) == 1 and "scaled" in warnings[0]
+
+
 def test_run_refuses_two_sources_and_options_without_their_source(tmp_path):
     script = tmp_path / "s.toml"
     script.write_text("[[step]]\nvx = 0.1\nseconds = 1\n")
