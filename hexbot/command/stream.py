@@ -247,7 +247,10 @@ class _Reader:
             for key, _ in self._selector.select():
                 if key.fileobj == self._wake_read:
                     return
-                key.data()
+                # An earlier handler of this round may have closed this channel (a client that left
+                # before the next one came); its descriptor may even be a new client's by now.
+                if self._selector.get_map().get(key.fd) is key:
+                    key.data()
 
 
 class StdinStream(StreamSource, _Reader):
