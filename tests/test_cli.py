@@ -55,6 +55,13 @@ def test_run_offers_every_backend_the_assembly_knows():
     assert set(BACKEND_NAMES) == set(BACKENDS)
 
 
+def test_run_offers_every_pattern_the_ik_gait_knows():
+    from hexbot.cli.run import PATTERN_NAMES
+    from hexbot.gaits.ik import PATTERNS
+
+    assert PATTERN_NAMES == tuple(PATTERNS)
+
+
 def test_ik_run_on_the_fake_robot_walks_and_ends_with_torque_off(tmp_path):
     report_path = tmp_path / "r.json"
     # Run in-process in a child so we can also see which modules the run imported.

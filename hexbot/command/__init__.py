@@ -148,32 +148,40 @@ class CommandLimits:
     def clip(self, command: Command) -> tuple[Command, list[str]]:
         """The command brought within the limits, and a sentence for each change (none: unchanged).
 
-        A twist too fast is scaled down whole, so it keeps its direction and its arc's radius; a
-        pose offset beyond its range is clamped on that axis alone.
+        A pose offset beyond its range is clamped on that axis alone; then a twist too fast for
+        that pose is scaled down whole, so it keeps its direction and its arc's radius.
         """
-        said: list[str] = []
+        clipped, changes = self._clipping(command)
+        return clipped, [f"{problem}: {change}" for problem, change in changes]
+
+    def beyond(self, command: Command) -> list[str]:
+        """What of the command lies beyond the limits, a sentence each (none: it is within them)."""
+        return [problem for problem, _ in self._clipping(command)[1]]
+
+    def _clipping(self, command: Command) -> tuple[Command, list[tuple[str, str]]]:
+        changes: list[tuple[str, str]] = []
         low, high = self.height
         if not low <= command.height <= high:
             height = min(max(command.height, low), high)
-            said.append(f"height {1e3 * command.height:+.0f} mm is outside [{1e3 * low:+.0f}, {1e3 * high:+.0f}] mm: "
-                        f"held at {1e3 * height:+.0f} mm")
+            changes.append((f"height {1e3 * command.height:+.0f} mm is outside [{1e3 * low:+.0f}, {1e3 * high:+.0f}] mm",
+                            f"held at {1e3 * height:+.0f} mm"))
             command = replace(command, height=height)
         for axis in ("roll", "pitch"):
             angle = getattr(command, axis)
             if abs(angle) > self.tilt:
                 held = math.copysign(self.tilt, angle)
-                said.append(f"{axis} {math.degrees(angle):+.1f} deg is beyond +-{math.degrees(self.tilt):.1f} deg: "
-                            f"held at {math.degrees(held):+.1f} deg")
+                changes.append((f"{axis} {math.degrees(angle):+.1f} deg is beyond +-{math.degrees(self.tilt):.1f} deg",
+                                f"held at {math.degrees(held):+.1f} deg"))
                 command = replace(command, **{axis: held})
         load = self.load(command)  # at the pose as held: a posed body walks slower
         if load > 1.0 + 1e-9:
-            scale = 1.0 / load
-            scaled = replace(command, vx=command.vx * scale, vy=command.vy * scale, wz=command.wz * scale)
-            said.append(f"vx {command.vx:+.3f} m/s, vy {command.vy:+.3f} m/s, wz {command.wz:+.2f} rad/s is "
-                        f"{load:.2f} times what the legs can follow{' at this pose' if self.pose_level(command) else ''}: "
-                        f"scaled to vx {scaled.vx:+.3f} m/s, vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s")
+            scaled = replace(command, vx=command.vx / load, vy=command.vy / load, wz=command.wz / load)
+            posed = " at this pose" if self.pose_level(command) else ""
+            changes.append((f"vx {command.vx:+.3f} m/s, vy {command.vy:+.3f} m/s, wz {command.wz:+.2f} rad/s is "
+                            f"{load:.2f} times what the legs can follow{posed}",
+                            f"scaled to vx {scaled.vx:+.3f} m/s, vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s"))
             command = scaled
-        return command, said
+        return command, changes
 
     def line(self) -> str:
         """The limits in one line, for `hexbot drive` and the docs."""
