@@ -205,3 +205,30 @@ def test_a_turned_robots_truth_is_its_heading_and_where_the_rendered_tag_is(tmp_
         found = [d for d in TagDetector().detect(cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)) if d.tag_id == TAG_ID]
         assert len(found) == 1 and np.all(np.abs(found[0].corners - expected) < 0.5)
     capture.release()
+
+
+def _in_image(placement: CameraPlacement, xy: np.ndarray, height: float = 0.13) -> bool:
+    """Whether floor points at the tag's height project inside the placement's image."""
+    points = np.column_stack([xy, np.full(len(xy), height)])
+    camera = placement.mount().floor_to_camera(points)
+    f = placement.focal_px
+    u = placement.width / 2 + f * camera[:, 0] / camera[:, 2]
+    v = placement.height / 2 + f * camera[:, 1] / camera[:, 2]
+    return bool(np.all((camera[:, 2] > 0) & (u > 0) & (u < placement.width) & (v > 0) & (v < placement.height)))
+
+
+def test_the_camera_is_moved_to_hold_a_walk_that_leaves_its_view():
+    default = CameraPlacement()
+    straight = np.column_stack([np.linspace(0.0, 1.7, 50), np.linspace(0.0, 0.02, 50)])
+    assert default.framing(straight) is default  # a straight walk is filmed as it always was
+    t = np.linspace(0.0, 1.8, 60)
+    walks = {"sideways": np.column_stack([np.zeros(20), np.linspace(0.0, 0.5, 20)]),
+             "arc": np.column_stack([np.sin(t) / 3, (1 - np.cos(t)) / 3]),
+             "back and to the right": np.column_stack([np.linspace(0.0, -0.8, 30), np.linspace(0.0, -0.9, 30)])}
+    assert not _in_image(default, walks["back and to the right"])  # the default camera loses it
+    for name, walk in walks.items():
+        moved = default.framing(walk)
+        assert moved is not default and np.hypot(*np.subtract(moved.look_at[:2], walk.mean(axis=0))) < 0.2, name
+        assert _in_image(moved, walk), name
+        # The same camera, turned and centred: as high above what it looks at, as steep.
+        assert moved.position[2] - moved.look_at[2] == pytest.approx(default.position[2] - default.look_at[2])

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from hexbot.assembly import RunSpec, run
-from hexbot.command import STAND, Command, Constant
+from hexbot.command import STAND, Command
+from hexbot.command.sources import Script, ScriptStep
 from hexbot.sim.recording import read_truth_rows
 
 STEADY_AFTER = 1.0  # s of each walk left out of its speed: the trunk settles onto the gait
@@ -40,18 +41,6 @@ class Case:
     name: str
     steps: tuple[tuple[Command, float], ...]  # (command, seconds)
     measure: str  # "speed", "turn", "arc" or "sequence"
-
-
-class Steps:
-    """Commands held one after the other for their seconds, then standing (the table's script)."""
-
-    def __init__(self, steps):
-        self.ends = np.cumsum([seconds for _, seconds in steps])
-        self.commands = [command for command, _ in steps]
-
-    def command(self, t: float) -> Command:
-        k = int(np.searchsorted(self.ends, t, side="right"))
-        return self.commands[k] if k < len(self.commands) else STAND
 
 
 CASES = (
@@ -96,7 +85,7 @@ def measure(case: Case, args) -> dict:
     slug = case.name.split(" ")[0] + "".join(c for c in case.name if c.isdigit())
     video = args.out / f"{slug}.mp4"
     duration = sum(seconds for _, seconds in case.steps)
-    source = Steps(case.steps) if len(case.steps) > 1 else Constant(case.steps[0][0])
+    source = Script(tuple(ScriptStep(command, seconds) for command, seconds in case.steps), case.name)
     spec = RunSpec(backend="sim", fast=True, duration=duration, video=video, seed=args.seed,
                    pattern=args.pattern)
     outcome = run(spec, warn=lambda line: print(f"warning: {line}", file=sys.stderr), commands=lambda gait: source)

@@ -1,0 +1,97 @@
+"""Steering through the runtime: the IK gait under command sources, on the in-process hardware.
+
+What a user of a steered robot relies on: a command that jumps (full forward to full reverse)
+never moves a joint faster than the speed cap, a source that goes silent leaves the robot
+standing within the time the docs state, and the run's ticks carry the command they followed.
+"""
+
+import numpy as np
+
+from fake_hardware import FakeClock, FakeHardware
+from hexbot.command import STAND, Command
+from hexbot.command.stream import StreamSource
+from hexbot.gaits.ik import IkGait
+from hexbot.kinematics import rest_pose
+from hexbot.robot import load_robot
+from hexbot.runtime import Runtime, RuntimeConfig
+
+ROBOT = load_robot()
+
+
+class Timeline:
+    """Commands held one after the other (s since the walk began), then standing."""
+
+    def __init__(self, *steps):
+        self.steps = steps
+
+    def command(self, t: float) -> Command:
+        end = 0.0
+        for command, seconds in self.steps:
+            end += seconds
+            if t < end:
+                return command
+        return STAND
+
+
+def steered_run(gait, commands, duration):
+    clock = FakeClock()
+    hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
+    ticks = []
+    runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
+                      on_tick=ticks.append, commands=commands)
+    report = runtime.run(duration)
+    return report, hardware, [t for t in ticks if t.phase == "gait" and t.command is not None], clock
+
+
+def test_full_forward_to_full_reverse_never_outruns_the_speed_cap():
+    gait = IkGait(ROBOT)
+    full = gait.limits.max_speed
+    report, hardware, ticks, _ = steered_run(
+        gait, Timeline((Command(vx=full), 2.0), (Command(vx=-full), 2.0), (Command(vx=full), 2.0)), 6.0)
+    assert report.ended == "completed" and report.torque_off
+    goals = hardware.goals()
+    step = np.abs(np.diff(goals, axis=0)).max()
+    assert step <= ROBOT.max_joint_speed / 50 + 1e-12
+    # The gait itself kept under the cap: the safety filter had nothing to clamp.
+    assert report.clamped_ticks == 0
+    # Each tick carries the command it followed, in step with the script.
+    assert ticks[10].drive == Command(vx=full) and ticks[150].drive == Command(vx=-full)
+
+
+def test_a_silent_source_leaves_the_robot_standing_within_its_timeout_and_the_settle_time():
+    gait = IkGait(ROBOT)
+    clock_box = {}
+    source = StreamSource(gait.limits, "a test channel", timeout=0.5, clock=lambda: clock_box["clock"].now())
+    asked = []
+
+    class Feeding:
+        """The sender: one walking message as the walk begins (the runtime asks first for the pose
+        to ramp to, then at every tick of the walk), then nothing."""
+
+        def command(self, t):
+            asked.append(t)
+            if len(asked) == 2:
+                source.handle(b'{"vx": 0.12, "wz": 0.2}')
+            return source.command(t)
+
+    clock = FakeClock()
+    clock_box["clock"] = clock
+    hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
+    ticks = []
+    standing_at = []
+
+    def watch(record):
+        ticks.append(record)
+        if record.phase == "gait" and record.command is not None and gait.standing and not standing_at:
+            standing_at.append(record.time)
+
+    runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
+                      on_tick=watch, commands=Feeding())
+    report = runtime.run(5.0)
+    walk = [t for t in ticks if t.phase == "gait" and t.command is not None]
+    began = walk[0].time
+    assert walk[1].drive == Command(vx=0.12, wz=0.2)  # it walked
+    silent_from = next(t.time for t in walk if t.drive == STAND)
+    assert silent_from - began <= 0.5 + 0.02 + 1e-9  # the timeout, to the tick
+    assert standing_at and standing_at[0] - began <= 0.5 + gait.settle_time + 0.04
+    assert report.ended == "completed" and report.torque_off
