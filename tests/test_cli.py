@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
-from process_helpers import command_line, descendants
+from process_helpers import assert_one_line_error, command_line, descendants
 from waiting import read_line, wait_until
 
 from hexbot.robot import load_robot
@@ -23,14 +23,6 @@ ROBOT_IDS = load_robot().servo_ids
 
 def hexbot(*args, timeout=120):
     return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=timeout)
-
-
-def assert_one_line_error(result, text):
-    assert result.returncode == 2, result
-    assert "Traceback" not in result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert text in lines[0]
 
 
 def test_help_lists_the_commands():

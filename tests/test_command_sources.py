@@ -13,6 +13,7 @@ import sys
 import time
 
 import pytest
+from process_helpers import assert_one_line_error
 from waiting import read_line, wait_until
 
 from hexbot.command import STAND, Command, CommandLimits
@@ -33,14 +34,6 @@ def within(command: Command) -> bool:
 
 def hexbot(*args, **kwargs):
     return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=120, **kwargs)
-
-
-def assert_one_line_error(result, text):
-    assert result.returncode == 2, result
-    assert "Traceback" not in result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert text in lines[0]
 
 
 # --- timed scripts ---------------------------------------------------------------------------
