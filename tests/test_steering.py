@@ -5,11 +5,14 @@ never moves a joint faster than the speed cap, a source that goes silent leaves 
 standing within the time the docs state, and the run's ticks carry the command they followed.
 """
 
+import random
+
 import numpy as np
 
 from fake_hardware import FakeClock, FakeHardware
+from fuzzing import random_line
 from hexbot.command import STAND, Command
-from hexbot.command.stream import StreamSource
+from hexbot.command.stream import Lines, StreamSource
 from hexbot.gaits.ik import IkGait
 from hexbot.kinematics import rest_pose
 from hexbot.robot import load_robot
@@ -95,3 +98,43 @@ def test_a_silent_source_leaves_the_robot_standing_within_its_timeout_and_the_se
     assert silent_from - began <= 0.5 + 0.02 + 1e-9  # the timeout, to the tick
     assert standing_at and standing_at[0] - began <= 0.5 + gait.settle_time + 0.04
     assert report.ended == "completed" and report.torque_off
+
+
+def test_a_fuzzed_stream_never_moves_a_goal_beyond_the_limits_nor_stops_the_loop():
+    """Malformed, huge and out-of-range messages, mixed with good ones, several a tick, fed to the
+    source a running IK walk follows: every goal stays within the joint limits and the speed cap,
+    the gait never needs the safety filter, and the walk runs to its end."""
+    gait = IkGait(ROBOT)
+    limits = gait.limits
+    clock = FakeClock()
+    source = StreamSource(limits, "fuzz", timeout=0.5, clock=clock.now)
+    rng = random.Random(15)
+    lines = Lines()
+    sent = []
+
+    class Fuzzing:
+        def command(self, t):
+            for _ in range(rng.randrange(1, 6)):
+                if rng.random() < 0.2:  # now and then a good message, so the robot walks and turns
+                    line = (f'{{"vx": {rng.uniform(-1, 1) * limits.max_speed:.4f}, '
+                            f'"wz": {rng.uniform(-0.5, 0.5) * limits.max_turn:.4f}}}').encode()
+                else:
+                    line = random_line(rng)
+                sent.append(line)
+                for piece in lines.feed(line + b"\n"):
+                    source.handle(piece)
+            return source.command(t)
+
+    hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
+    runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
+                      commands=Fuzzing())
+    report = runtime.run(20.0)
+    print(f"loop fuzz: {len(sent)} messages tried, {source.accepted} accepted, {source.refused} refused")
+    assert len(sent) > 2500 and source.accepted > 100 and source.refused > 1500
+    assert report.ended == "completed" and report.ticks == 1000 and report.torque_off
+    goals = hardware.goals()
+    lower = np.array([j.lower for j in ROBOT.joints])
+    upper = np.array([j.upper for j in ROBOT.joints])
+    assert np.all(goals >= lower - 1e-12) and np.all(goals <= upper + 1e-12)
+    assert np.abs(np.diff(goals, axis=0)).max() <= ROBOT.max_joint_speed / 50 + 1e-12
+    assert report.clamped_ticks == 0

@@ -19,10 +19,12 @@ Every tick moves each foot, in the body frame at the nominal pose:
             followed without a jump; it lifts on a triangle that peaks at `step_height` at
             mid-swing.
 
-The twist and the pose the feet follow approach the command at a limited rate (`foot_accel`,
-POSE_RATE), so a command that jumps from full forward to full reverse is a smooth change: every
-leg's next step is shaped by the command as it lifts, and the feet on the ground slow with the
-body. The body pose offset (height, roll, pitch) moves the body over the feet, not the feet; the
+The twist and the pose the feet follow approach the command at a limited rate (the twist within
+a stance from rest to the top speed, the pose at POSE_RATE), so a command that jumps from full
+forward to full reverse is a smooth change: the feet on the ground slow with the body, and each
+swinging foot's foothold moves with the twist until it lands (one fixed at lift-off would leave
+the next stance off-centre by half a stance's travel at the speed the body gained or lost while
+the foot was in the air). The body pose offset (height, roll, pitch) moves the body over the feet, not the feet; the
 pose limits hold for feet near their neutral points, so where a foot left far out by a fast walk
 cannot be reached with the body posed, the pose gives way as far and as long as that foot needs.
 
