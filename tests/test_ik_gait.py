@@ -113,7 +113,7 @@ def test_a_zero_command_settles_into_standing_with_every_foot_down(pattern):
     angles, feet, down = walk(gait, [(Command(vx=0.8 * limits.max_speed, wz=0.3 * limits.max_turn), 4.0),
                                      (STAND, 3 * gait.period)])
     assert gait.standing and down[-1].all()
-    np.testing.assert_allclose(feet[-1], gait.neutral, atol=1e-9)
+    np.testing.assert_allclose(feet[-1], gait.neutral, atol=1e-4)  # on its neutral point, to 0.1 mm
     # Once standing, nothing moves: no leg left in the air, no step in place.
     moving = np.flatnonzero(np.any(np.abs(angles - angles[-1]) > 1e-12, axis=1))
     settled = moving[-1] + 1

@@ -102,8 +102,11 @@ SWING_SPEED_SHARE = 0.9
 """The share of the robot's joint speed cap a swing may use; the rest is for the body's own
 motion (pose changes) and a foothold that moves with the command."""
 
-POSE_LEVELS = (0.0, 0.5, 1.0)
-"""Shares of the pose limits the walking limits are worked out at (CommandLimits.foot_speeds)."""
+POSE_LEVELS = (0.0, 1.0)
+"""Shares of the pose limits the walking limits are worked out at (CommandLimits.foot_speeds): the
+nominal pose and the limits. Between them CommandLimits interpolates, which errs on the safe side
+as the longest stance falls off toward the limits, not before (worked out at 0.5 as well, the
+tripod's forward limit was 0.161 m/s against 0.162 nominal and 0.033 at the limits)."""
 
 DIRECTIONS = 24
 """Directions of travel the limits are worked out for, evenly around from straight ahead."""
@@ -412,8 +415,11 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
     lower = np.array([joint.lower for joint in robot.joints]).reshape(-1, 3)
     upper = np.array([joint.upper for joint in robot.joints]).reshape(-1, 3)
     low, high = params.height
-    poses = [Command(height=h, roll=r, pitch=p) for h in (low, 0.0, high)
-             for r in (-params.max_tilt, 0.0, params.max_tilt) for p in (-params.max_tilt, 0.0, params.max_tilt)]
+    # The pose range's corners and the middles of its faces: reach is lost first at its edges.
+    tilt = params.max_tilt
+    poses = [Command(height=h, roll=r, pitch=p) for h in (low, high) for r in (-tilt, tilt) for p in (-tilt, tilt)]
+    poses += [Command(height=low), Command(height=high), Command(roll=-tilt), Command(roll=tilt),
+              Command(pitch=-tilt), Command(pitch=tilt)]
     swing_time = (1.0 - pattern.duty) * params.period
     directions = np.linspace(0.0, math.tau, DIRECTIONS, endpoint=False)
     along = np.stack([np.cos(directions), np.sin(directions)], axis=1)  # (k, 2)
@@ -449,8 +455,8 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
                         for pose in poses})
         legs = []
         for i in range(len(robot.legs)):
-            shortest, longest = np.zeros(DIRECTIONS), np.full(DIRECTIONS, 0.5)
-            for _ in range(12):  # to 0.1 mm
+            shortest, longest = np.zeros(DIRECTIONS), np.full(DIRECTIONS, 0.3)
+            for _ in range(9):  # to 0.6 mm
                 middle = 0.5 * (shortest + longest)
                 ok = fits(i, middle, corners)
                 shortest, longest = np.where(ok, middle, shortest), np.where(ok, longest, middle)
