@@ -54,6 +54,19 @@ def test_run_offers_every_pattern_the_ik_gait_knows():
     assert PATTERN_NAMES == tuple(PATTERNS)
 
 
+def test_a_ripple_walks_a_command_on_the_fake_robot_and_a_pattern_is_for_the_ik_gait_only(tmp_path):
+    report_path = tmp_path / "r.json"
+    result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--backend", "fake", "--pattern", "ripple",
+                             "--cmd", "0.03,0.01,0.1", "--duration", "1.5", "--report", str(report_path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(report_path.read_text())
+    assert report["ended"] == "completed" and report["torque_off"] and report["clamped_ticks"] == 0
+    result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--pattern", "wave"],
+                            capture_output=True, text=True, timeout=120)
+    assert_one_line_error(result, "--pattern applies to --gait ik only")
+
+
 def test_ik_run_on_the_fake_robot_walks_and_ends_with_torque_off(tmp_path):
     report_path = tmp_path / "r.json"
     # Run in-process in a child so we can also see which modules the run imported.
