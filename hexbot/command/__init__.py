@@ -86,15 +86,15 @@ class CommandLimits:
     A twist moves the foot at (x, y) over the ground at (vx - wz y, vy + wz x) relative to the
     body; how fast a leg can keep up depends on the direction (a middle leg stepping along its
     length folds its knee faster than one stepping across) and on the body's pose (a tilted
-    body brings some feet closer). So the walking part is bounded per pose level, per foot and
-    per direction of that motion: `foot_speeds[l][i][k]` is how fast foot i may go when the body
-    moves over it in direction k * 360 / K deg from straight ahead, at pose level l / (L - 1)
-    (0: the nominal pose, 1: a pose offset at its limit on some axis), interpolated between.
-    The pose part is bounded axis by axis.
+    body brings some feet closer). So the walking part is bounded per pose, per foot and per
+    direction of that motion: `foot_speeds[h][t][i][k]` is how fast foot i may go when the body
+    moves over it in direction k * 360 / K deg from straight ahead, with the body's height offset
+    at h / (H - 1) of its limit on its side and its tilt at t / (T - 1) of its limit (0: nominal,
+    1: at the limit), interpolated between. The pose part is bounded axis by axis.
     """
 
     feet: tuple[tuple[float, float], ...]  # (x, y) of each neutral foot, m, body frame
-    foot_speeds: tuple[tuple[tuple[float, ...], ...], ...]  # m/s per pose level, per foot, per direction
+    foot_speeds: tuple  # m/s, nested [height level][tilt level][foot][direction]
     height: tuple[float, float]  # m, the lowest and highest body offset
     tilt: float  # rad, the largest roll and the largest pitch
 
@@ -102,21 +102,18 @@ class CommandLimits:
     def uniform(cls, foot_speed: float, feet: Sequence[Sequence[float]], height: tuple[float, float],
                 tilt: float) -> CommandLimits:
         """The same foot speed in every direction and at every pose."""
-        return cls(neutral_xy(feet), ((tuple((float(foot_speed),) for _ in feet)),), height, tilt)
+        return cls(neutral_xy(feet), (((tuple((float(foot_speed),) for _ in feet)),),), height, tilt)
 
-    def pose_level(self, command: Command) -> float:
-        """How far the command's pose is toward its limits: 0 nominal, 1 at a limit on some axis."""
+    def pose_levels(self, command: Command) -> tuple[float, float]:
+        """How far the command's height offset and tilt are toward their limits: 0 nominal, 1 at it."""
         low, high = self.height
         height = command.height / high if command.height > 0 else (command.height / low if command.height < 0 else 0.0)
         tilt = max(abs(command.roll), abs(command.pitch)) / self.tilt if self.tilt > 0 else 0.0
-        return min(1.0, max(height, tilt))
+        return min(1.0, height), min(1.0, tilt)
 
     def load(self, command: Command) -> float:
         """How much of the walking limit the command's twist takes at its pose: 1 at the limit."""
-        levels = len(self.foot_speeds)
-        position = self.pose_level(command) * (levels - 1)
-        below = min(int(position), levels - 2) if levels > 1 else 0
-        share = position - below
+        corners = _bilinear(self.pose_levels(command), len(self.foot_speeds), len(self.foot_speeds[0]))
         worst = 0.0
         for i, (x, y) in enumerate(self.feet):
             ux, uy = command.vx - command.wz * y, command.vy + command.wz * x
@@ -124,9 +121,7 @@ class CommandLimits:
             if speed == 0.0:
                 continue
             direction = math.atan2(uy, ux)
-            limit = _around(self.foot_speeds[below][i], direction)
-            if levels > 1:
-                limit = (1.0 - share) * limit + share * _around(self.foot_speeds[below + 1][i], direction)
+            limit = sum(weight * _around(self.foot_speeds[h][t][i], direction) for (h, t), weight in corners)
             worst = max(worst, speed / limit) if limit > 0 else math.inf
         return worst
 
@@ -176,7 +171,7 @@ class CommandLimits:
         load = self.load(command)  # at the pose as held: a posed body walks slower
         if load > 1.0 + 1e-9:
             scaled = replace(command, vx=command.vx / load, vy=command.vy / load, wz=command.wz / load)
-            posed = " at this pose" if self.pose_level(command) else ""
+            posed = " at this pose" if any(self.pose_levels(command)) else ""
             changes.append((f"vx {command.vx:+.3f} m/s, vy {command.vy:+.3f} m/s, wz {command.wz:+.2f} rad/s is "
                             f"{load:.2f} times what the legs can follow{posed}",
                             f"scaled to vx {scaled.vx:+.3f} m/s, vy {scaled.vy:+.3f} m/s, wz {scaled.wz:+.2f} rad/s"))
@@ -187,8 +182,22 @@ class CommandLimits:
         """The limits in one line, for `hexbot drive` and the docs."""
         low, high = self.height
         return (f"forward up to {self.max_speed:.3f} m/s, sideways up to {self.max_sideways:.3f} m/s, turn up to "
-                f"{self.max_turn:.2f} rad/s on the spot (at the nominal pose; less with the body posed), height "
+                f"{self.max_turn:.2f} rad/s on the spot (less with the body tilted), height "
                 f"{1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch up to {math.degrees(self.tilt):.1f} deg")
+
+
+def _bilinear(levels: tuple[float, float], rows: int, columns: int) -> list[tuple[tuple[int, int], float]]:
+    """The table cells around a point of [0, 1]^2 on a rows x columns grid, with their weights."""
+    cells = []
+    for level, size in zip(levels, (rows, columns)):
+        if size == 1:
+            cells.append(((0, 1.0),))
+            continue
+        position = level * (size - 1)
+        below = min(int(position), size - 2)
+        share = position - below
+        cells.append(((below, 1.0 - share), (below + 1, share)))
+    return [((h, t), wh * wt) for h, wh in cells[0] for t, wt in cells[1] if wh * wt > 0.0]
 
 
 def _around(values: Sequence[float], angle: float) -> float:

@@ -103,10 +103,12 @@ SWING_SPEED_SHARE = 0.9
 motion (pose changes) and a foothold that moves with the command."""
 
 POSE_LEVELS = (0.0, 1.0)
-"""Shares of the pose limits the walking limits are worked out at (CommandLimits.foot_speeds): the
-nominal pose and the limits. Between them CommandLimits interpolates, which errs on the safe side
-as the longest stance falls off toward the limits, not before (worked out at 0.5 as well, the
-tripod's forward limit was 0.161 m/s against 0.162 nominal and 0.033 at the limits)."""
+"""Shares of the pose limits the walking limits are worked out at (CommandLimits.foot_speeds), for
+the height offset and the tilt apart: nominal, and at the limit. Between them CommandLimits
+interpolates, which errs on the safe side as the longest stance falls off toward the limits, not
+before (worked out at 0.5 as well, the tripod's forward limit was 0.161 m/s against 0.162 nominal
+and 0.033 at the limits). Height alone costs the tripod no speed (0.155 m/s at -5 and +20 mm);
+3 deg of tilt takes it to 0.099, and both together to 0.028."""
 
 DIRECTIONS = 24
 """Directions of travel the limits are worked out for, evenly around from straight ahead."""
@@ -449,10 +451,8 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
                               f"+-{math.degrees(params.max_tilt):.1f} deg) takes the foot of {robot.legs[i].name} out "
                               f"of reach in {robot.source}, with its lift; narrow it, or choose another foot_reach "
                               "or stance_height")
-    speeds = []
-    for level in POSE_LEVELS:
-        corners = list({Command(height=level * pose.height, roll=level * pose.roll, pitch=level * pose.pitch)
-                        for pose in poses})
+    def table(corners: list[Command]) -> tuple[tuple[float, ...], ...]:
+        """Per leg and direction, the fastest a foot may slide at every one of these poses."""
         legs = []
         for i in range(len(robot.legs)):
             shortest, longest = np.zeros(DIRECTIONS), np.full(DIRECTIONS, 0.3)
@@ -462,9 +462,12 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
                 shortest, longest = np.where(ok, middle, shortest), np.where(ok, longest, middle)
             # In the body's speed: a stance of D carries the body D / stride_gain.
             legs.append(tuple(float(v) for v in 0.9 * shortest / (pattern.duty * params.period * robot.stride_gain)))
-        speeds.append(tuple(legs))
-    return CommandLimits(feet=neutral_xy(neutral), foot_speeds=tuple(speeds), height=params.height,
-                         tilt=params.max_tilt)
+        return tuple(legs)
+
+    speeds = tuple(tuple(table(list({Command(height=h * pose.height, roll=t * pose.roll, pitch=t * pose.pitch)
+                                     for pose in poses}))
+                         for t in POSE_LEVELS) for h in POSE_LEVELS)
+    return CommandLimits(feet=neutral_xy(neutral), foot_speeds=speeds, height=params.height, tilt=params.max_tilt)
 
 
 
