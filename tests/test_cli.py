@@ -180,7 +180,10 @@ def test_a_second_ctrl_c_stops_at_once(tmp_path):
     finally:
         process.kill()
     assert process.returncode == 130
-    assert stderr.strip() == "hexbot: stopped at once; torque disabled"
+    # On a loaded machine the start may first warn that the servo reads are slow: warnings only.
+    *before, last = stderr.strip().splitlines()
+    assert last == "hexbot: stopped at once; torque disabled"
+    assert all(line.startswith("hexbot: warning: ") for line in before), stderr
 
 
 def test_scan_lists_the_emulated_servos():
