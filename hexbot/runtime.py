@@ -312,7 +312,7 @@ class Runtime:
         self.robot = robot
         self.gait = gait
         # Asked once a gait tick for the command in force; without one the gait walks its default.
-        self.commands = commands or Constant(gait.default_command)
+        self.commands = commands if commands is not None else Constant(gait.default_command)
         self.drive: Command | None = None  # the command the current tick follows
         self.hardware = hardware
         self.config = config

@@ -194,8 +194,8 @@ class IkGait:
     # --- the Gait protocol ------------------------------------------------------------------
 
     def start(self, command: Command) -> np.ndarray:
-        """Begin again: walking `command` at once from the start of a cycle (the first tripod
-        just down, the other about to lift), or standing on the neutral feet."""
+        """Begin again: walking `command` at once from the start of a cycle (for the tripod: the
+        first tripod just down, the other about to lift), or standing on the neutral feet."""
         command, _ = self.limits.clip(command)
         self._target = self._now = command
         self._cycle = 0.0  # where in the cycle the legs are, [0, 1)
