@@ -407,7 +407,8 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
     neutral stance, lifted feet included, must be in reach at every corner of them. The walking
     limit is, for every leg and every direction the body may move in at that foot (24 of them),
     the longest stance D the leg can make: every point of STANCE_RANGE * D along that direction
-    in reach on the ground and within the joint limits at every pose corner, the swing back over
+    in reach on the ground and within the joint limits at the poses of the edges of the pose range
+    (`poses` below; for the height offset and the tilt apart, POSE_LEVELS), the swing back over
     that range, lifted by step_height, in reach too, and its joint speeds (a swing takes
     (1 - duty) * period) within SWING_SPEED_SHARE of the robot's cap. 90 % of it is the limit (a
     turning foot's stance is an arc, not a chord); a foot may then slide at D / (duty * period).
@@ -417,11 +418,17 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
     lower = np.array([joint.lower for joint in robot.joints]).reshape(-1, 3)
     upper = np.array([joint.upper for joint in robot.joints]).reshape(-1, 3)
     low, high = params.height
-    # The pose range's corners and the middles of its faces: reach is lost first at its edges.
-    tilt = params.max_tilt
-    poses = [Command(height=h, roll=r, pitch=p) for h in (low, high) for r in (-tilt, tilt) for p in (-tilt, tilt)]
-    poses += [Command(height=low), Command(height=high), Command(roll=-tilt), Command(roll=tilt),
-              Command(pitch=-tilt), Command(pitch=tilt)]
+
+    def poses(height_level: float, tilt_level: float) -> list[Command]:
+        """The poses at these shares of the height and tilt limits: the height at either limit
+        times its share, the tilt (the larger of roll and pitch) on the edge of its square, at
+        the corners and the middles of the sides, where reach is lost first."""
+        heights = {height_level * low, height_level * high}
+        t = tilt_level * params.max_tilt
+        tilts = {(r, p) for r in (-t, 0.0, t) for p in (-t, 0.0, t) if max(abs(r), abs(p)) == t}
+        return [Command(height=h, roll=r, pitch=p) for h in heights for r, p in tilts]
+
+    every = [pose for h in POSE_LEVELS for t in POSE_LEVELS for pose in poses(h, t)]
     swing_time = (1.0 - pattern.duty) * params.period
     directions = np.linspace(0.0, math.tau, DIRECTIONS, endpoint=False)
     along = np.stack([np.cos(directions), np.sin(directions)], axis=1)  # (k, 2)
@@ -446,7 +453,7 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
         return ok
 
     for i in range(len(robot.legs)):
-        if not fits(i, np.zeros(DIRECTIONS), poses).all():
+        if not fits(i, np.zeros(DIRECTIONS), every).all():
             raise HexbotError(f"ik gait: the body pose range (height {1e3 * low:+.0f} to {1e3 * high:+.0f} mm, tilt "
                               f"+-{math.degrees(params.max_tilt):.1f} deg) takes the foot of {robot.legs[i].name} out "
                               f"of reach in {robot.source}, with its lift; narrow it, or choose another foot_reach "
@@ -464,9 +471,7 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
             legs.append(tuple(float(v) for v in 0.9 * shortest / (pattern.duty * params.period * robot.stride_gain)))
         return tuple(legs)
 
-    speeds = tuple(tuple(table(list({Command(height=h * pose.height, roll=t * pose.roll, pitch=t * pose.pitch)
-                                     for pose in poses}))
-                         for t in POSE_LEVELS) for h in POSE_LEVELS)
+    speeds = tuple(tuple(table(poses(h, t)) for t in POSE_LEVELS) for h in POSE_LEVELS)
     return CommandLimits(feet=neutral_xy(neutral), foot_speeds=speeds, height=params.height, tilt=params.max_tilt)
 
 
