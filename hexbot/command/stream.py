@@ -11,7 +11,7 @@ message gets one reply line on the channel it came from:
 
 A message that is not one (not UTF-8 JSON, not an object, an unknown or repeated key, a value
 that is not a finite number, a line over MAX_LINE bytes) or that asks for more than the gait can
-follow (`CommandLimits.clip` would change it) is refused with the reason and changes nothing: a
+follow (`CommandLimits.beyond` names what) is refused with the reason and changes nothing: a
 program that drives the robot must know what it drives, so nothing it sends is quietly altered.
 Blank lines are not messages and get no reply.
 
