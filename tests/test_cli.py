@@ -61,7 +61,10 @@ def test_a_ripple_walks_a_command_on_the_fake_robot_and_a_pattern_is_for_the_ik_
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     report = json.loads(report_path.read_text())
-    assert report["ended"] == "completed" and report["torque_off"] and report["clamped_ticks"] == 0
+    # (Not clamped_ticks == 0: on a loaded machine a missed deadline makes the gait step two ticks'
+    # worth, which the speed cap then spreads, as it should. tests/test_steering.py holds the gait
+    # to the cap on a clock that misses nothing.)
+    assert report["ended"] == "completed" and report["torque_off"] and report["ticks"] > 0
     result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--pattern", "wave"],
                             capture_output=True, text=True, timeout=120)
     assert_one_line_error(result, "--pattern applies to --gait ik only")
