@@ -144,11 +144,10 @@ def test_a_command_from_standing_starts_walking_without_a_jolt(pattern):
     command = Command(vx=gait.limits.max_speed)
     dt = 0.02
     angles, feet, down = walk(gait, [(STAND, 0.5), (command, 2 * gait.period)], dt)
-    # The body speeds up at the gait's acceleration: the stance feet's speed grows by at most
-    # one stance's worth of the limit per stance, from zero.
-    speeds = [np.linalg.norm(feet[k + 1, i, :2] - feet[k, i, :2]) / dt
-              for k in range(len(feet) - 1) for i in np.flatnonzero(down[k] & down[k + 1])]
-    assert speeds[0] < 1e-3
+    # Standing, nothing moves; then the body speeds up at the gait's acceleration: the stance
+    # feet's speed grows by at most one stance's worth of the limit per stance, from zero.
+    assert np.all(feet[:26] == feet[0]) and down[:26].all()
+    assert np.any(feet[-1] != feet[0])  # and it does walk
     first = [np.linalg.norm(feet[k + 1, 0, :2] - feet[k, 0, :2]) / dt for k in range(25, 30) if down[k, 0] and down[k + 1, 0]]
     assert all(s <= ROBOT.stride_gain * command.vx * (k + 1) * dt / gait.stance_time + 1e-9 for k, s in enumerate(first))
     assert np.abs(np.diff(angles, axis=0)).max() / dt <= ROBOT.max_joint_speed

@@ -12,6 +12,7 @@ import numpy as np
 from fake_hardware import FakeClock, FakeHardware
 from fuzzing import random_line
 from hexbot.command import STAND, Command
+from hexbot.command.sources import Script, ScriptStep
 from hexbot.command.stream import Lines, StreamSource
 from hexbot.gaits.ik import IkGait
 from hexbot.kinematics import rest_pose
@@ -21,36 +22,30 @@ from hexbot.runtime import Runtime, RuntimeConfig
 ROBOT = load_robot()
 
 
-class Timeline:
-    """Commands held one after the other (s since the walk began), then standing."""
-
-    def __init__(self, *steps):
-        self.steps = steps
-
-    def command(self, t: float) -> Command:
-        end = 0.0
-        for command, seconds in self.steps:
-            end += seconds
-            if t < end:
-                return command
-        return STAND
-
-
-def steered_run(gait, commands, duration):
-    clock = FakeClock()
+def steered_run(gait, commands, duration, clock=None, on_tick=None):
+    """A run of `gait` under `commands` on the in-process hardware and clock (which misses no
+    deadline); the report, the hardware (its goals), and the gait phase's ticks that sent goals."""
+    clock = clock or FakeClock()
     hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
     ticks = []
+
+    def heard(record):
+        ticks.append(record)
+        if on_tick is not None:
+            on_tick(record)
+
     runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
-                      on_tick=ticks.append, commands=commands)
+                      on_tick=heard, commands=commands)
     report = runtime.run(duration)
-    return report, hardware, [t for t in ticks if t.phase == "gait" and t.command is not None], clock
+    return report, hardware, [t for t in ticks if t.phase == "gait" and t.command is not None]
 
 
 def test_full_forward_to_full_reverse_never_outruns_the_speed_cap():
     gait = IkGait(ROBOT)
     full = gait.limits.max_speed
-    report, hardware, ticks, _ = steered_run(
-        gait, Timeline((Command(vx=full), 2.0), (Command(vx=-full), 2.0), (Command(vx=full), 2.0)), 6.0)
+    report, hardware, ticks = steered_run(
+        gait, Script((ScriptStep(Command(vx=full), 2.0), ScriptStep(Command(vx=-full), 2.0),
+                      ScriptStep(Command(vx=full), 2.0))), 6.0)
     assert report.ended == "completed" and report.torque_off
     goals = hardware.goals()
     step = np.abs(np.diff(goals, axis=0)).max()
@@ -63,8 +58,8 @@ def test_full_forward_to_full_reverse_never_outruns_the_speed_cap():
 
 def test_a_silent_source_leaves_the_robot_standing_within_its_timeout_and_the_settle_time():
     gait = IkGait(ROBOT)
-    clock_box = {}
-    source = StreamSource(gait.limits, "a test channel", timeout=0.5, clock=lambda: clock_box["clock"].now())
+    clock = FakeClock()
+    source = StreamSource(gait.limits, "a test channel", timeout=0.5, clock=clock.now)
     asked = []
 
     class Feeding:
@@ -77,21 +72,13 @@ def test_a_silent_source_leaves_the_robot_standing_within_its_timeout_and_the_se
                 source.handle(b'{"vx": 0.12, "wz": 0.2}')
             return source.command(t)
 
-    clock = FakeClock()
-    clock_box["clock"] = clock
-    hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
-    ticks = []
     standing_at = []
 
     def watch(record):
-        ticks.append(record)
         if record.phase == "gait" and record.command is not None and gait.standing and not standing_at:
             standing_at.append(record.time)
 
-    runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
-                      on_tick=watch, commands=Feeding())
-    report = runtime.run(5.0)
-    walk = [t for t in ticks if t.phase == "gait" and t.command is not None]
+    report, _, walk = steered_run(gait, Feeding(), 5.0, clock, watch)
     began = walk[0].time
     assert walk[1].drive == Command(vx=0.12, wz=0.2)  # it walked
     silent_from = next(t.time for t in walk if t.drive == STAND)
@@ -125,10 +112,7 @@ def test_a_fuzzed_stream_never_moves_a_goal_beyond_the_limits_nor_stops_the_loop
                     source.handle(piece)
             return source.command(t)
 
-    hardware = FakeHardware(ROBOT, clock, start=rest_pose(ROBOT))
-    runtime = Runtime(ROBOT, gait, hardware, RuntimeConfig(), clock=clock, rest_pose=rest_pose(ROBOT),
-                      commands=Fuzzing())
-    report = runtime.run(20.0)
+    report, hardware, _ = steered_run(gait, Fuzzing(), 20.0, clock)
     print(f"loop fuzz: {len(sent)} messages tried, {source.accepted} accepted, {source.refused} refused")
     assert len(sent) > 2500 and source.accepted > 100 and source.refused > 1500
     assert report.ended == "completed" and report.ticks == 1000 and report.torque_off

@@ -41,15 +41,16 @@ class Case:
     name: str
     steps: tuple[tuple[Command, float], ...]  # (command, seconds)
     measure: str  # "speed", "turn", "arc" or "sequence"
+    wanted: float = 0.0  # what the walk should measure: m/s, rad/s, or the arc's radius in m (none for a sequence)
 
 
 CASES = (
-    Case("forward 0.05 m/s", ((Command(vx=0.05), 10.0),), "speed"),
-    Case("forward 0.10 m/s", ((Command(vx=0.10), 10.0),), "speed"),
-    Case("forward 0.15 m/s", ((Command(vx=0.15), 10.0),), "speed"),
-    Case("sideways 0.05 m/s", ((Command(vy=0.05), 10.0),), "speed"),
-    Case("turn 0.3 rad/s", ((Command(wz=0.3), 10.0),), "turn"),
-    Case("arc 0.10 m/s, 0.3 rad/s", ((Command(vx=0.10, wz=0.3), 6.0),), "arc"),
+    Case("forward 0.05 m/s", ((Command(vx=0.05), 10.0),), "speed", 0.05),
+    Case("forward 0.10 m/s", ((Command(vx=0.10), 10.0),), "speed", 0.10),
+    Case("forward 0.15 m/s", ((Command(vx=0.15), 10.0),), "speed", 0.15),
+    Case("sideways 0.05 m/s", ((Command(vy=0.05), 10.0),), "speed", 0.05),
+    Case("turn 0.3 rad/s", ((Command(wz=0.3), 10.0),), "turn", 0.3),
+    Case("arc 0.10 m/s, 0.3 rad/s", ((Command(vx=0.10, wz=0.3), 6.0),), "arc", 0.10 / 0.3),
     Case("sequence", ((STAND, 2.0), (Command(vx=0.10), 4.0), (Command(wz=0.3), 4.0), (Command(vy=0.05), 4.0),
                       (STAND, 3.0)), "sequence"),
 )
@@ -92,7 +93,8 @@ def measure(case: Case, args) -> dict:
     rows = read_truth_rows(video.with_name(video.name + ".sim") / "truth.csv")
     start, end = _walk_window(outcome)
     truth = np.array([(r.t - start, r.x, r.y, r.z, r.roll, r.pitch, r.yaw) for r in rows if start <= r.t <= end])
-    result = {"case": case.name, "measure": case.measure, "command": [c.line() for c, _ in case.steps],
+    result = {"case": case.name, "measure": case.measure, "wanted": case.wanted,
+              "command": [c.line() for c, _ in case.steps],
               "ended": outcome.report.ended, "falls": outcome.summary["sim"]["truth"]["falls"]}
     if case.measure == "sequence":
         result.update(_transitions(truth, case.steps))
@@ -169,7 +171,8 @@ def table(results: list[dict]) -> str:
                          f"< 10 mm, tilt < 5 deg | worst drop {r['drop_mm']:.1f} mm, worst tilt {r['tilt_deg']:.1f} deg "
                          f"| - |")
             continue
-        wanted, key, unit = _wanted(r)
+        wanted = r["wanted"]
+        key, unit = {"speed": ("speed", "m/s"), "turn": ("turn", "rad/s"), "arc": ("radius", "m")}[r["measure"]]
         cells = []
         for source in ("truth", "camera"):
             if source not in r:
@@ -179,24 +182,6 @@ def table(results: list[dict]) -> str:
             cells.append(f"{value:.3f} {unit} ({100 * (value - wanted) / wanted:+.1f} %)")
         lines.append(f"| {r['case']} | {wanted:.3f} {unit} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
-
-
-def _wanted(result: dict) -> tuple[float, str, str]:
-    name = result["case"]
-    numbers = [float(word) for word in name.replace(",", " ").split() if _is_number(word)]
-    if result["measure"] == "speed":
-        return numbers[0], "speed", "m/s"
-    if result["measure"] == "turn":
-        return numbers[0], "turn", "rad/s"
-    return numbers[0] / numbers[1], "radius", "m"
-
-
-def _is_number(word: str) -> bool:
-    try:
-        float(word)
-        return True
-    except ValueError:
-        return False
 
 
 if __name__ == "__main__":

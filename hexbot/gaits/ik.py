@@ -196,6 +196,7 @@ class IkGait:
     def start(self, command: Command) -> np.ndarray:
         """Begin again: walking `command` at once from the start of a cycle (for the tripod: the
         first tripod just down, the other about to lift), or standing on the neutral feet."""
+        self._given = command
         command, _ = self.limits.clip(command)
         self._target = self._now = command
         self._cycle = 0.0  # where in the cycle the legs are, [0, 1)
@@ -218,7 +219,8 @@ class IkGait:
 
     def step(self, dt: float, command: Command) -> np.ndarray:
         """Advance `dt` s under `command` (clipped to the limits); the joint angles then."""
-        self._target, _ = self.limits.clip(command)
+        if command != self._given:  # a source repeats its command tick after tick: clip it once
+            self._given, (self._target, _) = command, self.limits.clip(command)
         self._now = self._approach(self._now, self._target, dt)
         if self._standing:
             if not (self._now.walking or self._target.walking):
