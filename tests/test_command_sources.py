@@ -11,6 +11,7 @@ import stat
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from fuzzing import KEYS, random_line
@@ -393,6 +394,7 @@ def test_run_refuses_a_bad_script_or_command_before_anything_starts(tmp_path):
     assert_one_line_error(hexbot("run", "--listen", str(tmp_path / "no" / "s.sock")), "no such directory")
 
 
-def test_run_refuses_a_command_for_the_cpg_gait():
-    assert_one_line_error(hexbot("run", "--gait", "cpg", "--cmd", "0.1,0,0"),
-                          "--cmd: the CPG gait walks its learned gait and takes no command yet")
+def test_run_refuses_a_command_for_a_cpg_model_that_takes_none():
+    old = Path(__file__).with_name("data") / "cpg_v2.pt"  # the model shipped before steering
+    assert_one_line_error(hexbot("run", "--gait", "cpg", "--model", str(old), "--cmd", "0.1,0,0"),
+                          "--cmd: this CPG model takes no command")

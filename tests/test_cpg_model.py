@@ -4,28 +4,43 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from hexbot.command import STAND, Command
+from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
-from hexbot.gaits.cpg_model import CpgPolicy, CpgGait, export_cpg, load_cpg
+from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
+from hexbot.gaits.cpg_model import CpgPolicy, CpgGait, Version2, export_cpg, load_cpg
+from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 
 ROBOT = load_robot()
 LOWER = np.linspace(-1.0, 0.0, 18)
 UPPER = LOWER + 0.5
+LIMITS = IkGait(ROBOT).limits.nominal()
+SCALE = (LIMITS.max_speed, LIMITS.max_sideways, LIMITS.max_turn)
+VERSION_2 = Path(__file__).with_name("data") / "cpg_v2.pt"  # the model hexbot shipped before steering
+WALK = torch.tensor([[0.1, -0.05, 0.2]])
 
 
-def policy(joint_names=ROBOT.joint_names, units=18, warmup=470):
+def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
     net = random_init(1, units, torch.Generator().manual_seed(3), n_out=len(joint_names),
                       target_omega=TARGET_OMEGA)
-    return CpgPolicy(net.freeze(0), list(joint_names), LOWER[:len(joint_names)], UPPER[:len(joint_names)],
-                     period=0.94, warmup_steps=warmup, training_report={"note": "random, untrained"})
+    if steerable:
+        pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
+        with torch.no_grad():
+            pathway.tonic_gain.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))
+            pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
+        step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
+    else:
+        step, command = SteerableStep.fixed(net), {}
+    return CpgPolicy(step, list(joint_names), LOWER[:len(joint_names)], UPPER[:len(joint_names)],
+                     period=0.94, warmup_steps=warmup, training_report={"note": "random, untrained"}, **command)
 
 
 @pytest.fixture(scope="module")
@@ -37,27 +52,29 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 2
+    assert model.format == "hexbot-cpg" and model.version == 3
     assert list(model.joint_names) == list(ROBOT.joint_names)
+    assert list(model.command_axes) == ["vx", "vy", "wz"]
+    assert CommandLimits.from_json(model.command_limits) == LIMITS
     assert model.steps_per_second == pytest.approx(500.0)  # 470 steps per 0.94 s period
     state = model.initial_state()
-    assert state.shape == (1, 72)
-    next_state, angles = model(state)
-    assert next_state.shape == (1, 72) and angles.shape == (1, 18)
+    assert state.shape == (1, 76)  # 18 units of 4 variables, the drive (3) and the gate
+    next_state, angles = model(state, WALK)
+    assert next_state.shape == (1, 76) and angles.shape == (1, 18)
     assert "random, untrained" in model.training_report
     with torch.no_grad():  # one call of ten steps (a 50 Hz tick) = ten calls of one, bit for bit
-        tick_state, tick_angles = model(state, 10)
+        tick_state, tick_angles = model(state, WALK, 10)
         for _ in range(10):
-            state, angles = model(state)
+            state, angles = model(state, WALK)
     assert torch.equal(tick_state, state) and torch.equal(tick_angles, angles)
 
 
-def test_angles_undo_the_normalization(model_file):
+def test_angles_undo_the_normalization_and_the_command_scale(model_file):
     model = load_cpg(model_file, ROBOT)
     original = policy()
     state = original.initial_state()
-    _, y = original.step(state)
-    _, angles = model(state)
+    _, y = original.step(state, WALK / torch.tensor([SCALE]), 600)
+    _, angles = model(state, WALK, 600)
     np.testing.assert_allclose(angles[0].numpy(), LOWER + y[0].detach().numpy() * (UPPER - LOWER), rtol=1e-6)
 
 
@@ -67,16 +84,17 @@ def test_a_fresh_process_gives_bit_identical_outputs(model_file, tmp_path):
     outputs = []
     with torch.no_grad():
         for _ in range(1000):
-            state, angles = model(state)
+            state, angles = model(state, WALK)
             outputs.append(angles)
     here = torch.cat(outputs).numpy()
     out = tmp_path / "angles.npy"
     code = (
         "import sys, numpy as np, torch\n"
         "m = torch.jit.load(sys.argv[1]); s = m.initial_state(); a = []\n"
+        "c = torch.tensor([[0.1, -0.05, 0.2]])\n"
         "with torch.no_grad():\n"
         "    for _ in range(1000):\n"
-        "        s, y = m(s); a.append(y)\n"
+        "        s, y = m(s, c); a.append(y)\n"
         "np.save(sys.argv[2], torch.cat(a).numpy())\n"
     )
     subprocess.run([sys.executable, "-c", code, str(model_file), str(out)], check=True, timeout=120)
@@ -115,22 +133,66 @@ def test_a_missing_file_is_refused(tmp_path):
         make_gait("cpg", ROBOT, model=tmp_path / "absent.pt")
 
 
-def test_the_gait_steps_the_model_in_real_time(model_file):
+def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_limits(model_file):
     model = load_cpg(model_file, ROBOT)
     gait = CpgGait(model, ROBOT, Command(vx=0.17))
-    # Reference: the warm-up, then one Euler step per 2 ms of gait time.
+    assert gait.limits == LIMITS
+    assert gait.default_command == LIMITS.clip(Command(vx=0.17))[0]  # beyond the range: clipped
+    default = torch.tensor([[gait.default_command.vx, 0.0, 0.0]])
+    # Reference: the warm-up at the default command, then one Euler step per 2 ms of gait time.
     state = model.initial_state()
     with torch.no_grad():
         for _ in range(470):
-            state, angles = model(state)
-        np.testing.assert_array_equal(gait.start(STAND), angles[0].double().numpy())
-        np.testing.assert_array_equal(gait.step(0.0, STAND), angles[0].double().numpy())  # no time passes
+            state, angles = model(state, default)
+        np.testing.assert_array_equal(gait.start(gait.default_command), angles[0].double().numpy())
+        np.testing.assert_array_equal(gait.step(0.0, gait.default_command), angles[0].double().numpy())
+        turn = Command(vx=0.05, wz=0.3, height=0.01)  # the pose is held at the nominal one
         for _ in range(10):  # one 50 Hz tick
-            state, angles = model(state)
-    # The command is not followed: the network walks what it learned.
-    np.testing.assert_array_equal(gait.step(0.02, Command(vx=-0.1, wz=0.3)), angles[0].double().numpy())
-    assert gait.limits is None
+            state, angles = model(state, torch.tensor([[0.05, 0.0, 0.3]]))
+        np.testing.assert_array_equal(gait.step(0.02, turn), angles[0].double().numpy())
+        far = Command(vx=-1.0)  # beyond the limits: scaled down to them
+        clipped = LIMITS.clip(far)[0]
+        for _ in range(10):
+            state, angles = model(state, torch.tensor([[clipped.vx, 0.0, 0.0]]))
+        np.testing.assert_array_equal(gait.step(0.02, far), angles[0].double().numpy())
     assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94)
+
+
+def test_a_stop_command_settles_the_robot_on_the_standing_pose_with_the_network_running(model_file):
+    model = load_cpg(model_file, ROBOT)
+    gait = CpgGait(model, ROBOT, Command(vx=0.1))
+    stand = LOWER + 0.5 * (UPPER - LOWER)  # the policy's standing pose, 0.5 on every joint
+    walking = [gait.step(0.02, Command(vx=0.1)) for _ in range(50)]
+    assert np.ptp(walking, axis=0).max() > 0.01
+    poses = [gait.step(0.02, STAND) for _ in range(100)]  # 2 s: the drive and the gate run down
+    np.testing.assert_allclose(poses[-1], stand, rtol=0, atol=1e-6)
+    state = gait._state[0]
+    assert float(state[-1]) == 0.0 and np.ptp([p for p in poses[-10:]], axis=0).max() < 1e-6
+
+
+def test_a_version_2_file_still_loads_and_walks_the_gait_it_learned():
+    model = load_cpg(VERSION_2, ROBOT)
+    assert isinstance(model, Version2) and model.version == 2
+    raw = torch.jit.load(str(VERSION_2))
+    gait = CpgGait(model, ROBOT, Command(vx=0.15))
+    assert gait.limits is None
+    state = raw.initial_state()
+    with torch.no_grad():
+        state, angles = raw(state, 470 * 5)  # its warm-up
+        np.testing.assert_array_equal(gait.start(Command(vy=0.1)), angles[0].double().numpy())
+        state, angles = raw(state, 10)
+    np.testing.assert_array_equal(gait.step(0.02, Command(vx=-0.1, wz=0.3)), angles[0].double().numpy())
+
+
+def test_a_model_that_takes_no_command_walks_its_gait_whatever_it_is_given(tmp_path):
+    path = tmp_path / "fixed.pt"
+    export_cpg(policy(steerable=False), path)
+    model = load_cpg(path, ROBOT)
+    assert model.command_limits == ""
+    one, two = CpgGait(model, ROBOT, Command(vx=0.15)), CpgGait(model, ROBOT, Command(vx=0.15))
+    assert one.limits is None
+    for _ in range(20):
+        np.testing.assert_array_equal(one.step(0.02, STAND), two.step(0.02, Command(vx=-0.1, wz=0.5)))
 
 
 def test_hexbot_run_drives_the_fake_robot_with_a_cpg_model(model_file, tmp_path):

@@ -1,6 +1,7 @@
 """The steering table: does the simulated robot walk what it is commanded?
 
-Runs the IK gait on the simulated robot (`hexbot run --backend sim --fast --video`) under
+Runs a gait (the IK gait, or with --gait cpg the steerable CPG) on the simulated robot (`hexbot run
+--backend sim --fast --video`) under
 commands: forward at 0.05, 0.10 and 0.15 m/s, sideways at 0.05 m/s, turning on the spot at
 0.3 rad/s, an arc of 0.10 m/s and 0.3 rad/s, and a scripted sequence (stand, forward, turn,
 sideways, stop). Each walk is measured twice: by the camera tracker on the rendered video (as
@@ -10,6 +11,7 @@ body settling onto the gait); the sequence is judged at every change of command:
 trunk dropped below its height just before the change, and how far it tipped from level.
 
     python tools/steering.py --out /tmp/steering        # prints the table, writes steering.json
+    python tools/steering.py --gait cpg --out /tmp/steering-cpg [--model FILE.pt]
 
 Prints a markdown table (docs/simulation.md, "Steering", holds one); takes a few minutes.
 """
@@ -60,6 +62,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("steering"), help="folder for the videos and the JSON")
     parser.add_argument("--seed", type=int, default=0, help="the simulated world's draw (default 0, nominal)")
+    parser.add_argument("--gait", default="ik", choices=("ik", "cpg"), help="the gait to steer (default ik)")
+    parser.add_argument("--model", type=Path, help="--gait cpg: the CPG file (default: the shipped model)")
     parser.add_argument("--pattern", default="tripod", help="the IK gait's pattern (default tripod)")
     parser.add_argument("--only", help="run only the cases whose name contains this")
     args = parser.parse_args()
@@ -87,13 +91,13 @@ def measure(case: Case, args) -> dict:
     video = args.out / f"{slug}.mp4"
     duration = sum(seconds for _, seconds in case.steps)
     source = Script(tuple(ScriptStep(command, seconds) for command, seconds in case.steps), case.name)
-    spec = RunSpec(backend="sim", fast=True, duration=duration, video=video, seed=args.seed,
-                   pattern=args.pattern)
+    spec = RunSpec(gait=args.gait, model=args.model, backend="sim", fast=True, duration=duration, video=video,
+                   seed=args.seed, pattern=args.pattern if args.gait == "ik" else None)
     outcome = run(spec, warn=lambda line: print(f"warning: {line}", file=sys.stderr), commands=lambda gait: source)
     rows = read_truth_rows(video.with_name(video.name + ".sim") / "truth.csv")
     start, end = _walk_window(outcome)
     truth = np.array([(r.t - start, r.x, r.y, r.z, r.roll, r.pitch, r.yaw) for r in rows if start <= r.t <= end])
-    result = {"case": case.name, "measure": case.measure, "wanted": case.wanted,
+    result = {"case": case.name, "gait": args.gait, "measure": case.measure, "wanted": case.wanted,
               "command": [c.line() for c, _ in case.steps],
               "ended": outcome.report.ended, "falls": outcome.summary["sim"]["truth"]["falls"]}
     if case.measure == "sequence":

@@ -173,7 +173,8 @@ def gait_limits(gait, option: str):
     from hexbot.errors import HexbotError
 
     if gait.limits is None:
-        raise HexbotError(f"{option}: the CPG gait walks its learned gait and takes no command yet; use --gait ik")
+        raise HexbotError(f"{option}: this CPG model takes no command (it was trained without 'hexbot train --grid', "
+                          "or is a version 2 file); use the shipped model, a steerable one, or --gait ik")
     return gait.limits
 
 

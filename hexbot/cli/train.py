@@ -17,14 +17,21 @@ def register(commands) -> None:
                                  "each joint to [0, 1], smooth with a Gaussian, downsample by 3, and save "
                                  "them with the per-joint ranges (an .npz file).")
     record.add_argument("--out", type=Path, required=True, help="dataset file to write (.npz)")
+    record.add_argument("--grid", action="store_true",
+                        help="record the gait at a grid of commands and the transitions between them instead, "
+                        "the steerable CPG's training set for 'hexbot train --grid' (about 2 minutes)")
     add_robot(record)
     record.set_defaults(handler=cmd_record_ik)
 
     train = commands.add_parser("train", help="learn a CPG from an IK dataset and export it (TorchScript)",
                                 description="Train the CPG in three inductive phases (one unit, six legs, "
-                                "the whole robot) to imitate the IK gait, write the model and its training "
+                                "the whole robot) to imitate the IK gait, and with --grid a fourth (the command, "
+                                "through the tonic inputs and the readout), write the model and its training "
                                 "report (.json next to it), and, if asked, figures.")
     train.add_argument("--dataset", type=Path, required=True, help="IK dataset from 'hexbot record-ik' (.npz)")
+    train.add_argument("--grid", type=Path, help="command grid from 'hexbot record-ik --grid' (.npz): also learn "
+                       "to follow commands (phase d), so the model can be steered; without it the model walks "
+                       "the one gait of --dataset")
     train.add_argument("--out", type=Path, required=True, help="CPG model file to write (.pt)")
     train.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     train.add_argument("--figures", type=Path, help="directory for the figures (PNG; needs matplotlib)")
@@ -37,6 +44,15 @@ def cmd_record_ik(args) -> int:
     from hexbot.robot import load_robot
 
     check_parent("--out", args.out)
+    if args.grid:
+        from hexbot.gaits.ik_grid import record_grid
+
+        grid = record_grid(load_robot(args.robot))
+        grid.save(args.out)
+        print(f"{args.out}: {int(grid.trained.sum())} commands to train on, {int(grid.held_out.sum())} held out, "
+              f"{grid.signals.shape[1]} samples each, and a walk through them of {len(grid.transition_signals)} "
+              f"samples; {grid.limits.line().split(', height')[0]}")
+        return EXIT_OK
     dataset = record_ik(load_robot(args.robot))
     dataset.save(args.out)
     print(f"{args.out}: {dataset.signals.shape[0]} samples of {dataset.signals.shape[1]} joints, "
@@ -45,7 +61,8 @@ def cmd_record_ik(args) -> int:
 
 
 def cmd_train(args) -> int:
-    """`hexbot train`: train phases (a)-(c), write the model, its report and, if asked, the figures."""
+    """`hexbot train`: train phases (a)-(c) (and (d) with --grid), write the model, its report and,
+    if asked, the figures (of the body at the dataset's command)."""
     from hexbot.errors import HexbotError
     from hexbot.gaits.cpg_eval import PeriodicTarget, free_run, write_figures
     from hexbot.gaits.cpg_training.export import export_model
@@ -58,9 +75,14 @@ def cmd_train(args) -> int:
     if args.figures is not None and not Path(args.figures).is_dir():
         raise HexbotError(f"--figures {args.figures}: no such directory")
     dataset = IkDataset.load(args.dataset)
+    grid = None
+    if args.grid is not None:
+        from hexbot.gaits.ik_grid import CommandGrid
+
+        grid = CommandGrid.load(args.grid)
     config = TrainConfig()
-    body, report = train(dataset, args.seed, config, progress=not args.quiet)
-    export_model(body, dataset, report, out, config)
+    body, pathway, report = train(dataset, args.seed, config, progress=not args.quiet, grid=grid)
+    export_model(body, dataset, report, out, config, pathway, grid)
     out.with_suffix(".json").write_text(json.dumps(report.to_dict(), indent=1) + "\n")
     if args.figures is not None:
         run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1])

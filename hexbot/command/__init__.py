@@ -16,6 +16,7 @@ the nose (right-handed rotations about x and y).
 
 from __future__ import annotations
 
+import json
 import math
 import numbers
 from dataclasses import dataclass, fields, replace
@@ -103,6 +104,29 @@ class CommandLimits:
                 tilt: float) -> CommandLimits:
         """The same foot speed in every direction and at every pose."""
         return cls(neutral_xy(feet), (((tuple((float(foot_speed),) for _ in feet)),),), height, tilt)
+
+    def nominal(self) -> CommandLimits:
+        """These walking limits at the nominal pose only, with no pose range: what a gait that
+        walks at its own pose alone can follow (the steerable CPG)."""
+        return CommandLimits(self.feet, ((self.foot_speeds[0][0],),), (0.0, 0.0), 0.0)
+
+    def to_json(self) -> str:
+        return json.dumps({"feet": self.feet, "foot_speeds": self.foot_speeds, "height": self.height,
+                           "tilt": self.tilt})
+
+    @classmethod
+    def from_json(cls, text: str) -> CommandLimits:
+        """The limits to_json wrote; ValueError (or KeyError, TypeError) if the text is not such."""
+        data = json.loads(text)
+
+        def frozen(x):
+            return tuple(frozen(item) for item in x) if isinstance(x, list) else float(x)
+
+        limits = cls(frozen(data["feet"]), frozen(data["foot_speeds"]), frozen(data["height"]), float(data["tilt"]))
+        if not (len(limits.feet) and all(len(speeds) == len(limits.feet)
+                                         for table in limits.foot_speeds for speeds in table)):
+            raise ValueError("the foot speed tables do not match the feet")
+        return limits
 
     def pose_levels(self, command: Command) -> tuple[float, float]:
         """How far the command's height offset and tilt are toward their limits: 0 nominal, 1 at it."""

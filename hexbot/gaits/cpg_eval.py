@@ -67,6 +67,15 @@ class PeriodicTarget:
         return cls(table / counts[:, None])
 
     @classmethod
+    def from_signals_batch(cls, signals: np.ndarray, steps_per_sample: int = STEPS_PER_SAMPLE) -> "PeriodicTarget":
+        """One target per recording of (B, samples, J) (e.g. one per command), each folded as above."""
+        return cls(torch.cat([cls.from_signals(s, steps_per_sample).table for s in signals]))
+
+    def select(self, index) -> "PeriodicTarget":
+        """The targets of the chosen batch members."""
+        return PeriodicTarget(self.table[torch.as_tensor(index, dtype=torch.long)])
+
+    @classmethod
     def sinusoid(cls) -> "PeriodicTarget":
         """Phase (a)'s target: 0.5 + 0.5 sin(t/2), the gait frequency on the [0, 1] scale."""
         t = np.arange(STEPS_PER_PERIOD) * PERIOD / STEPS_PER_PERIOD
@@ -148,12 +157,13 @@ def free_run(step: StepFunction, state: Tensor, periods: float) -> FreeRun:
     return FreeRun(torch.stack(outputs, dim=1).double(), torch.stack(states, dim=1).double())
 
 
-def policy_step(model) -> tuple[StepFunction, Tensor]:
-    """A loaded CPG file (radians out) as a [0, 1] step function, and its initial state."""
+def policy_step(model, command: Tensor) -> tuple[StepFunction, Tensor]:
+    """A loaded CPG file (radians out) under a constant command (1, 3) (vx, vy, wz) as a [0, 1]
+    step function, and its initial state."""
     lower, span = model.lower.double(), model.span.double()
 
     def step(state: Tensor) -> tuple[Tensor, Tensor]:
-        state, angles = model(state)
+        state, angles = model(state, command)
         return state, (angles.double() - lower) / span
 
     return step, model.initial_state()

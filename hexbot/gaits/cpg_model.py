@@ -1,18 +1,21 @@
 """The exported CPG: a TorchScript file with a documented step contract, and the gait that runs it.
 
-The step contract of a hexbot CPG file (format "hexbot-cpg", version 2), loadable with
+The step contract of a hexbot CPG file (format "hexbot-cpg", version 3), loadable with
 `torch.jit.load` alone:
 
-    initial_state() -> state            the restart state, (1, 4N) float32
-    forward(state, steps=1)             `steps` Euler steps of the network in one call (a 50 Hz
-        -> (state, angles)              tick of the 0.94 s gait is 10): the state after the last
+    initial_state() -> state            the restart state, (1, 4N + 4) float32: the units
+                                        (u_e = 0.1, u_f = -0.1, v = 0), then the drive (3) and
+                                        the gate (1) the command moves (hexbot.gaits.cpg_command)
+    forward(state, command, steps=1)    `steps` Euler steps of the network under `command`, (1, 3)
+        -> (state, angles)              float32: vx, vy, wz in m/s, m/s, rad/s (a 50 Hz tick of
+                                        the 0.94 s gait is 10 steps): the state after the last
                                         step, and its 18 joint angles in radians, canonical joint
                                         order, (1, 18). Ten calls of one step and one call of ten
                                         give bit-identical results.
 
 and its metadata, attributes of the module:
 
-    format, version      "hexbot-cpg", 2
+    format, version      "hexbot-cpg", 3
     joint_names          the canonical joint order the angles follow
     dt                   the Euler step in model time units
     steps_per_second     Euler steps per second of wall time (the real-time scaling: the model's
@@ -20,7 +23,15 @@ and its metadata, attributes of the module:
     period               the gait period in seconds
     warmup_steps         steps to run from initial_state() before the output is on its cycle
     lower, upper         per-joint ranges (rad) that undo the [0, 1] normalization of training
+    command_axes         ["vx", "vy", "wz"], the order of the command's values
+    command_scale        (1, 3): the command is divided by it, then clamped to [-1, 1] on each axis
+    command_limits       the walking limits the model was trained within, as JSON
+                         (hexbot.command.CommandLimits.to_json); "" for a model that takes no
+                         command (it walks the one gait it learned whatever it is given)
     training_report      a JSON string: how the model was trained and how well it fits
+
+Version 2 files (forward(state, steps), no command: the models before steering) still load: they
+walk the gait they learned, and take no command (`CpgGait.limits` is None).
 
 `load_cpg` checks all of it and refuses a file that does not keep the contract with a one-line
 reason, before any motor moves. `CpgGait` steps the model at whatever rate the runtime asks.
@@ -30,25 +41,30 @@ reason, before any motor moves. `CpgGait` steps the model at whatever rate the r
 import json
 import warnings
 from pathlib import Path
-from typing import List
+from typing import List, Optional
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from hexbot.command import Command
+from hexbot.command import Command, CommandLimits
 from hexbot.errors import HexbotError
-from hexbot.gaits.cpg import PERIOD, CPGStep, initial_state
+from hexbot.gaits.cpg import PERIOD
+from hexbot.gaits.cpg_command import COMMAND_AXES, SteerableStep
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
-FORMAT_VERSION = 2
-"""Version 2: forward takes the number of Euler steps (version 1 ran one step a call)."""
+FORMAT_VERSION = 3
+"""Version 3: forward takes the command (version 2 ran the one gait learned; version 1 one step a call)."""
+READABLE_VERSIONS = (2, 3)
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
 
 
 class CpgPolicy(nn.Module):
-    """A trained CPG with the step contract of the module docstring; script it to export it."""
+    """A trained CPG with the step contract of the module docstring; script it to export it.
+
+    command_limits: what the model was trained to follow, None for a model that takes no command;
+    command_scale (3,): the twist the step's [-1, 1] drive is scaled by."""
 
     format: str
     version: int
@@ -57,10 +73,13 @@ class CpgPolicy(nn.Module):
     steps_per_second: float
     period: float
     warmup_steps: int
+    command_axes: List[str]
+    command_limits: str
     training_report: str  # not `training`: nn.Module's train/eval flag has that name
 
-    def __init__(self, step: CPGStep, joint_names: list[str], lower: np.ndarray, upper: np.ndarray,
-                 period: float, warmup_steps: int, training_report: dict):
+    def __init__(self, step: SteerableStep, joint_names: list[str], lower: np.ndarray, upper: np.ndarray,
+                 period: float, warmup_steps: int, training_report: dict, command_scale=(1.0, 1.0, 1.0),
+                 command_limits: Optional[CommandLimits] = None):
         super().__init__()
         if step.n_out != len(joint_names):
             raise ValueError(f"the network has {step.n_out} outputs for {len(joint_names)} joints")
@@ -72,13 +91,16 @@ class CpgPolicy(nn.Module):
         self.period = float(period)
         self.steps_per_second = PERIOD / step.dt / self.period
         self.warmup_steps = int(warmup_steps)
+        self.command_axes = list(COMMAND_AXES)
+        self.command_limits = "" if command_limits is None else command_limits.to_json()
         self.training_report = json.dumps(training_report)
-        self.register_buffer("start", initial_state(1, step.n_units))
+        self.register_buffer("start", step.initial_state())
         self.register_buffer("lower", torch.as_tensor(lower, dtype=torch.float32).reshape(1, -1))
         self.register_buffer("span", torch.as_tensor(upper - lower, dtype=torch.float32).reshape(1, -1))
+        self.register_buffer("command_scale", torch.as_tensor(command_scale, dtype=torch.float32).reshape(1, 3))
 
-    def forward(self, state: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
-        state, y = self.step(state, steps)
+    def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
+        state, y = self.step(state, command / self.command_scale, steps)
         return state, self.lower + y * self.span
 
     @torch.jit.export
@@ -96,8 +118,27 @@ def export_cpg(policy: CpgPolicy, path: str | Path) -> None:
     scripted.save(str(path))
 
 
-def load_cpg(path: str | Path, robot: Robot) -> torch.jit.ScriptModule:
-    """Load a CPG file and check its contract against the robot; HexbotError with the reason."""
+class Version2:
+    """A version 2 file seen through the version 3 contract: it takes a command and ignores it."""
+
+    def __init__(self, model):
+        self.model = model
+        for name in ("format", "version", "joint_names", "dt", "steps_per_second", "period", "warmup_steps",
+                     "training_report", "lower", "span"):
+            setattr(self, name, getattr(model, name))
+        self.command_limits = ""
+
+    def __call__(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
+        return self.model(state, steps)
+
+    def initial_state(self) -> Tensor:
+        return self.model.initial_state()
+
+
+def load_cpg(path: str | Path, robot: Robot):
+    """Load a CPG file and check its contract against the robot; HexbotError with the reason.
+
+    A version 2 file comes back wrapped in `Version2`, so every caller steps it as version 3."""
     model = _load_script(Path(path))
     where = f"{path}: not a hexbot CPG model"
     try:
@@ -106,15 +147,28 @@ def load_cpg(path: str | Path, robot: Robot) -> torch.jit.ScriptModule:
         steps_per_second, warmup = float(model.steps_per_second), int(model.warmup_steps)
     except (AttributeError, RuntimeError):
         raise HexbotError(f"{where} (it has no hexbot-cpg metadata)") from None
-    if format_ != FORMAT or version != FORMAT_VERSION:
-        raise HexbotError(f"{where} (format {format_!r} version {version}, expected {FORMAT!r} {FORMAT_VERSION})")
+    if format_ != FORMAT or version not in READABLE_VERSIONS:
+        raise HexbotError(f"{where} (format {format_!r} version {version}, expected {FORMAT!r} "
+                          f"{' or '.join(map(str, READABLE_VERSIONS))})")
+    if version == 2:
+        model = Version2(model)
     if names != list(robot.joint_names):
         raise HexbotError(f"{path}: the model drives {len(names)} joints {_first_difference(names, robot)}; "
                           f"robot {robot.name!r} has {len(robot.joint_names)}")
     if not (steps_per_second > 0 and warmup >= 0):
         raise HexbotError(f"{where} (steps_per_second {steps_per_second}, warmup_steps {warmup})")
+    try:
+        command_limits(model)
+    except (ValueError, KeyError, TypeError) as e:
+        raise HexbotError(f"{where} (its command_limits are not readable: {e})") from None
     _check_step(model, where, len(names))
     return model
+
+
+def command_limits(model) -> Optional[CommandLimits]:
+    """What a loaded model follows (None: it takes no command)."""
+    text = str(model.command_limits)
+    return CommandLimits.from_json(text) if text else None
 
 
 def _load_script(path: Path) -> torch.jit.ScriptModule:
@@ -139,7 +193,7 @@ def _check_step(model, where: str, joints: int) -> None:
     try:
         with torch.no_grad():
             state = model.initial_state()
-            next_state, angles = model(state)
+            next_state, angles = model(state, torch.zeros(1, 3))
     except RuntimeError as e:
         raise HexbotError(f"{where} (its step fails: {str(e).strip().splitlines()[0][:120]})") from None
     if next_state.shape != state.shape or tuple(angles.shape) != (1, joints):
@@ -152,22 +206,25 @@ def _check_step(model, where: str, joints: int) -> None:
 class CpgGait:
     """A CPG model as a gait: each step runs the network for the tick's share of wall time.
 
-    The network is run from its restart state through `warmup_steps` at construction, so the
-    start pose is already on the limit cycle and the runtime's start ramp leads smoothly into it.
-    It walks the gait it learned whatever the command (`limits` is None: a run refuses a command
-    source for it); its default command is the one of the IK gait it imitates.
+    The network is run from its restart state through `warmup_steps` at construction, under the
+    default command, so the start pose is already on the limit cycle and the runtime's start ramp
+    leads smoothly into it. A model trained on commands follows the runtime's command within the
+    limits it was trained in (`limits`: clipped there, the pose held at the nominal one); one
+    that takes no command (`limits` None, e.g. a version 2 file) walks the gait it learned and
+    a run refuses a command source for it. Its default command is the IK gait's, clipped.
     """
-
-    limits = None
 
     def __init__(self, model, robot: Robot, default_command: Command):
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
-        self.default_command = default_command
+        self.limits = command_limits(model)
+        self.default_command = default_command if self.limits is None else self.limits.clip(default_command)[0]
         self.period = float(model.period)
         self.steps_per_second = float(model.steps_per_second)
         self._state = model.initial_state()
+        self._given = self.default_command
+        self._command = _twist(self.default_command)
         self._step(max(1, int(model.warmup_steps)))
         self._time = 0.0  # s of walking since the start
         self._steps_done = 0
@@ -177,10 +234,12 @@ class CpgGait:
     def start(self, command: Command) -> np.ndarray:
         """The pose the network is in: a walk goes on from where the last one left the network."""
         self._time, self._steps_done = 0.0, 0
+        self._follow(command)
         return self._angles
 
     def step(self, dt: float, command: Command) -> np.ndarray:
-        """Joint angles (18,) in radians after `dt` more seconds; the command is not followed."""
+        """Joint angles (18,) in radians after `dt` more seconds under `command`."""
+        self._follow(command)
         self._time += dt
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
         # wall time exactly whatever the rate: its Euler step need not divide the tick.
@@ -190,10 +249,19 @@ class CpgGait:
             self._steps_done = target
         return self._angles
 
+    def _follow(self, command: Command) -> None:
+        if self.limits is not None and command != self._given:  # a source repeats its command: clip it once
+            self._given = command
+            self._command = _twist(self.limits.clip(command)[0])
+
     def _step(self, steps: int) -> None:
         with torch.no_grad():
-            self._state, angles = self.model(self._state, steps)
+            self._state, angles = self.model(self._state, self._command, steps)
         self._angles = angles[0].double().numpy()
+
+
+def _twist(command: Command) -> Tensor:
+    return torch.tensor([[command.vx, command.vy, command.wz]], dtype=torch.float32)
 
 
 def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:

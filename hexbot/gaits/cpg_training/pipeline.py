@@ -1,5 +1,5 @@
-"""The whole training: `train` runs phases (a) to (c) on an IK dataset and reports on them,
-`check_targets` holds the figures measured to TARGETS."""
+"""The whole training: `train` runs phases (a) to (c) on an IK dataset, and (d) on a command grid
+if given one, and reports on them; `check_targets` holds the figures measured to TARGETS."""
 
 from __future__ import annotations
 
@@ -9,17 +9,21 @@ from dataclasses import asdict
 import torch
 
 from hexbot.errors import HexbotError
-from hexbot.gaits.cpg import CPGNetwork
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGNetwork
+from hexbot.gaits.cpg_command import CommandPathway
 from hexbot.gaits.cpg_eval import LEGS, PeriodicTarget
 from hexbot.gaits.cpg_training.phases import joint_names, report_member, train_body, train_legs, train_unit
 from hexbot.gaits.cpg_training.reports import PhaseReport, Progress, TrainingReport
 from hexbot.gaits.cpg_training.settings import TARGETS, TrainConfig
+from hexbot.gaits.cpg_training.steering import train_steering
 from hexbot.gaits.ik_dataset import IkDataset
+from hexbot.gaits.ik_grid import CommandGrid
 
 
-def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig(),
-          progress: bool = True) -> tuple[CPGNetwork, TrainingReport]:
-    """Phases (a) to (c) on an IK dataset: (the kept 18-unit network, its report). Seeded."""
+def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig(), progress: bool = True,
+          grid: CommandGrid | None = None) -> tuple[CPGNetwork, CommandPathway | None, TrainingReport]:
+    """Phases (a) to (c) on an IK dataset, then (d) on the grid if given: (the kept 18-unit
+    network, its command pathway (None without a grid), the report). Seeded."""
     if tuple(dataset.joint_names) != joint_names():
         raise HexbotError(f"the dataset's joints {dataset.joint_names[:3]}... are not the canonical 18 "
                           f"(legs {', '.join(LEGS)}; coxa, femur, tibia)")
@@ -33,11 +37,23 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
         legs, legs_report = train_legs(unit, target, config, generator, display)
         body, body_report = train_body(legs, target, config, display)
         report_member(legs_report, body_report.kept)  # (b)'s figures are those of the body's legs
+        phases = [unit_report, legs_report, body_report]
+        pathway = None
+        if grid is not None:
+            _check_grid(grid, dataset)
+            shift = round(body_report.evaluation["windows"][0]["shift"] * STEPS_PER_PERIOD) % STEPS_PER_PERIOD
+            pathway, command_report = train_steering(body, grid, shift, config.steering, display, generator)
+            phases.append(command_report)
     seconds = time.monotonic() - started
-    phases = [unit_report, legs_report, body_report]
-    report = TrainingReport(seed, asdict(config), phases, body_report.evaluation,
-                            check_targets(phases, seconds), seconds)
-    return body, report
+    evaluation = phases[-1].evaluation
+    report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds)
+    return body, pathway, report
+
+
+def _check_grid(grid: CommandGrid, dataset: IkDataset) -> None:
+    if tuple(grid.joint_names) != tuple(dataset.joint_names) or abs(grid.period - dataset.period) > 1e-9:
+        raise HexbotError(f"the command grid ({grid.period:g} s period) is not of the dataset's gait "
+                          f"({dataset.period:g} s): record both with the same hexbot and robot")
 
 
 class _single_thread:
@@ -53,8 +69,9 @@ class _single_thread:
 
 
 def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
-    """Each target of TARGETS: {"value", "limit", "met"}; the values are the measured ones."""
-    unit, legs, body = (p.evaluation for p in phases)
+    """Each target of TARGETS: {"value", "limit", "met"}; the values are the measured ones (the
+    command targets only when phase (d) ran)."""
+    unit, legs, body = (p.evaluation for p in phases[:3])
     values = {
         "unit.rmse": unit["rmse"],
         "unit.frequency_error": abs(unit["frequency_error"]),
@@ -69,6 +86,9 @@ def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
         "body.unit_period_spread": body["unit_period_spread"],
         "pipeline_seconds": seconds,
     }
+    if len(phases) > 3:
+        worst = phases[3].evaluation["held_out"]["worst"]
+        values.update({f"command.{name}": worst[name] for name in TARGETS["command"]})
     result = {}
     for name, value in values.items():
         group, _, key = name.partition(".")

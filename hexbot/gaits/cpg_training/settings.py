@@ -45,6 +45,30 @@ class PhaseConfig:
 
 
 @dataclass(frozen=True)
+class SteeringConfig:
+    """How phase (d) learns.
+
+    degree: of the readout's polynomial in the command; fit_windows: the periods of the free runs
+    the readout is fitted on by least squares (the early cycle and the settled one); iterations,
+    lr, commands_per_iteration, window_periods, skip_periods: the back-propagation (each iteration
+    one window of a free run at that many trained commands drawn at random, after skip_periods);
+    eval_windows: the periods the free runs are judged on; chunk: commands run at once in a
+    judgement (its memory grows with it).
+    """
+
+    degree: int = 2
+    fit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
+    iterations: int = 200
+    lr: float = 0.002
+    commands_per_iteration: int = 8
+    window_periods: float = 2.0
+    skip_periods: float = 5.0
+    grad_clip: float = 1.0
+    eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
+    chunk: int = 16
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """The whole pipeline's settings; the defaults make the shipped model.
 
@@ -64,6 +88,7 @@ class TrainConfig:
     refit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
     eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
     warmup_periods: float = 5.0
+    steering: SteeringConfig = SteeringConfig()
 
     @property
     def eval_periods(self) -> float:
@@ -78,6 +103,7 @@ TARGETS = {
     "legs": {"leg_rmse": 0.05, "unit_period_spread": UNIT_LOCK},
     "body": {"rmse_early": 0.08, "rmse_late": 0.10, "frequency_error": 0.01, "amplitude_drift": 0.05,
              "tripod_phase_error": 0.05, "unit_period_spread": UNIT_LOCK},
+    "command": {"rmse": 0.05, "frequency_error": 0.01, "unit_period_spread": UNIT_LOCK},
     "pipeline_seconds": 15 * 60,
 }
 """The limits a trained model is held to, the shipped one included: per phase, figures of its free
@@ -88,4 +114,6 @@ target's half period within 5 % of a period.
 unit_period_spread: every unit of the leg network and of the body keeps the gait's rhythm
 (Evaluation.unit_period_spread), so the network is on a true limit cycle, the one the paper's
 perturbation test kicks it off and expects it back on; a unit running free of the others makes
-the output differ from one period to the next."""
+the output differ from one period to the next.
+command: phase (d)'s figures, the worst over the held-out commands of the grid (never trained on):
+the worst window's RMSE, the frequency error and the unit period spread of each free run."""

@@ -1,0 +1,271 @@
+"""Phase (d), the command: the body of phase (c) learns to follow the IK gait at every command of
+the grid (hexbot.gaits.ik_grid), through its tonic inputs and its readout (hexbot.gaits.cpg_command).
+
+The body's rhythm (its unit parameters, its coupling, its tonic biases) is kept as (c) left it:
+the IK gait walks every command at one cadence, and the no-fixed-point guarantee rests on those
+parameters alone. What is learned:
+
+1. the readout's polynomial in the command, by least squares on free runs at every trained
+   command (each leg's outputs from its own units, as in (c)), with the target at the phase shift
+   the body settled on at the default command: one shift for every command, so that the phase of
+   the legs does not jump when the command changes;
+2. the tonic gains and the readout together, by back-propagation through windows of free runs at
+   a few trained commands an iteration (the windows of phases (b) and (c), `fit`'s), with the
+   target at that same shift, then the readout refitted by least squares;
+
+and the better of 1 and 2 on the trained commands is kept (the held-out ones are never looked at
+to choose). The kept model is then judged on the held-out commands, the stop, and the
+transition walk, by free runs from the initial state.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
+from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, features
+from hexbot.gaits.cpg_eval import FreeRun, PeriodicTarget, evaluate
+from hexbot.gaits.cpg_training.loop import RMSPROP_ALPHA
+from hexbot.gaits.cpg_training.reports import PhaseReport, Progress
+from hexbot.gaits.cpg_training.settings import SteeringConfig
+from hexbot.gaits.ik_grid import CommandGrid
+
+
+def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: SteeringConfig, progress: Progress,
+                   generator: torch.Generator) -> tuple[CommandPathway, PhaseReport]:
+    """Phase (d) (module docstring): the kept pathway and its report. shift: the body's phase
+    shift at the default command, in Euler steps (its evaluation's first window)."""
+    started = time.monotonic()
+    trained = np.flatnonzero(grid.trained)
+    targets = PeriodicTarget.from_signals_batch(grid.signals)
+    drives = torch.as_tensor(grid.normalized, dtype=torch.float32)
+
+    pathway = CommandPathway(body, config.degree, torch.as_tensor(grid.stand), duty=0.5)
+    least_squares = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
+    by_least_squares = _state_dict(pathway)
+    start_rmse, end_rmse = learn(pathway, drives[trained], targets.select(trained), shift, config, progress,
+                                 generator)
+    learned = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
+    kept = "learned" if learned < least_squares else "least_squares"
+    if kept == "least_squares":
+        pathway.load_state_dict(by_least_squares)
+    step = scripted(pathway.freeze())
+    held_out = np.flatnonzero(grid.held_out)
+    evaluation = {
+        "held_out": judge_commands(step, drives[held_out], targets.select(held_out), config),
+        "stop": judge_stop(step, grid),
+        "transitions": judge_transitions(step, grid, shift),
+    }
+    evaluation["rmse"] = evaluation["held_out"]["worst"]["rmse"]
+    notes = {"kept": kept, "fit_rmse_least_squares": least_squares, "fit_rmse_learned": learned,
+             "tonic_gain_largest": float(pathway.tonic_gain.abs().max()), "shift_steps": shift,
+             "commands_trained": len(trained), "commands_held_out": len(held_out)}
+    report = PhaseReport("command", time.monotonic() - started, config.iterations, 1, start_rmse, end_rmse, 0,
+                         evaluation, notes)
+    progress.done(f"command: held-out free-run rmse up to {evaluation['rmse']:.4f} ({kept}), {report.seconds:.0f} s")
+    return pathway, report
+
+
+def scripted(step: SteerableStep) -> torch.jit.ScriptModule:
+    """The step compiled as the exported file runs it (and several times faster than in Python)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.script(step)
+
+
+def _state_dict(module: torch.nn.Module) -> dict:
+    return {name: value.detach().clone() for name, value in module.state_dict().items()}
+
+
+# --- free runs of the frozen step ---------------------------------------------------------------
+
+
+@torch.no_grad()
+def run_at(step: SteerableStep, drives: Tensor, samples: list[int], stride: int = STEPS_PER_SAMPLE) -> Tensor:
+    """The states (C, len(samples), 4N + 4) of free runs from the initial state at constant
+    drives (C, 3), after the Euler steps stride * sample for each of the (increasing) samples."""
+    state = step.initial_state(len(drives))
+    picked, done = [], 0
+    for sample in samples:
+        state, _ = step(state, drives, stride * sample - done)
+        done = stride * sample
+        picked.append(state)
+    return torch.stack(picked, dim=1)
+
+
+def _samples(windows: tuple[tuple[float, float], ...]) -> list[int]:
+    per_period = STEPS_PER_PERIOD / STEPS_PER_SAMPLE
+    return [k for first, last in windows for k in range(round(first * per_period) + 1, round(last * per_period) + 1)]
+
+
+@torch.no_grad()
+def fit_readout(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shift: int,
+                windows: tuple[tuple[float, float], ...]) -> float:
+    """Refit the readout's W_p, b_p by least squares on free runs at the drives (C, 3), target at
+    the common shift; returns the RMSE over those samples. Each leg's outputs read only the units
+    its mask allows (solved together, as they share it)."""
+    samples = _samples(windows)
+    states = run_at(scripted(pathway.freeze()), drives, samples)
+    steps = STEPS_PER_SAMPLE * torch.tensor(samples)
+    y = targets.at(steps, torch.full((len(drives),), shift))  # (C, T, J)
+    n2 = 2 * pathway.body.n_units
+    u = states[..., :n2].double()
+    phi = features(drives, pathway.powers).double()  # (C, P)
+    mask = pathway.mask.bool()  # (2N, J)
+    patterns, group = torch.unique(mask.T, dim=0, return_inverse=True)
+    w_out = torch.zeros_like(pathway.w_out, dtype=torch.float64)
+    b_out = torch.zeros_like(pathway.b_out, dtype=torch.float64)
+    for g, pattern in enumerate(patterns):
+        joints = torch.nonzero(group == g).squeeze(1)
+        cols = torch.nonzero(pattern).squeeze(1)
+        basis = torch.cat([u[..., cols], torch.ones(*u.shape[:2], 1, dtype=torch.float64)], dim=-1)  # (C, T, k+1)
+        design = (phi[:, None, :, None] * basis[:, :, None, :]).reshape(-1, phi.shape[1] * basis.shape[-1])
+        solution = torch.linalg.lstsq(design, y[..., joints].reshape(-1, len(joints)), driver="gelsd").solution
+        solution = solution.reshape(phi.shape[1], basis.shape[-1], len(joints))
+        w_out[:, cols[:, None], joints] = solution[:, :-1]
+        b_out[:, joints] = solution[:, -1]
+    pathway.w_out.copy_(w_out.float())
+    pathway.b_out.copy_(b_out.float())
+    error = pathway.readout(states, drives).double() - y
+    return float(error.pow(2).mean().sqrt())
+
+
+# --- back-propagation -------------------------------------------------------------------------
+
+
+def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shift: int, config: SteeringConfig,
+          progress: Progress, generator: torch.Generator) -> tuple[float, float]:
+    """Train the tonic gains and the readout on windows of free runs at random trained commands.
+
+    Returns the window RMSE averaged over the first and the last tenth of the iterations."""
+    from hexbot.gaits.cpg_training.loop import window_states
+
+    if config.iterations == 0:
+        return math.nan, math.nan
+    params = [pathway.tonic_gain, pathway.w_out, pathway.b_out]
+    optimizer = torch.optim.RMSprop(params, lr=config.lr, alpha=RMSPROP_ALPHA)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda t: math.sqrt(1 - RMSPROP_ALPHA ** (t + 1)))
+    window = round(config.window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
+    skip = round(config.skip_periods * STEPS_PER_PERIOD)
+    body = pathway.body
+    history = []
+    for iteration in range(config.iterations):
+        chosen = torch.randperm(len(drives), generator=generator)[:config.commands_per_iteration]
+        drive = drives[chosen]
+        gate = torch.ones(len(chosen), 1)
+        c = pathway.tonic_input(drive, gate)
+        with torch.no_grad():  # the transient, at the tonic inputs of now
+            state = _settle(body, c.detach(), skip)
+        states = window_states(_at_tonic(body, c, len(chosen)), state, window)
+        steps = skip + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
+        y = pathway.readout(states, drive)
+        mse = (y - targets.select(chosen).at(steps, torch.full((len(chosen),), shift)).to(y.dtype)).pow(2).mean()
+        optimizer.zero_grad()
+        mse.backward()
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optimizer.step()
+        schedule.step()
+        history.append(float(mse.detach().sqrt()))
+        progress.update("command", iteration + 1, config.iterations, history[-1])
+    tenth = max(1, len(history) // 10)
+    return float(np.mean(history[:tenth])), float(np.mean(history[-tenth:]))
+
+
+class _at_tonic:
+    """The body, batched over commands, with its tonic inputs c (C, 2, N) replaced: what
+    window_states reads of a network (params(), config)."""
+
+    def __init__(self, body: CPGNetwork, c: Tensor, batch: int):
+        self.body, self.c, self.batch, self.config = body, c, batch, body.config
+
+    def params(self):
+        p = self.body.params()
+        expand = (lambda x: x.expand(self.batch, *x.shape[1:]))
+        return p._replace(ta=expand(p.ta), tr=expand(p.tr), w_fe=expand(p.w_fe), beta=expand(p.beta),
+                          w=expand(p.w), c=self.c, w_out=expand(p.w_out), b_out=expand(p.b_out))
+
+
+def _settle(body: CPGNetwork, c: Tensor, steps: int) -> Tensor:
+    from hexbot.gaits.cpg import euler_step, initial_state
+
+    view = _at_tonic(body, c, len(c)).params()
+    unit = tuple(x.reshape(-1, 1, 1) for x in view.unit)
+    state = initial_state(len(c), body.n_units)
+    for _ in range(steps):
+        state = euler_step(state, *unit, view.w, c, body.config.dt)
+    return state
+
+
+# --- judging ----------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def judge_commands(step: SteerableStep, drives: Tensor, targets: PeriodicTarget, config: SteeringConfig) -> dict:
+    """Free runs from the initial state at each drive, judged as the body is (cpg_eval.evaluate):
+    each command's figures, and the worst of each over the commands."""
+    from hexbot.gaits.cpg_training.phases import joint_names
+
+    periods = config.eval_windows[-1][1]
+    n4 = 4 * step.n_units
+    commands = []
+    for first in range(0, len(drives), config.chunk):
+        chunk = torch.arange(first, min(first + config.chunk, len(drives)))
+        state, outputs, states = step.initial_state(len(chunk)), [], []
+        for _ in range(round(periods * STEPS_PER_PERIOD)):
+            state, y = step(state, drives[chunk], 1)
+            outputs.append(y)
+            states.append(state[:, :n4])
+        run = FreeRun(torch.stack(outputs, 1).double(), torch.stack(states, 1).double())
+        for k, e in zip(chunk.tolist(), evaluate(run, targets.select(chunk), config.eval_windows, joint_names())):
+            commands.append({"command": drives[k].tolist(), **e.to_dict()})
+    worst = {name: max(abs(c[name]) for c in commands)
+             for name in ("rmse", "frequency_error", "unit_period_spread", "tripod_phase_error", "amplitude_drift")}
+    return {"commands": commands, "worst": worst}
+
+
+@torch.no_grad()
+def judge_stop(step: SteerableStep, grid: CommandGrid) -> dict:
+    """From walking at the fastest forward command, stop: how long until the readout is the
+    standing pose, and whether the units go on oscillating (their amplitude after it)."""
+    forward = torch.tensor([[1.0, 0.0, 0.0]])
+    state, _ = step(step.initial_state(), forward, 5 * STEPS_PER_PERIOD)
+    stop = torch.zeros(1, 3)
+    settled, y = None, None
+    n = step.n_units
+    trace = []
+    for k in range(1, 4 * STEPS_PER_PERIOD + 1):
+        state, y = step(state, stop, 1)
+        trace.append(float((state[0, :n] - state[0, n:2 * n]).abs().max()))
+        if settled is None and torch.equal(y[0], step.stand[0]):
+            settled = k
+    return {"steps_to_standing": settled, "periods_to_standing": None if settled is None else settled / STEPS_PER_PERIOD,
+            "unit_swing_after": float(np.max(trace[-STEPS_PER_PERIOD:]))}
+
+
+@torch.no_grad()
+def judge_transitions(step: SteerableStep, grid: CommandGrid, shift: int) -> dict:
+    """The transition walk (ik_grid): the RMSE of the free run along it against the IK gait's, at
+    the common shift, over the whole walk and over the part before its stop (after the stop the
+    IK gait restarts its cycle where the first legs lift, the CPG goes on with its own)."""
+    commands = torch.as_tensor(grid.transition_commands / grid.scale, dtype=torch.float32)
+    # The IK walk's sample k is at phase 3k of its cycle; the CPG's output after Euler step n is
+    # compared with phase n + shift. So the run leads by 5 periods less the shift, then takes 3
+    # steps a sample.
+    lead = 5 * STEPS_PER_PERIOD - shift
+    state, y = step(step.initial_state(), commands[:1], lead)
+    outputs = [y[0]]
+    for command in commands[1:]:
+        state, y = step(state, command[None], STEPS_PER_SAMPLE)
+        outputs.append(y[0])
+    outputs = torch.stack(outputs).double()
+    target = torch.as_tensor(grid.transition_signals)
+    error = (outputs - target).pow(2).mean(dim=1)
+    stopped = int(np.flatnonzero(~grid.transition_commands.any(axis=1))[0])
+    return {"rmse": float(error.mean().sqrt()), "rmse_before_stop": float(error[:stopped].mean().sqrt()),
+            "lead_steps": lead}

@@ -1,0 +1,226 @@
+"""The steerable CPG: how the command enters the network (hexbot.gaits.cpg_command), the command
+grid it learns from (hexbot.gaits.ik_grid) and phase (d) (hexbot.gaits.cpg_training.steering).
+
+Small networks and small grids throughout: these check that each piece does what it claims; the
+shipped model's figures are checked against its training report in test_cpg_train.py.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from hexbot.command import Command
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_point_margins, oscillation_period, random_init
+from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, drive_rate, exponents, features
+from hexbot.gaits.cpg_eval import PeriodicTarget
+from hexbot.gaits.cpg_training.steering import _samples, fit_readout, run_at
+from hexbot.gaits.ik import IkGait
+from hexbot.gaits.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
+from hexbot.robot import load_robot
+
+from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
+
+ROBOT = load_robot()
+RATE = drive_rate(0.5)
+
+
+def body(units: int = 6, seed: int = 0):
+    return random_init(1, units, generator(seed), n_out=units, target_omega=TARGET_OMEGA)
+
+
+def pathway(units: int = 6, degree: int = 2, gains: float = 0.0, seed: int = 0) -> CommandPathway:
+    path = CommandPathway(body(units, seed), degree, torch.linspace(0.2, 0.8, units))
+    with torch.no_grad():
+        path.tonic_gain.copy_(gains * torch.randn(path.tonic_gain.shape, generator=generator(seed + 1)))
+        path.w_out.copy_(0.3 * torch.randn(path.w_out.shape, generator=generator(seed + 2)))
+        path.b_out.copy_(0.1 * torch.randn(path.b_out.shape, generator=generator(seed + 3)))
+    return path
+
+
+def unit_swings(states: torch.Tensor, n: int) -> torch.Tensor:
+    """Peak-to-peak of each unit's u_e - u_f over the states (B, T, 4N + 4): (B, N)."""
+    difference = states[..., :n] - states[..., n:2 * n]
+    return difference.amax(dim=1) - difference.amin(dim=1)
+
+
+# --- the command's way in -------------------------------------------------------------------------
+
+
+def test_the_polynomial_has_every_monomial_up_to_its_degree_once():
+    powers = exponents(3)
+    assert len(powers) == 20 and len({tuple(p.tolist()) for p in powers}) == 20
+    assert powers.sum(1).max() == 3 and powers[0].tolist() == [0, 0, 0]
+    d = torch.tensor([[0.5, -2.0, 3.0]])
+    phi = features(d, exponents(1))
+    assert phi.tolist() == [[1.0, 0.5, -2.0, 3.0]] or sorted(phi[0].tolist()) == [-2.0, 0.5, 1.0, 3.0]
+    assert features(torch.zeros(1, 3), exponents(2))[0].tolist() == [1.0] + [0.0] * 9
+
+
+def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walking():
+    step = pathway().freeze()
+    state = step.initial_state()
+    command = torch.tensor([[1.0, -0.25, 0.0]])
+    drives, gates = [], []
+    for _ in range(300):
+        state, _ = step(state, command)
+        drives.append(state[0, -4:-1].clone())
+        gates.append(float(state[0, -1]))
+    drives = torch.stack(drives)
+    k = torch.arange(1, 301, dtype=torch.float32)[:, None]
+    expected = torch.minimum(k * RATE, torch.tensor([[1.0, 0.25, 0.0]])) * torch.tensor([[1.0, -1.0, 1.0]])
+    torch.testing.assert_close(drives, expected, rtol=0, atol=1e-5)
+    assert drives[-1].tolist() == [1.0, -0.25, 0.0]  # exactly on it once within reach
+    assert gates[0] == pytest.approx(RATE) and gates[-1] == 1.0
+    # Stop: the drive runs down first; the gate only once the drive is zero.
+    stop = torch.zeros(1, 3)
+    trace = []
+    for _ in range(600):
+        state, y = step(state, stop)
+        trace.append((float(state[0, -4:-1].abs().max()), float(state[0, -1]), y))
+    first_still = next(i for i, (d, _, _) in enumerate(trace) if d == 0.0)
+    assert all(g == 1.0 for _, g, _ in trace[:first_still])
+    assert trace[-1][1] == 0.0 and torch.equal(trace[-1][2], step.stand)  # standing, exactly
+
+
+def test_the_units_keep_their_rhythm_while_the_robot_stands():
+    step = pathway(gains=0.5).freeze()
+    states = run_at(step, torch.zeros(1, 3), list(range(5 * STEPS_PER_PERIOD // 3, 20 * STEPS_PER_PERIOD // 3)))
+    assert (states[0, :, -1] == 0).all()  # the gate never opened
+    assert (unit_swings(states, step.n_units) > 0.01).all()
+
+
+def test_one_call_of_ten_steps_is_ten_calls_of_one_during_a_change_of_command():
+    step = pathway(gains=0.5).freeze()
+    state = step.initial_state()
+    command = torch.tensor([[0.3, 0.2, -0.8]])
+    one, y_one = step(state, command, 10)
+    for _ in range(10):
+        state, y = step(state, command)
+    assert torch.equal(one, state) and torch.equal(y_one, y)
+
+
+def test_tonic_inputs_stay_in_range_for_any_drive_so_the_guarantee_holds_for_every_command():
+    path = pathway(gains=50.0)  # gains far beyond any trained, to push the sigmoid to its ends
+    drives = torch.rand(500, 3, generator=generator(4)) * 2 - 1
+    c = path.tonic_input(drives, torch.ones(500, 1))
+    config = path.body.config
+    assert c.min() >= config.c_min and c.max() <= config.c_max
+    margins = fixed_point_margins(path.body.params(), config)  # the proof reads c's range alone
+    assert (margins.oscillation > 0).all() and (margins.stationary > 0).all()
+
+
+def test_scaling_both_tonic_inputs_of_a_unit_keeps_its_period_and_scales_its_swing():
+    """The homogeneity the command's way in relies on (cpg_command's docstring)."""
+    net = body(units=1)
+    config = net.config
+    states = {}
+    for scale in (1.0, 1.4):
+        cfg = CPGConfig(c_min=config.c_min * scale, c_max=config.c_max * scale)
+        scaled = random_init(1, 1, generator(0), n_out=1, config=cfg, target_omega=TARGET_OMEGA)
+        with torch.no_grad():
+            for a, b in zip(scaled.parameters(), net.parameters()):
+                a.copy_(b)
+        with torch.no_grad():
+            run = scaled.trajectory(scaled.initial_state() * scale, 30 * STEPS_PER_PERIOD)
+        states[scale] = run[0, 10 * STEPS_PER_PERIOD:]
+    swing = {k: float((s[:, 0] - s[:, 1]).max() - (s[:, 0] - s[:, 1]).min()) for k, s in states.items()}
+    period = {k: oscillation_period((s[:, 0] - s[:, 1]).numpy(), 1.0) for k, s in states.items()}
+    assert swing[1.4] / swing[1.0] == pytest.approx(1.4, rel=1e-4)
+    assert period[1.4] == pytest.approx(period[1.0], rel=1e-4)
+
+
+def test_a_network_that_takes_no_command_ignores_it_and_never_stands():
+    net = body(units=6)
+    fixed = SteerableStep.fixed(net)
+    state = fixed.initial_state()
+    assert float(state[0, -1]) == 1.0
+    a, ya = fixed(state, torch.zeros(1, 3), 50)
+    b, yb = fixed(state, torch.tensor([[1.0, 1.0, 1.0]]), 50)
+    assert torch.equal(ya, yb) and torch.equal(a[:, :-4], b[:, :-4])
+    reference, y = net.freeze(0)(net.initial_state(), 50)
+    torch.testing.assert_close(ya, y, rtol=0, atol=1e-5)
+
+
+# --- the least-squares readout ---------------------------------------------------------------------
+
+
+def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its_units():
+    """Against any periodic target, the fitted readout errs less than the one it replaced or any
+    nudge of it, reports the error it leaves, and keeps the structural zeros of the body's mask."""
+    path = pathway(units=6, degree=2, gains=0.3)
+    path.body.output_mask[:, :] = False
+    for j in range(6):  # output j reads unit j alone (both channels), as a leg reads its own
+        path.body.output_mask[j, j] = path.body.output_mask[j, 6 + j] = True
+    path.mask.copy_(path.body.output_mask.T.float())
+    phase = torch.arange(STEPS_PER_PERIOD) * 2 * np.pi / STEPS_PER_PERIOD
+    table = torch.stack([0.5 + 0.3 * torch.sin(phase * (1 + j % 2) + j) for j in range(6)], dim=1)
+    drives = torch.tensor([[x, y, 0.5] for x in (-1, 0, 1) for y in (-1, 1)], dtype=torch.float32)
+    target = PeriodicTarget(table.unsqueeze(0).expand(len(drives), -1, -1) * (1 + drives[:, :1, None].double()) / 2)
+    windows = ((2.0, 4.0),)
+    samples = _samples(windows)
+    states = run_at(path.freeze(), drives, samples)
+    y = target.at(3 * torch.tensor(samples), torch.zeros(len(drives)))
+
+    def error() -> float:
+        with torch.no_grad():
+            return float((path.readout(states, drives).double() - y).pow(2).mean().sqrt())
+
+    before = error()
+    rmse = fit_readout(path, drives, target, 0, windows)
+    assert rmse == pytest.approx(error(), rel=1e-4) and rmse < before
+    fitted = path.w_out.detach().clone()
+    with torch.no_grad():
+        path.w_out.add_(0.01 * torch.randn(fitted.shape, generator=generator(9)))
+    assert error() > rmse
+    assert (fitted * (1 - path.mask) == 0).all()
+
+
+# --- the grid ----------------------------------------------------------------------------------------
+
+
+SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(-0.5, 0.5), transition_cycles=1)
+
+
+def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
+    gait = IkGait(ROBOT)
+    commands, held_out = grid_commands(gait)
+    scale = np.array([gait.limits.max_speed, gait.limits.max_sideways, gait.limits.max_turn])
+    points = np.array([[c.vx, c.vy, c.wz] for c in commands]) / scale
+    held = np.array(held_out)
+    assert all(gait.limits.load(c) <= 1 + 1e-9 for c in commands)
+    assert not any(not c.walking for c in commands)  # the stop is its own case
+    gaps = np.abs(points[held][:, None] - points[~held][None]).max(-1).min(1)
+    assert (gaps > GridSpec().held_out_gap).all()
+    assert held.sum() > 40 and (~held).sum() > 100  # the defaults: 120 trained, 56 held out
+
+
+@pytest.fixture(scope="module")
+def small_grid():
+    return record_grid(ROBOT, SMALL)
+
+
+def test_a_recorded_grid_is_one_normalized_set_with_the_command_beside_every_sample(small_grid, tmp_path):
+    grid = small_grid
+    assert grid.signals.shape[1:] == (784, 18) and 0 <= grid.signals.min() and grid.signals.max() <= 1
+    assert len(grid.transition_signals) == len(grid.transition_commands)
+    stops = ~grid.transition_commands.any(axis=1)
+    assert stops.any() and not stops.all()
+    walked = {tuple(c) for c in grid.transition_commands[~stops].round(9)}
+    assert walked == {tuple(c) for c in grid.commands[grid.trained].round(9)}
+    path = tmp_path / "grid.npz"
+    grid.save(path)
+    loaded = CommandGrid.load(path)
+    np.testing.assert_array_equal(loaded.signals, grid.signals)
+    assert loaded.limits == grid.limits and loaded.spec == grid.spec and loaded.gait == grid.gait
+
+
+def test_a_grid_file_that_is_not_one_is_refused(tmp_path):
+    from hexbot.errors import HexbotError
+
+    with pytest.raises(HexbotError, match="no such command grid file"):
+        CommandGrid.load(tmp_path / "absent.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(HexbotError, match="not a hexbot command grid"):
+        CommandGrid.load(tmp_path / "other.npz")
