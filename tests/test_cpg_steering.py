@@ -180,7 +180,7 @@ def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its
 # --- the grid ----------------------------------------------------------------------------------------
 
 
-SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(-0.5, 0.5), transition_cycles=1)
+SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(-0.5, 0.0, 0.5), transition_cycles=1)
 
 
 def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
@@ -219,8 +219,68 @@ def test_a_recorded_grid_is_one_normalized_set_with_the_command_beside_every_sam
 def test_a_grid_file_that_is_not_one_is_refused(tmp_path):
     from hexbot.errors import HexbotError
 
+    # every held-out point on a diagonal clips onto the trained corner of its direction
+    with pytest.raises(HexbotError, match="holds out no command"):
+        grid_commands(IkGait(ROBOT), GridSpec(trained_levels=(-1.0, 1.0), held_out_levels=(-0.5, 0.5)))
+
     with pytest.raises(HexbotError, match="no such command grid file"):
         CommandGrid.load(tmp_path / "absent.npz")
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(HexbotError, match="not a hexbot command grid"):
         CommandGrid.load(tmp_path / "other.npz")
+
+
+# --- phase (d) end to end ------------------------------------------------------------------------
+
+
+def small_body():
+    from hexbot.gaits.cpg import merge_legs
+    from hexbot.gaits.cpg_training.phases import initial_coupling, leg_copies
+
+    legs = random_init(1, 3, generator(5), n_out=18, target_omega=TARGET_OMEGA)
+    mask = torch.zeros(18, 6, dtype=torch.bool)
+    for leg in range(6):  # one leg network with every leg's readout, as phase (b) makes it
+        mask[3 * leg:3 * leg + 3] = True
+    return merge_legs(leg_copies(legs), initial_coupling(legs, 0.5), keep_beta=True)
+
+
+def test_phase_d_learns_the_grid_judges_what_it_held_out_and_keeps_the_better_of_its_two_ways(small_grid):
+    from hexbot.gaits.cpg_training.reports import Progress
+    from hexbot.gaits.cpg_training.settings import SteeringConfig
+    from hexbot.gaits.cpg_training.steering import train_steering
+
+    config = SteeringConfig(fit_windows=((2.0, 3.0),), iterations=3, commands_per_iteration=4, skip_periods=1.0,
+                            eval_windows=((2.0, 3.0), (4.0, 5.0)))
+    pathway, report = train_steering(small_body(), small_grid, 0, config, Progress(enabled=False), generator(0))
+    notes, evaluation = report.notes, report.evaluation
+    assert notes["kept"] in ("learned", "least_squares")
+    assert notes["fit_rmse_" + notes["kept"]] == min(notes["fit_rmse_learned"], notes["fit_rmse_least_squares"])
+    held_out = evaluation["held_out"]["commands"]
+    assert len(held_out) == notes["commands_held_out"] == int(small_grid.held_out.sum())
+    expected = small_grid.normalized[small_grid.held_out]
+    np.testing.assert_allclose([c["command"] for c in held_out], expected, rtol=0, atol=1e-6)
+    assert evaluation["rmse"] == max(c["rmse"] for c in held_out) and np.isfinite(evaluation["rmse"])
+    assert evaluation["stop"]["steps_to_standing"] is not None and evaluation["stop"]["unit_swing_after"] > 0.01
+    assert np.isfinite(evaluation["transitions"]["rmse"])
+    if notes["kept"] == "least_squares":
+        assert float(pathway.tonic_gain.detach().abs().max()) == 0.0  # the gains learned were let go
+
+
+def test_check_targets_holds_phase_d_to_its_held_out_worst():
+    from hexbot.gaits.cpg_training.pipeline import check_targets
+    from hexbot.gaits.cpg_training.reports import PhaseReport
+
+    def phase(name, evaluation):
+        return PhaseReport(name, 1.0, 1, 1, 0.1, 0.1, 0, evaluation)
+
+    unit = {"rmse": 0.01, "frequency_error": 0.0, "amplitude_drift": 0.0}
+    legs = {"leg_rmse": [0.01], "legs": [{"unit_period_spread": 0.0}]}
+    body = {"windows": [{"rmse": 0.01}, {"rmse": 0.01}], "frequency_error": 0.0, "amplitude_drift": 0.0,
+            "tripod_phase_error": 0.0, "unit_period_spread": 0.0}
+    worst = {"rmse": 0.06, "frequency_error": -0.002, "unit_period_spread": 0.001}
+    command = {"held_out": {"worst": worst}}
+    targets = check_targets([phase("unit", unit), phase("legs", legs), phase("body", body),
+                             phase("command", command)], 10.0)
+    assert not targets["command.rmse"]["met"] and targets["command.rmse"]["value"] == 0.06
+    assert targets["command.unit_period_spread"]["met"]
+    assert "command.rmse" not in check_targets([phase("unit", unit), phase("legs", legs), phase("body", body)], 1.0)

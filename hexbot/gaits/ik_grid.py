@@ -149,6 +149,9 @@ def grid_commands(gait: IkGait, spec: GridSpec = GridSpec()) -> tuple[list[Comma
     trained = clipped(spec.trained_levels)
     held_out = [p for p in clipped(spec.held_out_levels)
                 if min(np.abs(p - other).max() for other in trained) > spec.held_out_gap]
+    if not held_out:
+        raise HexbotError("the command grid holds out no command (each lands on a trained one): nothing to judge "
+                          "the model by; choose held-out levels between the trained ones")
     commands = [Command(*(p * scale)) for p in trained + held_out]
     return commands, [False] * len(trained) + [True] * len(held_out)
 

@@ -58,8 +58,8 @@ class SteeringConfig:
 
     degree: int = 2
     fit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
-    iterations: int = 200
-    lr: float = 0.002
+    iterations: int = 100
+    lr: float = 0.0003
     commands_per_iteration: int = 8
     window_periods: float = 2.0
     skip_periods: float = 5.0

@@ -64,7 +64,7 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
     }
     evaluation["rmse"] = evaluation["held_out"]["worst"]["rmse"]
     notes = {"kept": kept, "fit_rmse_least_squares": least_squares, "fit_rmse_learned": learned,
-             "tonic_gain_largest": float(pathway.tonic_gain.abs().max()), "shift_steps": shift,
+             "tonic_gain_largest": float(pathway.tonic_gain.detach().abs().max()), "shift_steps": shift,
              "commands_trained": len(trained), "commands_held_out": len(held_out)}
     report = PhaseReport("command", time.monotonic() - started, config.iterations, 1, start_rmse, end_rmse, 0,
                          evaluation, notes)
@@ -143,34 +143,47 @@ def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shif
           progress: Progress, generator: torch.Generator) -> tuple[float, float]:
     """Train the tonic gains and the readout on windows of free runs at random trained commands.
 
-    Returns the window RMSE averaged over the first and the last tenth of the iterations."""
+    Each iteration takes `commands_per_iteration` commands and, for each, a window after a
+    restart (skip_periods from the initial state, at the tonic inputs of now) and the next window
+    of a run at that command that is never restarted (the state carried over from the last time
+    the command was drawn, cut from the graph): the cycle the network settles on, whose phase must
+    not creep away from the common shift. Returns the window RMSE averaged over the first and the
+    last tenth of the iterations."""
     from hexbot.gaits.cpg_training.loop import window_states
 
     if config.iterations == 0:
         return math.nan, math.nan
-    params = [pathway.tonic_gain, pathway.w_out, pathway.b_out]
+    params = [pathway.tonic_gain]
     optimizer = torch.optim.RMSprop(params, lr=config.lr, alpha=RMSPROP_ALPHA)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda t: math.sqrt(1 - RMSPROP_ALPHA ** (t + 1)))
     window = round(config.window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
     skip = round(config.skip_periods * STEPS_PER_PERIOD)
     body = pathway.body
+    with torch.no_grad():
+        settled = _settle(body, pathway.tonic_input(drives, torch.ones(len(drives), 1)), skip)
+    settled_step = torch.full((len(drives),), skip)
     history = []
     for iteration in range(config.iterations):
         chosen = torch.randperm(len(drives), generator=generator)[:config.commands_per_iteration]
         drive = drives[chosen]
-        gate = torch.ones(len(chosen), 1)
-        c = pathway.tonic_input(drive, gate)
+        c = pathway.tonic_input(drive, torch.ones(len(chosen), 1))
         with torch.no_grad():  # the transient, at the tonic inputs of now
-            state = _settle(body, c.detach(), skip)
-        states = window_states(_at_tonic(body, c, len(chosen)), state, window)
-        steps = skip + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
-        y = pathway.readout(states, drive)
-        mse = (y - targets.select(chosen).at(steps, torch.full((len(chosen),), shift)).to(y.dtype)).pow(2).mean()
+            restarted = _settle(body, c.detach(), skip)
+        network = _at_tonic(body, c.repeat(2, 1, 1), 2 * len(chosen))
+        states = window_states(network, torch.cat([restarted, settled[chosen]]), window)
+        first = torch.cat([torch.full((len(chosen),), skip), settled_step[chosen]])
+        steps = first[:, None] + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
+        y = pathway.readout(states, drive.repeat(2, 1))
+        target = torch.stack([targets.select(chosen.repeat(2)[k:k + 1]).at(steps[k], torch.tensor([shift]))[0]
+                              for k in range(len(steps))])
+        mse = (y - target.to(y.dtype)).pow(2).mean()
         optimizer.zero_grad()
         mse.backward()
         torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         optimizer.step()
         schedule.step()
+        settled[chosen] = states[len(chosen):, -1].detach()
+        settled_step[chosen] = steps[len(chosen):, -1]
         history.append(float(mse.detach().sqrt()))
         progress.update("command", iteration + 1, config.iterations, history[-1])
     tenth = max(1, len(history) // 10)
