@@ -224,3 +224,16 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
     angles = gait.step(0.02, gait.default_command)
     assert angles.shape == (18,) and np.isfinite(angles).all()
     assert gait.period == pytest.approx(0.94)
+
+
+def test_hexbot_run_steers_a_cpg_model_and_says_what_of_a_command_it_cannot_follow(model_file, tmp_path):
+    report_path = tmp_path / "r.json"
+    result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--model", str(model_file),
+                             "--backend", "fake", "--duration", "1", "--cmd", "0.05,0,0.2,0.01,0,0",
+                             "--report", str(report_path)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "height +10 mm is outside [+0, +0] mm" in result.stderr  # the CPG walks at its own pose only
+    import json
+
+    report = json.loads(report_path.read_text())
+    assert report["gait"] == "cpg" and report["ended"] == "completed" and report["torque_off"] is True

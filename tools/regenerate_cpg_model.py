@@ -3,7 +3,8 @@
 In a temporary directory (or --keep DIR), with the hexbot of this checkout:
 
     hexbot record-ik --out ik.npz
-    hexbot train --dataset ik.npz --out cpg.pt --seed 2
+    hexbot record-ik --grid --out grid.npz
+    hexbot train --dataset ik.npz --grid grid.npz --out cpg.pt --seed 2
 
 then the new cpg.pt against the shipped hexbot/gaits/cpg_default.pt (or --model FILE.pt).
 
@@ -57,7 +58,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "hexbot" / "gaits" / "cpg_default.pt"
 SEED = 2
-METADATA = ("format", "version", "joint_names", "dt", "steps_per_second", "period", "warmup_steps")
+METADATA = ("format", "version", "joint_names", "dt", "steps_per_second", "period", "warmup_steps", "command_axes",
+            "command_limits")
 MKL_SETTINGS = (None, "AVX512", "AVX2", "SSE4_2")  # None: MKL's own choice for this CPU
 DIGEST_CODE = """
 import json, sys, torch
@@ -124,7 +126,7 @@ def parameter_digest(model) -> str:
         digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}\n".encode())
         digest.update(tensor.numpy().tobytes())
     for name in METADATA:
-        digest.update(f"{name}={getattr(model, name)!r}\n".encode())
+        digest.update(f"{name}={getattr(model, name, None)!r}\n".encode())
     return digest.hexdigest()
 
 
@@ -218,7 +220,8 @@ def run(folder: Path, model: Path) -> int:
     print(f"regenerating in {folder}, with {f'MKL_ENABLE_INSTRUCTIONS={mkl}' if mkl else 'MKL_ENABLE_INSTRUCTIONS unset'}",
           flush=True)
     hexbot(["record-ik", "--out", "ik.npz"], folder)
-    hexbot(["train", "--dataset", "ik.npz", "--out", "cpg.pt", "--seed", str(SEED)], folder)
+    hexbot(["record-ik", "--grid", "--out", "grid.npz"], folder)
+    hexbot(["train", "--dataset", "ik.npz", "--grid", "grid.npz", "--out", "cpg.pt", "--seed", str(SEED)], folder)
     return 0 if compare(folder / "cpg.pt", model.resolve()) else 1
 
 

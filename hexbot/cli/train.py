@@ -51,7 +51,7 @@ def cmd_record_ik(args) -> int:
         grid.save(args.out)
         print(f"{args.out}: {int(grid.trained.sum())} commands to train on, {int(grid.held_out.sum())} held out, "
               f"{grid.signals.shape[1]} samples each, and a walk through them of {len(grid.transition_signals)} "
-              f"samples; {grid.limits.line().split(', height')[0]}")
+              f"samples; {grid.limits.line()}")
         return EXIT_OK
     dataset = record_ik(load_robot(args.robot))
     dataset.save(args.out)

@@ -205,9 +205,12 @@ class CommandLimits:
     def line(self) -> str:
         """The limits in one line, for `hexbot drive` and the docs."""
         low, high = self.height
-        return (f"forward up to {self.max_speed:.3f} m/s, sideways up to {self.max_sideways:.3f} m/s, turn up to "
-                f"{self.max_turn:.2f} rad/s on the spot (less with the body tilted), height "
-                f"{1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch up to {math.degrees(self.tilt):.1f} deg")
+        walk = (f"forward up to {self.max_speed:.3f} m/s, sideways up to {self.max_sideways:.3f} m/s, turn up to "
+                f"{self.max_turn:.2f} rad/s on the spot")
+        if low == high == 0.0 and self.tilt == 0.0:
+            return walk + ", at the nominal pose only"
+        return (walk + f" (less with the body tilted), height {1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch "
+                f"up to {math.degrees(self.tilt):.1f} deg")
 
 
 def _bilinear(levels: tuple[float, float], rows: int, columns: int) -> list[tuple[tuple[int, int], float]]:
