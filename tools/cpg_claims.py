@@ -40,9 +40,14 @@
 
     With --model FILE.pt (a trained hexbot CPG file, e.g. the shipped default), the perturbation
     test also runs on that trained body and on its first leg alone (its three units, the coxa's
-    coupling to the other legs left out).
+    coupling to the other legs left out). A version 3 file (steerable) is kicked at each of
+    several steady commands (--commands; default: stop, the fastest forward, backward, sideways
+    and turn, and an arc at half speed and half turn, from its command limits), each with the
+    tonic inputs and readout the network has once its drive has settled on that command
+    (file_params); a version 2 file has one network, kicked once.
 
     python tools/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
+                               [--commands VX,VY,WZ ...]
 
 Prints the figures; run by hand, not a test. About four minutes on 2 cores.
 """
@@ -57,6 +62,9 @@ import time
 import numpy as np
 import torch
 
+from hexbot.command import Command
+from hexbot.gaits.cpg_command import features
+from hexbot.gaits.cpg_model import command_limits
 from hexbot.gaits.cpg import (DT, STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, CPGNetwork, CPGParams,
                               InitDistribution, euler_step, fixed_point_margins, fixed_points, max_coupling,
                               merge_legs, oscillation_period, random_init)
@@ -234,31 +242,60 @@ def random_bodies(batch: int, seed: int, copies: bool) -> CPGNetwork:
     return merge_legs(legs, coupling)
 
 
-def trained_network(path: str, units: slice | None = None) -> CPGNetwork:
-    """The network of a hexbot CPG file as a CPGNetwork (raw parametrization: the effective
-    parameters as they are), or the sub-network of `units` alone (e.g. slice(0, 3), a leg)."""
-    model = torch.jit.load(path, map_location="cpu")
+def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, CPGConfig]:
+    """The effective parameters of a loaded hexbot CPG file's network (batch of one) and its
+    config (raw parametrization, the file's dt and tonic-input range).
+
+    A version 3 file is read at a steady command (1, 3) in SI (default: stop): the drive it
+    settles on (command / command_scale, clamped to [-1, 1]) and the gate (1 if the command
+    walks, else 0) give the tonic inputs c = c_min + c_span sigmoid(c_hat + [drive, gate] K) the
+    network runs with once the drive has settled, and the readout at that drive. At stop the
+    gated output is the standing pose alone; the readout returned is then the walking one at
+    zero drive, ungated, so that the units' motion still shows in it. A version 2 file has one
+    c and one readout, and the tonic range of CPGConfig's defaults.
+    """
     step = model.step
     n = step.inhibition.shape[-1] // 2
+    inhibition = step.inhibition.reshape(2 * n, 2 * n)
+    dt = float(model.dt)
+    unit = [x.reshape(1) for x in (dt / step.b, dt / step.a, inhibition[0, n:n + 1], step.beta)]
+    if int(model.version) == 2:
+        config = CPGConfig(parametrization="raw", dt=dt)
+        c, w_out, b_out = step.c.reshape(1, 2, n), step.w_out_t[0].T[None], step.b_out.reshape(1, -1)
+    else:
+        c_min, c_span = float(step.c_min), float(step.c_span)
+        config = CPGConfig(parametrization="raw", dt=dt, c_min=c_min, c_max=c_min + c_span)
+        command = torch.zeros(1, 3) if command is None else command.reshape(1, 3)
+        drive = (command / model.command_scale).clamp(-1.0, 1.0)
+        gate = (drive != 0).any(dim=1, keepdim=True).float()
+        c = (c_min + c_span * torch.sigmoid(step.c_hat + torch.cat([drive, gate], 1) @ step.tonic_gain)).reshape(1, 2, n)
+        phi = features(drive, step.powers)
+        w_out = torch.einsum("bp,pio->boi", phi, step.w_out)  # (1, n_out, 2N)
+        b_out = phi @ step.b_out
+    return CPGParams(*unit, inhibition[:n, :n][None], c, w_out, b_out), config
+
+
+def trained_network(path: str, units: slice | None = None, command: torch.Tensor | None = None) -> CPGNetwork:
+    """The network of a hexbot CPG file as a CPGNetwork (raw parametrization: the effective
+    parameters as they are), or the sub-network of `units` alone (e.g. slice(0, 3), a leg); a
+    version 3 file at a steady `command` (see file_params)."""
+    model = torch.jit.load(path, map_location="cpu")
+    p, config = file_params(model, command)
+    n = p.w.shape[-1]
     units = units if units is not None else slice(0, n)
     k = units.stop - units.start
-    w = step.inhibition[0, :n, :n][units, units]
-    w_fe = step.inhibition[0, 0, n]
-    c = step.c[0, 0].reshape(2, n)[:, units]
-    w_out = step.w_out_t[0].T.reshape(-1, 2, n)[:, :, units].reshape(-1, 2 * k)
+    w = p.w[0][units, units]
+    c = p.c[0][:, units]
+    w_out = p.w_out[0].reshape(-1, 2, n)[:, :, units].reshape(-1, 2 * k)
     rows = (w_out != 0).any(dim=1)
-    config = CPGConfig(parametrization="raw", dt=float(model.dt))
     net = CPGNetwork(k, int(rows.sum()), 1, config, coupling_mask=(w != 0).float())
     with torch.no_grad():
-        net.ta_hat.fill_(math.log(float(model.dt) / float(step.b)))
-        net.tr_hat.fill_(math.log(float(model.dt) / float(step.a)))
-        net.w_fe_hat.fill_(math.log(float(w_fe)))
-        net.beta_hat.fill_(math.log(float(step.beta)))
+        net.load_unit_params(p.unit)
         net.w_hat[0] = torch.where(w > 0, w.clamp_min(1e-30).log(), torch.zeros_like(w))
         fraction = ((c - config.c_min) / (config.c_max - config.c_min)).clamp(1e-6, 1 - 1e-6)
         net.c_hat[0] = torch.log(fraction / (1 - fraction))
         net.w_out[0] = w_out[rows]
-        net.b_out[0] = step.b_out[0, 0][rows]
+        net.b_out[0] = p.b_out[0][rows]
     return net
 
 
@@ -385,12 +422,44 @@ def perturbation_table(name: str, net: CPGNetwork, networks: int, what: str = "r
               f"{e.shift:>6.2f}")
 
 
+def model_commands(path: str, given: list[str] | None) -> list[tuple[str, torch.Tensor | None]]:
+    """The steady commands a file's network is kicked at, each named: given ones ("vx,vy,wz"),
+    or the defaults of --commands within the file's command limits; one unnamed entry (None)
+    for a model that takes no command. A command beyond the limits is refused."""
+    model = torch.jit.load(path, map_location="cpu")
+    limits = command_limits(model) if int(model.version) >= 3 else None  # version 2 has no such metadata
+    if limits is None:
+        if given:
+            raise SystemExit(f"{path} takes no command: --commands does not apply")
+        return [("", None)]
+    if given:
+        chosen = [("command", Command(*(float(x) for x in text.split(",")))) for text in given]
+    else:
+        chosen = [("stop", Command()),
+                  ("the fastest forward", Command(vx=limits.max_speed)),
+                  ("the fastest backward", Command(vx=-limits.max_speed)),
+                  ("the fastest sideways", Command(vy=limits.max_sideways)),
+                  ("the fastest turn", Command(wz=limits.max_turn)),
+                  ("an arc at half speed and half turn", Command(vx=limits.max_speed / 2, wz=limits.max_turn / 2))]
+    named = []
+    for name, command in chosen:
+        if limits.beyond(command):
+            raise SystemExit(f"{path}: {name} {command.vx:+.3f} m/s, {command.vy:+.3f} m/s, {command.wz:+.3f} rad/s "
+                             f"is beyond its limits ({'; '.join(limits.beyond(command))})")
+        named.append((f"{name} (vx {command.vx:+.3f} m/s, vy {command.vy:+.3f} m/s, wz {command.wz:+.3f} rad/s)",
+                      torch.tensor([[command.vx, command.vy, command.wz]])))
+    return named
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--networks", type=int, default=1000, help="random networks per parametrization")
     parser.add_argument("--kicked", type=int, default=20, help="periodic networks perturbed, for leg and body")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", help="also kick this trained CPG file's body and its first leg")
+    parser.add_argument("--commands", nargs="+", metavar="VX,VY,WZ",
+                        help="steady commands (m/s, m/s, rad/s) a version 3 --model is kicked at (default: stop, "
+                             "the fastest forward, backward, sideways, turn, and an arc at half speed and half turn)")
     args = parser.parse_args()
     torch.set_num_threads(1)  # the batches are small: threads only add overhead
     start = time.perf_counter()
@@ -404,8 +473,12 @@ def main() -> None:
     perturbation_table("body, 18 units, six copies of a random leg",
                        random_bodies(4 * args.kicked, args.seed, copies=True), args.kicked)
     if args.model:
-        perturbation_table(f"trained body, 18 units ({args.model})", trained_network(args.model), 1, "networks")
-        perturbation_table("its first leg alone, 3 units", trained_network(args.model, slice(0, 3)), 1, "networks")
+        for name, command in model_commands(args.model, args.commands):
+            where = "" if command is None else f" at {name}"
+            perturbation_table(f"trained body, 18 units ({args.model}){where}",
+                               trained_network(args.model, command=command), 1, "networks")
+            perturbation_table(f"its first leg alone, 3 units{where}",
+                               trained_network(args.model, slice(0, 3), command), 1, "networks")
     print(f"\ntotal {time.perf_counter() - start:.0f} s")
 
 
