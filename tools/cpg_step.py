@@ -1,19 +1,28 @@
 """How long one step of the exported CPG takes, and whether a fresh process reproduces it bit for bit.
 
 Loads the model file with torch.jit.load alone (as the robot does), on one thread, runs a warm-up,
-then times 10000 calls of forward(state, steps) -> (state, angles), each on its own with
-time.perf_counter_ns, twice: one Euler step a call, and one 50 Hz tick a call (the model's
-steps per tick, 10 for the 0.94 s gait, fused into one call as CpgGait runs it). Median and p99
-per call, and per Euler step, against targets of median <= 30 us and p99 <= 150 us a step: a
-50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99) of the 20 ms tick, which
-the bus cycle (3.5 ms of wire time at least) and the rest of the loop share.
-Then a fresh Python process loads the same file and runs DIGEST_STEPS steps from
-initial_state(); the SHA-256 of its angles must equal the one the training process computed
-before export (kept in the file's training metadata, "output_digest") and this process's. The
-stored digest holds only where MKL computes as it did in training: for the shipped model on an
-AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md, "TorchScript").
+then times 10000 calls of forward -> (state, angles), each on its own with time.perf_counter_ns:
+one Euler step a call, and one 50 Hz tick a call (the model's steps per tick, 10 for the 0.94 s
+gait, fused into one call as CpgGait runs it). A version 3 file runs forward(state, command,
+steps) under the fastest forward walk it was trained on (command_scale's vx, the command its
+digest is taken under); a version 2 file forward(state, steps), as it takes no command. For a
+model that takes a command, ticks are also timed under a command that changes every tick (full
+and half speed in turn): then the drive and the gate move, and the tonic inputs are recomputed,
+at every Euler step, where a steady command leaves them settled. Median and p99 per call, and
+per Euler step, against targets of median <= 30 us and p99 <= 150 us a step: a 50 Hz tick's 10
+steps then take at most 0.3 ms (median) and 1.5 ms (p99) of the 20 ms tick, which the bus cycle
+(3.5 ms of wire time at least) and the rest of the loop share. The same figures are taken of a
+second file (--compare, default the model shipped before steering, tests/data/cpg_v2.pt) and
+printed beside them; the targets are judged on --model.
+Then, for each file, a fresh Python process loads it and runs DIGEST_STEPS steps from
+initial_state() (under the same walking command for a version 3 file:
+cpg_training.export.output_digest); the SHA-256 of its angles must equal the one the training
+process computed before export (kept in the file's training metadata, "output_digest") and this
+process's. The stored digest holds only where MKL computes as it did in training: for the
+shipped model on an AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md,
+"TorchScript").
 
-    python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--steps 10000]
+    python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--compare tests/data/cpg_v2.pt] [--steps 10000]
 
 Prints the figures; run by hand, not a test.
 """
@@ -26,13 +35,44 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "hexbot" / "gaits" / "cpg_default.pt"
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = ROOT / "hexbot" / "gaits" / "cpg_default.pt"
+COMPARED = ROOT / "tests" / "data" / "cpg_v2.pt"
 WARMUP_STEPS = 1000
 MEDIAN_TARGET_US, P99_TARGET_US = 30.0, 150.0
+
+
+@dataclass
+class Timing:
+    """Wall times of one way of calling a model, sorted, microseconds a call."""
+
+    what: str
+    steps_per_call: int
+    times: list[float]
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.times)
+
+    @property
+    def p99(self) -> float:
+        return self.times[min(len(self.times) - 1, int(0.99 * len(self.times)))]
+
+    def met(self) -> bool:
+        return self.median / self.steps_per_call <= MEDIAN_TARGET_US and self.p99 / self.steps_per_call <= P99_TARGET_US
+
+
+def load(model_path: str):
+    """The file as torch.jit.load gives it, a version 2 file seen through the version 3 contract."""
+    from hexbot.gaits.cpg_model import Version2
+
+    model = torch.jit.load(model_path, map_location="cpu")
+    return Version2(model) if int(model.version) == 2 else model
 
 
 def trace_digest(model_path: str, steps: int) -> str:
@@ -40,28 +80,42 @@ def trace_digest(model_path: str, steps: int) -> str:
     from hexbot.gaits.cpg_training.export import output_digest
 
     torch.set_num_threads(1)
-    return output_digest(torch.jit.load(model_path, map_location="cpu"), steps)
+    return output_digest(load(model_path), steps)
 
 
-def time_calls(model_path: str, calls: int, steps_per_call: int) -> list[float]:
-    """Wall time (microseconds) of each of `calls` calls of `steps_per_call` steps, after a warm-up."""
-    torch.set_num_threads(1)
-    model = torch.jit.load(model_path, map_location="cpu")
+def time_calls(model, calls: int, steps_per_call: int, commands: list[torch.Tensor]) -> list[float]:
+    """Wall time (microseconds) of each of `calls` calls of `steps_per_call` steps, after a warm-up,
+    sorted; call i runs under commands[i % len(commands)]."""
     times = []
     with torch.no_grad():
         state = model.initial_state()
-        for _ in range(WARMUP_STEPS):  # TorchScript profiles and optimizes the first runs
-            state, _ = model(state, steps_per_call)
-        for _ in range(calls):
+        for i in range(WARMUP_STEPS):  # TorchScript profiles and optimizes the first runs
+            state, _ = model(state, commands[i % len(commands)], steps_per_call)
+        for i in range(calls):
+            command = commands[i % len(commands)]
             start = time.perf_counter_ns()
-            state, _ = model(state, steps_per_call)
+            state, _ = model(state, command, steps_per_call)
             times.append((time.perf_counter_ns() - start) / 1e3)
-    return times
+    return sorted(times)
 
 
-def steps_per_tick(model_path: str, rate_hz: float = 50.0) -> int:
-    model = torch.jit.load(model_path, map_location="cpu")
-    return round(model.steps_per_second / rate_hz)
+def timings(model_path: str, calls: int) -> list[Timing]:
+    """One Euler step a call and one 50 Hz tick a call under the walking command; for a model
+    that takes a command, also ticks under a command that changes every tick."""
+    from hexbot.gaits.cpg_training.export import digest_command
+
+    torch.set_num_threads(1)
+    model = load(model_path)
+    tick = round(model.steps_per_second / 50.0)
+    walk = digest_command(model)  # the fastest forward walk it was trained on (zero: takes none)
+    found = [Timing("one Euler step a call", 1, time_calls(model, calls, 1, [walk])),
+             Timing(f"one 50 Hz tick ({tick} steps) a call", tick, time_calls(model, calls, tick, [walk]))]
+    if model.command_limits:
+        # Full and half speed in turn: the drive never reaches its target, so every Euler step
+        # moves the drive and the gate and recomputes the tonic inputs.
+        found.append(Timing("one tick a call, the command changing every tick", tick,
+                            time_calls(model, calls, tick, [walk, walk / 2])))
+    return found
 
 
 def fresh_process_digest(model_path: str, steps: int) -> str:
@@ -70,31 +124,46 @@ def fresh_process_digest(model_path: str, steps: int) -> str:
     return subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip()
 
 
+def digest_check(model_path: str) -> bool:
+    """Whether this process and a fresh one reproduce the digest the training process stored."""
+    stored = json.loads(torch.jit.load(model_path, map_location="cpu").training_report)["output_digest"]
+    steps = stored["steps"]
+    mine, fresh = trace_digest(model_path, steps), fresh_process_digest(model_path, steps)
+    same = mine == fresh == stored["sha256"]
+    print(f"{model_path}: {steps} steps from initial_state(): training process {stored['sha256'][:16]}..., this "
+          f"process {mine[:16]}..., fresh process {fresh[:16]}...: {'bit-identical' if same else 'DIFFERENT'}")
+    return same
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
-    parser.add_argument("--steps", type=int, default=10000)
+    parser.add_argument("--compare", type=Path, default=COMPARED,
+                        help="a second model timed beside it (default: the model shipped before steering)")
+    parser.add_argument("--steps", type=int, default=10000, help="calls timed per row")
     args = parser.parse_args()
-    path = str(args.model)
+    paths = [str(args.model), str(args.compare)]
+    rows = {path: timings(path, args.steps) for path in paths}
 
-    met = True
-    tick = steps_per_tick(path)
-    for per_call, what in ((1, "one Euler step a call"), (tick, f"one 50 Hz tick ({tick} steps) a call")):
-        times = sorted(time_calls(path, args.steps, per_call))
-        median, p99 = statistics.median(times), times[min(len(times) - 1, int(0.99 * len(times)))]
-        step_median, step_p99 = median / per_call, p99 / per_call
-        met = met and step_median <= MEDIAN_TARGET_US and step_p99 <= P99_TARGET_US
-        print(f"{path}, {args.steps} calls on 1 thread, {what}: per call median {median:.1f} us, p99 {p99:.1f} us, "
-              f"max {times[-1]:.1f} us; per Euler step median {step_median:.1f} us (target <= {MEDIAN_TARGET_US:g}), "
-              f"p99 {step_p99:.1f} us (target <= {P99_TARGET_US:g})")
-
-    stored = json.loads(torch.jit.load(path, map_location="cpu").training_report)["output_digest"]
-    steps = stored["steps"]
-    mine, fresh = trace_digest(path, steps), fresh_process_digest(path, steps)
-    same = mine == fresh == stored["sha256"]
-    met = met and same
-    print(f"{steps} steps from initial_state(): training process {stored['sha256'][:16]}..., this process "
-          f"{mine[:16]}..., fresh process {fresh[:16]}...: {'bit-identical' if same else 'DIFFERENT'}")
+    print(f"{args.steps} calls a row on 1 thread, microseconds; targets per Euler step: median <= "
+          f"{MEDIAN_TARGET_US:g}, p99 <= {P99_TARGET_US:g} (met is judged on --model)")
+    names = [f"{path} (v{int(load(path).version)})" for path in paths]
+    print(f"  {'':<50}" + "".join(f"  {name[-44:]:>44}" for name in names))
+    print(f"  {'':<50}" + "  {:>44}".format("call median / p99, Euler step median / p99") * len(paths))
+    for row, what in enumerate(timing.what for timing in rows[paths[0]]):
+        cells = []
+        for path in paths:
+            found = rows[path]
+            if row < len(found):
+                t = found[row]
+                cells.append(f"{t.median:.1f} / {t.p99:.1f}, {t.median / t.steps_per_call:.1f} / "
+                             f"{t.p99 / t.steps_per_call:.1f}")
+            else:
+                cells.append("- (takes no command)")
+        print(f"  {what:<50}" + "".join(f"  {cell:>44}" for cell in cells))
+    met = all(t.met() for t in rows[paths[0]])
+    for path in paths:
+        met = digest_check(path) and met
     print("all met" if met else "NOT met")
     return 0 if met else 1
 
