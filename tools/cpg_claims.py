@@ -49,7 +49,8 @@
     python tools/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
                                [--commands VX,VY,WZ ...]
 
-Prints the figures; run by hand, not a test. About four minutes on 2 cores.
+Prints the figures; run by hand, not a test. About four minutes on 2 cores, and about half a
+minute more for each table of --model (two a command).
 """
 
 from __future__ import annotations

@@ -24,12 +24,12 @@ It also reports the joint angles' period error (median over the joints, under ea
 command; under stop the output is the standing pose exactly, and the table says how far from it
 the angles are), the fixed-point margins of the network (which depend on c's range alone, not on
 the command), and the range of the tonic inputs c reached over every step of every command,
-against [c_min, c_max].
+against [c_min, c_max] and beside their range under stop (how far the command moves them).
 
     python tools/cpg_commands.py [--model FILE.pt] [--commands 1000] [--seed 0] [--periods 40] [--json OUT]
 
-Prints a table of figures (and writes them as JSON with --json); run by hand, not a test. Under
-a minute on 2 cores.
+Prints a table of figures (and writes them as JSON with --json); run by hand, not a test. About
+half a minute on one core of the 2-core development machine.
 """
 
 from __future__ import annotations
@@ -180,6 +180,7 @@ def main() -> int:
         "stop_off_stand_rad": float(result.off_stand[1]),
         "margins": {"oscillation": float(margins.oscillation[0]), "stationary": float(margins.stationary[0])},
         "c_range": {"reached": [float(result.c_low.min()), float(result.c_high.max())],
+                    "stop": [float(result.c_low[1]), float(result.c_high[1])],
                     "allowed": [config.c_min, config.c_max]},
         "wall_s": time.perf_counter() - started,
     }
@@ -207,7 +208,7 @@ def print_figures(f: dict) -> None:
         ("commands with every unit oscillating", f"{osc['drawn']}/{f['commands']}; stop: "
                                                  f"{'yes' if osc['stop'] else 'NO'}; default: "
                                                  f"{'yes' if osc['default'] else 'NO'}"),
-        ("smallest unit swing / its swing at the default (stop, drawn)", f"{f['smallest_swing_relative']:.3f} at {vector(f['smallest_swing_at'])}"),
+        ("smallest unit swing / its swing at the default (stop, drawn)", f"{f['smallest_swing_relative']:.4f} at {vector(f['smallest_swing_at'])}"),
         ("worst unit period deviation", f"{100 * f['worst_unit_period_deviation']:.3f} % "
                                         f"({f['units_without_period']} unit runs without a period)"),
         ("joint angles' period error, median over joints, worst command",
@@ -218,7 +219,8 @@ def print_figures(f: dict) -> None:
          f"no stable fixed point)"),
         ("tonic inputs c reached over every command", f"[{low:.4f}, {high:.4f}], "
                                                       f"{'within' if inside else 'OUTSIDE'} [c_min, c_max] = "
-                                                      f"[{c_min:g}, {c_max:g}]"),
+                                                      f"[{c_min:g}, {c_max:g}]; under stop alone "
+                                                      f"[{f['c_range']['stop'][0]:.4f}, {f['c_range']['stop'][1]:.4f}]"),
         ("wall time", f"{f['wall_s']:.0f} s"),
     ]
     width = max(len(name) for name, _ in rows)
