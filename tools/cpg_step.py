@@ -150,7 +150,8 @@ def main() -> int:
     names = [f"{path} (v{int(load(path).version)})" for path in paths]
     print(f"  {'':<50}" + "".join(f"  {name[-44:]:>44}" for name in names))
     print(f"  {'':<50}" + "  {:>44}".format("call median / p99, Euler step median / p99") * len(paths))
-    for row, what in enumerate(timing.what for timing in rows[paths[0]]):
+    longest = max(rows.values(), key=len)  # a steerable model has one row more
+    for row, what in enumerate(timing.what for timing in longest):
         cells = []
         for path in paths:
             found = rows[path]
