@@ -12,7 +12,10 @@ It draws --commands twists (vx, vy, wz) uniformly from the box of the model's co
 default command (the IK gait's, clipped to the limits, as CpgGait walks it) are run besides.
 All of them run batched, CHUNK at a time, through the file as torch.jit.load gives it, from
 initial_state() for --periods gait periods (470 Euler steps each); the last JUDGED_PERIODS are
-judged. Under each command every unit's u_e - u_f must
+judged, and counted twice: the commands under which every unit's u_e - u_f swings (what the
+normalization layer guarantees for any tonic inputs in range), and those under which every unit
+also keeps the gait's period (what the training must add: tonic inputs that move far enough with
+the command change the rhythm, though never stop it). Under each command every unit's u_e - u_f must
 
   swing: its peak-to-peak above SWING_FRACTION of that unit's peak-to-peak under the default
          command (a unit heading for a fixed point shrinks toward 0, a unit that still moves a
@@ -157,7 +160,9 @@ def main() -> int:
 
     threshold = SWING_FRACTION * result.swing[0]  # (N,) per unit, from the default command
     deviation = np.abs(result.unit_period / PERIOD - 1)  # nan where a unit did not cross twice
-    oscillates = (result.swing > threshold) & (deviation <= PERIOD_TOLERANCE)  # nan compares False
+    swings = result.swing > threshold  # the guarantee: no unit comes to rest
+    on_rhythm = deviation <= PERIOD_TOLERANCE  # what training must add: nan compares False
+    oscillates = swings & on_rhythm
     walking = slice(2, None)  # the drawn commands
     relative = result.swing[1:] / result.swing[0]
     joint_error = np.nanmedian(np.abs(result.joint_period[walking] / PERIOD - 1), axis=1)
@@ -169,6 +174,8 @@ def main() -> int:
         "default_command": [default.vx, default.vy, default.wz],
         "commands": len(drawn),
         "swing_threshold_fraction": SWING_FRACTION, "period_tolerance": PERIOD_TOLERANCE,
+        "all_units_swing": {"drawn": int(swings[walking].all(axis=1).sum()),
+                            "stop": bool(swings[1].all()), "default": bool(swings[0].all())},
         "all_units_oscillate": {"drawn": int(oscillates[walking].all(axis=1).sum()),
                                 "stop": bool(oscillates[1].all()), "default": bool(oscillates[0].all())},
         "smallest_swing_relative": float(relative.min()),  # over stop and the drawn commands
@@ -194,7 +201,7 @@ def main() -> int:
 
 
 def print_figures(f: dict) -> None:
-    limits, osc = f["limits"], f["all_units_oscillate"]
+    limits, osc, swing = f["limits"], f["all_units_oscillate"], f["all_units_swing"]
     (low, high), (c_min, c_max) = f["c_range"]["reached"], f["c_range"]["allowed"]
     inside = c_min <= low and high <= c_max
     vector = (lambda v: f"({v[0]:+.3f} m/s, {v[1]:+.3f} m/s, {v[2]:+.3f} rad/s)")
@@ -205,7 +212,10 @@ def print_figures(f: dict) -> None:
     print(f"  a unit oscillates: u_e - u_f peak-to-peak above {f['swing_threshold_fraction']:.0%} of its swing "
           f"under the default command, period within {f['period_tolerance']:.0%} of 4 pi")
     rows = [
-        ("commands with every unit oscillating", f"{osc['drawn']}/{f['commands']}; stop: "
+        ("commands with every unit swinging (no stable fixed point)", f"{swing['drawn']}/{f['commands']}; stop: "
+                                                 f"{'yes' if swing['stop'] else 'NO'}; default: "
+                                                 f"{'yes' if swing['default'] else 'NO'}"),
+        ("commands with every unit swinging at the gait's period", f"{osc['drawn']}/{f['commands']}; stop: "
                                                  f"{'yes' if osc['stop'] else 'NO'}; default: "
                                                  f"{'yes' if osc['default'] else 'NO'}"),
         ("smallest unit swing / its swing at the default (stop, drawn)", f"{f['smallest_swing_relative']:.4f} at {vector(f['smallest_swing_at'])}"),
