@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
 from hexbot.gaits.cpg_eval import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
@@ -25,6 +26,7 @@ from hexbot.gaits.cpg_training.reports import Progress
 from hexbot.gaits.cpg_training.selection import calibrate_frequency, measured_period
 from hexbot.gaits.cpg_training.settings import PhaseConfig, TrainConfig
 from hexbot.gaits.ik_dataset import record_ik
+from hexbot.gaits.ik_grid import record_at
 from hexbot.robot import load_robot
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
@@ -217,22 +219,26 @@ def test_cmd_train_refuses_a_missing_dataset_and_a_bad_out_directory(tmp_path):
 # --- the shipped model -------------------------------------------------------------------------
 
 
-def test_the_shipped_model_does_what_its_training_report_claims(target):
-    """Loaded as the robot loads it, run 10 periods: the early-window figures of its report.
-
-    Each body target the report marks as met must hold here too; one it marks as missed is
-    checked against the measured value, not the target (the report says what is missing).
-    """
+def test_the_shipped_model_does_what_its_training_report_claims():
+    """Loaded as the robot loads it, at three held-out commands of its report (the first, a middle
+    one and the worst), run 10 periods: the early-window RMSE the report claims, within target."""
     model = load_cpg(DEFAULT_MODEL, ROBOT)
     report = json.loads(model.training_report)
-    step, state = policy_step(model)
-    (e,) = evaluate(free_run(step, state, 10), target, ((5.0, 10.0),), ROBOT.joint_names)
-    claimed = report["evaluation"]["windows"][0]["rmse"]
-    assert e.windows[0].rmse == pytest.approx(claimed, abs=1e-3)
-    if report["targets"]["body.rmse_early"]["met"]:
-        assert e.windows[0].rmse <= report["targets"]["body.rmse_early"]["limit"]
-    if report["targets"]["body.tripod_phase_error"]["met"]:
-        assert e.tripod_phase_error <= report["targets"]["body.tripod_phase_error"]["limit"]
+    (command,) = [phase for phase in report["phases"] if phase["name"] == "command"]
+    held_out = command["evaluation"]["held_out"]["commands"]
+    picked = [held_out[0], held_out[len(held_out) // 2], max(held_out, key=lambda c: c["rmse"])]
+    scale = model.command_scale[0].double().numpy()
+    twists = [np.array(c["command"]) * scale for c in picked]
+    lower = model.lower[0].double().numpy()
+    signals = record_at(ROBOT, [Command(*twist) for twist in twists], lower, lower + model.span[0].double().numpy())
+    limit = report["targets"]["command.rmse"]["limit"]
+    assert report["targets"]["command.rmse"]["met"] and limit <= 0.05
+    for claimed, twist, signal in zip(picked, twists, signals):
+        step, state = policy_step(model, torch.tensor([twist], dtype=torch.float32))
+        (e,) = evaluate(free_run(step, state, 10), PeriodicTarget.from_signals(signal), ((5.0, 10.0),),
+                        ROBOT.joint_names)
+        assert e.windows[0].rmse == pytest.approx(claimed["windows"][0]["rmse"], abs=1e-3)
+        assert e.windows[0].rmse <= limit and abs(e.frequency_error) <= report["targets"]["command.frequency_error"]["limit"]
     assert model.warmup_steps >= 5 * STEPS_PER_PERIOD  # the transient the evaluation skips
 
 

@@ -47,7 +47,7 @@
     (file_params); a version 2 file has one network, kicked once.
 
     python tools/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
-                               [--commands VX,VY,WZ ...]
+                               [--commands VX,VY,WZ ...] [--model-only]
 
 Prints the figures; run by hand, not a test. About four minutes on 2 cores, and about half a
 minute more for each table of --model (two a command).
@@ -461,18 +461,23 @@ def main() -> None:
     parser.add_argument("--commands", nargs="+", metavar="VX,VY,WZ",
                         help="steady commands (m/s, m/s, rad/s) a version 3 --model is kicked at (default: stop, "
                              "the fastest forward, backward, sideways, turn, and an arc at half speed and half turn)")
+    parser.add_argument("--model-only", action="store_true", help="with --model: its tables alone, no random networks")
     args = parser.parse_args()
+    if args.model_only and not args.model:
+        parser.error("--model-only needs --model")
     torch.set_num_threads(1)  # the batches are small: threads only add overhead
     start = time.perf_counter()
-    random_parametrizations(args.networks, args.seed)
+    if not args.model_only:
+        random_parametrizations(args.networks, args.seed)
     print(f"\n(b) perturbation test (Fig. 4): +delta on every state variable after {TRANSIENT_PERIODS} periods; "
           f"returned = within {RETURNED:.0%} of the cycle over the last of {AFTER_PERIODS} periods; distances "
           f"relative to the cycle's size, output RMSE relative to its peak-to-peak, phase shift in periods")
-    perturbation_table("leg, 3 units", random_legs(4 * args.kicked, args.seed), args.kicked)
-    perturbation_table("body, 18 units, six random legs (merge_legs, coxa coupling)",
-                       random_bodies(12 * args.kicked, args.seed, copies=False), args.kicked)
-    perturbation_table("body, 18 units, six copies of a random leg",
-                       random_bodies(4 * args.kicked, args.seed, copies=True), args.kicked)
+    if not args.model_only:
+        perturbation_table("leg, 3 units", random_legs(4 * args.kicked, args.seed), args.kicked)
+        perturbation_table("body, 18 units, six random legs (merge_legs, coxa coupling)",
+                           random_bodies(12 * args.kicked, args.seed, copies=False), args.kicked)
+        perturbation_table("body, 18 units, six copies of a random leg",
+                           random_bodies(4 * args.kicked, args.seed, copies=True), args.kicked)
     if args.model:
         for name, command in model_commands(args.model, args.commands):
             where = "" if command is None else f" at {name}"
