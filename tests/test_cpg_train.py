@@ -201,11 +201,12 @@ def test_measured_period_of_a_unit_scaled_to_the_gait_frequency():
 # --- the command -------------------------------------------------------------------------------
 
 
-def test_cmd_train_refuses_a_missing_dataset_and_a_bad_out_directory(tmp_path):
+def test_cmd_train_refuses_a_missing_dataset_or_grid_and_a_bad_out_directory(tmp_path, dataset):
     from hexbot.cli.train import cmd_train
 
     def args(**kw):
-        base = dict(dataset=tmp_path / "missing.npz", out=tmp_path / "m.pt", seed=0, figures=None, quiet=True)
+        base = dict(dataset=tmp_path / "missing.npz", grid=None, out=tmp_path / "m.pt", seed=0, figures=None,
+                    quiet=True)
         return argparse.Namespace(**{**base, **kw})
 
     with pytest.raises(HexbotError, match="no such dataset"):
@@ -214,6 +215,11 @@ def test_cmd_train_refuses_a_missing_dataset_and_a_bad_out_directory(tmp_path):
         cmd_train(args(out=tmp_path / "nowhere" / "m.pt"))
     with pytest.raises(HexbotError, match="--figures"):
         cmd_train(args(figures=tmp_path / "nowhere"))
+    dataset.save(tmp_path / "ik.npz")
+    with pytest.raises(HexbotError, match="no such command grid file"):
+        cmd_train(args(dataset=tmp_path / "ik.npz", grid=tmp_path / "grid.npz"))
+    with pytest.raises(HexbotError, match="not a hexbot command grid"):
+        cmd_train(args(dataset=tmp_path / "ik.npz", grid=tmp_path / "ik.npz"))  # a dataset, not a grid
 
 
 # --- the shipped model -------------------------------------------------------------------------
