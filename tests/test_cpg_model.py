@@ -237,3 +237,15 @@ def test_hexbot_run_steers_a_cpg_model_and_says_what_of_a_command_it_cannot_foll
 
     report = json.loads(report_path.read_text())
     assert report["gait"] == "cpg" and report["ended"] == "completed" and report["torque_off"] is True
+
+
+def test_hexbot_run_walks_a_cpg_model_through_a_script_and_from_stdin(model_file, tmp_path):
+    script = tmp_path / "walk.toml"
+    script.write_text("[[step]]\nvx = 0.05\nseconds = 0.5\n[[step]]\nwz = 0.3\nseconds = 0.5\n")
+    base = [sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--model", str(model_file), "--backend", "fake"]
+    result = subprocess.run([*base, "--script", str(script)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    lines = '{"vx": 0.05}\n{"vy": -0.03, "wz": 0.2}\n'
+    result = subprocess.run([*base, "--stdin", "--duration", "1"], input=lines, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
