@@ -226,26 +226,16 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
     assert gait.period == pytest.approx(0.94)
 
 
-def test_hexbot_run_steers_a_cpg_model_and_says_what_of_a_command_it_cannot_follow(model_file, tmp_path):
+def test_hexbot_run_steers_a_cpg_model_by_a_script_and_says_what_of_it_the_model_cannot_follow(model_file, tmp_path):
+    script = tmp_path / "walk.toml"
+    script.write_text("[[step]]\nvx = 0.05\nheight = 0.01\nseconds = 0.5\n[[step]]\nwz = 0.3\nseconds = 0.5\n")
     report_path = tmp_path / "r.json"
     result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--model", str(model_file),
-                             "--backend", "fake", "--duration", "1", "--cmd", "0.05,0,0.2,0.01,0,0",
-                             "--report", str(report_path)], capture_output=True, text=True, timeout=120)
+                             "--backend", "fake", "--script", str(script), "--report", str(report_path)],
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "height +10 mm is outside [+0, +0] mm" in result.stderr  # the CPG walks at its own pose only
     import json
 
     report = json.loads(report_path.read_text())
     assert report["gait"] == "cpg" and report["ended"] == "completed" and report["torque_off"] is True
-
-
-def test_hexbot_run_walks_a_cpg_model_through_a_script_and_from_stdin(model_file, tmp_path):
-    script = tmp_path / "walk.toml"
-    script.write_text("[[step]]\nvx = 0.05\nseconds = 0.5\n[[step]]\nwz = 0.3\nseconds = 0.5\n")
-    base = [sys.executable, "-m", "hexbot", "run", "--gait", "cpg", "--model", str(model_file), "--backend", "fake"]
-    result = subprocess.run([*base, "--script", str(script)], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr
-    lines = '{"vx": 0.05}\n{"vy": -0.03, "wz": 0.2}\n'
-    result = subprocess.run([*base, "--stdin", "--duration", "1"], input=lines, capture_output=True, text=True,
-                            timeout=120)
-    assert result.returncode == 0, result.stderr

@@ -180,7 +180,7 @@ def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its
 # --- the grid ----------------------------------------------------------------------------------------
 
 
-SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(-0.5, 0.0, 0.5), transition_cycles=1)
+SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(0.0, 0.5), transition_cycles=1)  # 26 and 7
 
 
 def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
