@@ -9,9 +9,10 @@ parameters alone. What is learned:
    command (each leg's outputs from its own units, as in (c)), with the target at the phase shift
    the body settled on at the default command: one shift for every command, so that the phase of
    the legs does not jump when the command changes;
-2. the tonic gains and the readout together, by back-propagation through windows of free runs at
-   a few trained commands an iteration (the windows of phases (b) and (c), `fit`'s), with the
-   target at that same shift, then the readout refitted by least squares;
+2. the tonic gains, by back-propagation through windows of free runs at a few trained commands an
+   iteration (after a restart, and of a run at each command that is never restarted, as phases
+   (b) and (c) train), the readout of 1 held meanwhile and the target at that same shift, then the
+   readout refitted by least squares;
 
 and the better of 1 and 2 on the trained commands is kept (the held-out ones are never looked at
 to choose). The kept model is then judged on the held-out commands, the stop, and the
@@ -169,7 +170,7 @@ def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shif
         c = pathway.tonic_input(drive, torch.ones(len(chosen), 1))
         with torch.no_grad():  # the transient, at the tonic inputs of now
             restarted = _settle(body, c.detach(), skip)
-        network = _at_tonic(body, c.repeat(2, 1, 1), 2 * len(chosen))
+        network = _AtTonic(body, c.repeat(2, 1, 1), 2 * len(chosen))
         states = window_states(network, torch.cat([restarted, settled[chosen]]), window)
         first = torch.cat([torch.full((len(chosen),), skip), settled_step[chosen]])
         steps = first[:, None] + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
@@ -190,7 +191,7 @@ def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shif
     return float(np.mean(history[:tenth])), float(np.mean(history[-tenth:]))
 
 
-class _at_tonic:
+class _AtTonic:
     """The body, batched over commands, with its tonic inputs c (C, 2, N) replaced: what
     window_states reads of a network (params(), config)."""
 
@@ -207,7 +208,7 @@ class _at_tonic:
 def _settle(body: CPGNetwork, c: Tensor, steps: int) -> Tensor:
     from hexbot.gaits.cpg import euler_step, initial_state
 
-    view = _at_tonic(body, c, len(c)).params()
+    view = _AtTonic(body, c, len(c)).params()
     unit = tuple(x.reshape(-1, 1, 1) for x in view.unit)
     state = initial_state(len(c), body.n_units)
     for _ in range(steps):
