@@ -64,7 +64,7 @@ import numpy as np
 import torch
 
 from hexbot.command import Command
-from hexbot.gaits.cpg_command import features
+from hexbot.gaits.cpg_command import features, readout_weights, tonic_inputs
 from hexbot.gaits.cpg_model import command_limits
 from hexbot.gaits.cpg import (DT, STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, CPGNetwork, CPGParams,
                               InitDistribution, euler_step, fixed_point_margins, fixed_points, max_coupling,
@@ -269,9 +269,9 @@ def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, 
         command = torch.zeros(1, 3) if command is None else command.reshape(1, 3)
         drive = (command / model.command_scale).clamp(-1.0, 1.0)
         gate = (drive != 0).any(dim=1, keepdim=True).float()
-        c = (c_min + c_span * torch.sigmoid(step.c_hat + torch.cat([drive, gate], 1) @ step.tonic_gain)).reshape(1, 2, n)
+        c = tonic_inputs(step.c_hat, step.tonic_gain, step.c_min, step.c_span, drive, gate).reshape(1, 2, n)
         phi = features(drive, step.powers)
-        w_out = torch.einsum("bp,pio->boi", phi, step.w_out)  # (1, n_out, 2N)
+        w_out = readout_weights(phi, step.w_out).transpose(1, 2)  # (1, n_out, 2N)
         b_out = phi @ step.b_out
     return CPGParams(*unit, inhibition[:n, :n][None], c, w_out, b_out), config
 

@@ -34,7 +34,7 @@ import itertools
 import torch
 from torch import Tensor, nn
 
-from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGConfig, CPGNetwork, CPGParams
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGConfig, CPGNetwork, CPGParams, initial_state
 
 COMMAND_AXES = ("vx", "vy", "wz")
 TONIC_INPUTS = 4
@@ -54,6 +54,16 @@ def _of_total(total: int) -> list[tuple[int, int, int]]:
 def features(drive: Tensor, powers: Tensor) -> Tensor:
     """phi(d) (B, P) for drives (B, 3): the product of each axis to its power (0 ** 0 = 1)."""
     return torch.prod(drive.unsqueeze(1) ** powers, dim=2)
+
+
+def tonic_inputs(c_hat: Tensor, gains: Tensor, c_min: Tensor, c_span: Tensor, drive: Tensor, gate: Tensor) -> Tensor:
+    """c (B, 2N) = c_min + c_span sigmoid(c_hat + (drive, gate) K) for drives (B, 3), gates (B, 1)."""
+    return c_min + c_span * torch.sigmoid(c_hat + torch.cat([drive, gate], 1) @ gains)
+
+
+def readout_weights(phi: Tensor, w_out: Tensor) -> Tensor:
+    """The readout's weights (B, 2N, n_out) at features phi (B, P): sum_p phi_p W_p."""
+    return torch.einsum("bp,pio->bio", phi, w_out)
 
 
 def drive_rate(duty: float) -> float:
@@ -94,6 +104,8 @@ class SteerableStep(nn.Module):
         self.register_buffer("powers", powers.detach().clone())  # (P, 3)
         self.register_buffer("stand", stand.detach().reshape(1, -1).clone())
         self.takes_command = bool(takes_command)
+        drive_and_gate = torch.tensor([[0.0, 0.0, 0.0, 0.0 if takes_command else 1.0]])
+        self.register_buffer("start", torch.cat([initial_state(1, n), drive_and_gate], dim=1))
 
     @classmethod
     def fixed(cls, network: CPGNetwork, member: int = 0) -> "SteerableStep":
@@ -126,8 +138,7 @@ class SteerableStep(nn.Module):
             g = torch.relu(u)
             u, v = torch.lerp(u, c - self.beta * v - g @ self.inhibition, self.a), torch.lerp(v, g, self.b)
         phi = features(drive, self.powers)
-        weights = torch.einsum("bp,pio->bio", phi, self.w_out)
-        walking = torch.bmm(u.unsqueeze(1), weights).squeeze(1) + phi @ self.b_out
+        walking = torch.bmm(u.unsqueeze(1), readout_weights(phi, self.w_out)).squeeze(1) + phi @ self.b_out
         y = self.stand + gate * (walking - self.stand)
         return torch.cat([u, v, drive, gate], dim=1), y
 
@@ -136,18 +147,13 @@ class SteerableStep(nn.Module):
         return bool(torch.equal(drive, target)) and bool(torch.equal(gate, asked.to(gate.dtype)))
 
     def _tonic(self, drive: Tensor, gate: Tensor) -> Tensor:
-        return self.c_min + self.c_span * torch.sigmoid(self.c_hat + torch.cat([drive, gate], 1) @ self.tonic_gain)
+        return tonic_inputs(self.c_hat, self.tonic_gain, self.c_min, self.c_span, drive, gate)
 
     @torch.jit.export
     def initial_state(self, batch: int = 1) -> Tensor:
         """The restart state: u_e = 0.1, u_f = -0.1, v = 0, drive 0, gate 0 (standing), or 1 for
         a network that takes no command."""
-        n = self.n_units
-        state = torch.zeros(batch, 4 * n + 4)
-        state[:, :n] = 0.1
-        state[:, n:2 * n] = -0.1
-        state[:, 4 * n + 3] = 0.0 if self.takes_command else 1.0
-        return state
+        return self.start.expand(batch, -1).clone()
 
 
 def _toward(x: Tensor, target: Tensor, rate: float) -> Tensor:
@@ -177,13 +183,14 @@ class CommandPathway(nn.Module):
     def tonic_input(self, drive: Tensor, gate: Tensor) -> Tensor:
         """c (B, 2, N) for drives (B, 3) and gates (B, 1)."""
         cfg = self.body.config
-        logits = self.body.c_hat.reshape(1, -1) + torch.cat([drive, gate], 1) @ self.tonic_gain
-        return (cfg.c_min + (cfg.c_max - cfg.c_min) * torch.sigmoid(logits)).reshape(-1, 2, self.body.n_units)
+        c = tonic_inputs(self.body.c_hat.reshape(1, -1), self.tonic_gain, torch.tensor(cfg.c_min),
+                         torch.tensor(cfg.c_max - cfg.c_min), drive, gate)
+        return c.reshape(-1, 2, self.body.n_units)
 
     def readout(self, states: Tensor, drive: Tensor) -> Tensor:
         """y_walk (B, T, n_out) of states (B, T, 4N...) at constant drives (B, 3) (gate 1)."""
         phi = features(drive, self.powers)
-        weights = torch.einsum("bp,pio->bio", phi, self.w_out * self.mask)
+        weights = readout_weights(phi, self.w_out * self.mask)
         u = states[..., :2 * self.body.n_units]
         return torch.matmul(u, weights) + (phi @ self.b_out).unsqueeze(1)
 
