@@ -86,8 +86,9 @@ class PeriodicTarget:
         return self.table.shape[-1]
 
     def at(self, steps: Tensor, shift: Tensor) -> Tensor:
-        """Target rows (B, L, J) for outputs after Euler steps `steps` (L,), shifted by `shift` (B,)."""
-        rows = (steps.long().unsqueeze(0) + shift.long().unsqueeze(1)) % STEPS_PER_PERIOD  # (B, L)
+        """Target rows (B, L, J) for outputs after Euler steps `steps`, (L,) for every member or
+        (B, L) each its own, shifted by `shift` (B,)."""
+        rows = (torch.atleast_2d(steps.long()) + shift.long().unsqueeze(1)) % STEPS_PER_PERIOD  # (B, L)
         table = self.table.expand(len(shift), -1, -1)
         return torch.gather(table, 1, rows.unsqueeze(-1).expand(-1, -1, self.n_joints))
 

@@ -29,12 +29,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork, initial_state
 from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, features
 from hexbot.gaits.cpg_eval import FreeRun, PeriodicTarget, evaluate
-from hexbot.gaits.cpg_training.loop import RMSPROP_ALPHA
+from hexbot.gaits.cpg_training.loop import RMSPROP_ALPHA, window_states
 from hexbot.gaits.cpg_training.reports import PhaseReport, Progress
 from hexbot.gaits.cpg_training.settings import SteeringConfig
+from hexbot.gaits.ik import PATTERNS
 from hexbot.gaits.ik_grid import CommandGrid
 
 
@@ -47,13 +48,14 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
     targets = PeriodicTarget.from_signals_batch(grid.signals)
     drives = torch.as_tensor(grid.normalized, dtype=torch.float32)
 
-    pathway = CommandPathway(body, config.degree, torch.as_tensor(grid.stand), duty=0.5)
+    pathway = CommandPathway(body, config.degree, torch.as_tensor(grid.stand), duty=PATTERNS[grid.gait.pattern].duty)
     least_squares = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
     by_least_squares = _state_dict(pathway)
     start_rmse, end_rmse = learn(pathway, drives[trained], targets.select(trained), shift, config, progress,
                                  generator)
-    learned = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
-    kept = "learned" if learned < least_squares else "least_squares"
+    learned = (fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
+               if config.iterations else None)  # nothing learned: nothing to refit
+    kept = "learned" if learned is not None and learned < least_squares else "least_squares"
     if kept == "least_squares":
         pathway.load_state_dict(by_least_squares)
     step = scripted(pathway.freeze())
@@ -150,8 +152,6 @@ def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shif
     the command was drawn, cut from the graph): the cycle the network settles on, whose phase must
     not creep away from the common shift. Returns the window RMSE averaged over the first and the
     last tenth of the iterations."""
-    from hexbot.gaits.cpg_training.loop import window_states
-
     if config.iterations == 0:
         return math.nan, math.nan
     params = [pathway.tonic_gain]
@@ -175,8 +175,7 @@ def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shif
         first = torch.cat([torch.full((len(chosen),), skip), settled_step[chosen]])
         steps = first[:, None] + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
         y = pathway.readout(states, drive.repeat(2, 1))
-        target = torch.stack([targets.select(chosen.repeat(2)[k:k + 1]).at(steps[k], torch.tensor([shift]))[0]
-                              for k in range(len(steps))])
+        target = targets.select(chosen.repeat(2)).at(steps, torch.full((len(steps),), shift))
         mse = (y - target.to(y.dtype)).pow(2).mean()
         optimizer.zero_grad()
         mse.backward()
@@ -205,15 +204,10 @@ class _AtTonic:
                           w=expand(p.w), c=self.c, w_out=expand(p.w_out), b_out=expand(p.b_out))
 
 
+@torch.no_grad()
 def _settle(body: CPGNetwork, c: Tensor, steps: int) -> Tensor:
-    from hexbot.gaits.cpg import euler_step, initial_state
-
-    view = _AtTonic(body, c, len(c)).params()
-    unit = tuple(x.reshape(-1, 1, 1) for x in view.unit)
-    state = initial_state(len(c), body.n_units)
-    for _ in range(steps):
-        state = euler_step(state, *unit, view.w, c, body.config.dt)
-    return state
+    """The state `steps` Euler steps after the initial state, at tonic inputs c (C, 2, N)."""
+    return window_states(_AtTonic(body, c, len(c)), initial_state(len(c), body.n_units), 1, stride=steps)[:, -1]
 
 
 # --- judging ----------------------------------------------------------------------------------
