@@ -23,7 +23,7 @@ ROBOT = load_robot()
 LOWER = np.linspace(-1.0, 0.0, 18)
 UPPER = LOWER + 0.5
 LIMITS = IkGait(ROBOT).limits.nominal()
-SCALE = (LIMITS.max_speed, LIMITS.max_sideways, LIMITS.max_turn)
+SCALE = LIMITS.twist_scale
 VERSION_2 = Path(__file__).with_name("data") / "cpg_v2.pt"  # the model hexbot shipped before steering
 WALK = torch.tensor([[0.1, -0.05, 0.2]])
 

@@ -54,7 +54,7 @@ def test_the_polynomial_has_every_monomial_up_to_its_degree_once():
     assert powers.sum(1).max() == 3 and powers[0].tolist() == [0, 0, 0]
     d = torch.tensor([[0.5, -2.0, 3.0]])
     phi = features(d, exponents(1))
-    assert phi.tolist() == [[1.0, 0.5, -2.0, 3.0]] or sorted(phi[0].tolist()) == [-2.0, 0.5, 1.0, 3.0]
+    assert phi.tolist() == [[1.0, 0.5, -2.0, 3.0]]  # the constant, then vx, vy, wz
     assert features(torch.zeros(1, 3), exponents(2))[0].tolist() == [1.0] + [0.0] * 9
 
 
@@ -186,7 +186,7 @@ SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(0.0, 0.5), tr
 def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
     gait = IkGait(ROBOT)
     commands, held_out = grid_commands(gait)
-    scale = np.array([gait.limits.max_speed, gait.limits.max_sideways, gait.limits.max_turn])
+    scale = np.array(gait.limits.twist_scale)
     points = np.array([[c.vx, c.vy, c.wz] for c in commands]) / scale
     held = np.array(held_out)
     assert all(gait.limits.load(c) <= 1 + 1e-9 for c in commands)

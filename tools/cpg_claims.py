@@ -65,7 +65,7 @@ import torch
 
 from hexbot.command import Command
 from hexbot.gaits.cpg_command import features, readout_weights, tonic_inputs
-from hexbot.gaits.cpg_model import command_limits
+from hexbot.gaits.cpg_model import as_version_3, command_limits
 from hexbot.gaits.cpg import (DT, STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, CPGNetwork, CPGParams,
                               InitDistribution, euler_step, fixed_point_margins, fixed_points, max_coupling,
                               merge_legs, oscillation_period, random_init)
@@ -428,7 +428,7 @@ def model_commands(path: str, given: list[str] | None) -> list[tuple[str, torch.
     or the defaults of --commands within the file's command limits; one unnamed entry (None)
     for a model that takes no command. A command beyond the limits is refused."""
     model = torch.jit.load(path, map_location="cpu")
-    limits = command_limits(model) if int(model.version) >= 3 else None  # version 2 has no such metadata
+    limits = command_limits(as_version_3(model))
     if limits is None:
         if given:
             raise SystemExit(f"{path} takes no command: --commands does not apply")

@@ -66,7 +66,7 @@ SAMPLE = 2  # Euler steps between the judged samples: 235 a period, the readout 
 def draw_commands(limits: CommandLimits, count: int, seed: int) -> np.ndarray:
     """count twists (count, 3) uniform in the limits' box, kept where the legs can follow them."""
     rng = np.random.default_rng(seed)
-    box = np.array([limits.max_speed, limits.max_sideways, limits.max_turn])
+    box = np.array(limits.twist_scale)
     kept: list[np.ndarray] = []
     while len(kept) < count:
         vx, vy, wz = rng.uniform(-box, box)

@@ -69,10 +69,9 @@ class Timing:
 
 def load(model_path: str):
     """The file as torch.jit.load gives it, a version 2 file seen through the version 3 contract."""
-    from hexbot.gaits.cpg_model import Version2
+    from hexbot.gaits.cpg_model import as_version_3
 
-    model = torch.jit.load(model_path, map_location="cpu")
-    return Version2(model) if int(model.version) == 2 else model
+    return as_version_3(torch.jit.load(model_path, map_location="cpu"))
 
 
 def trace_digest(model_path: str, steps: int) -> str:

@@ -164,6 +164,12 @@ class CommandLimits:
         """rad/s, the fastest turn on the spot, either way."""
         return 1.0 / max(self.load(Command(wz=1.0)), self.load(Command(wz=-1.0)))
 
+    @property
+    def twist_scale(self) -> tuple[float, float, float]:
+        """(max_speed, max_sideways, max_turn): the fastest twist on each axis alone, what a
+        normalized twist (each axis in [-1, 1]) is scaled by."""
+        return (self.max_speed, self.max_sideways, self.max_turn)
+
     def clip(self, command: Command) -> tuple[Command, list[str]]:
         """The command brought within the limits, and a sentence for each change (none: unchanged).
 

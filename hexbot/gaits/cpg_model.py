@@ -150,8 +150,7 @@ def load_cpg(path: str | Path, robot: Robot):
     if format_ != FORMAT or version not in READABLE_VERSIONS:
         raise HexbotError(f"{where} (format {format_!r} version {version}, expected {FORMAT!r} "
                           f"{' or '.join(map(str, READABLE_VERSIONS))})")
-    if version == 2:
-        model = Version2(model)
+    model = as_version_3(model)
     if names != list(robot.joint_names):
         raise HexbotError(f"{path}: the model drives {len(names)} joints {_first_difference(names, robot)}; "
                           f"robot {robot.name!r} has {len(robot.joint_names)}")
@@ -163,6 +162,11 @@ def load_cpg(path: str | Path, robot: Robot):
         raise HexbotError(f"{where} (its command_limits are not readable: {e})") from None
     _check_step(model, where, len(names))
     return model
+
+
+def as_version_3(model):
+    """A loaded file as version 3 steps it: a version 2 file wrapped in `Version2`, others as they are."""
+    return Version2(model) if int(model.version) == 2 else model
 
 
 def command_limits(model) -> Optional[CommandLimits]:

@@ -133,7 +133,7 @@ def _fields(params) -> dict:
 def grid_commands(gait: IkGait, spec: GridSpec = GridSpec()) -> tuple[list[Command], list[bool]]:
     """The recorded commands (module docstring) and, for each, whether it is held out."""
     limits = gait.limits
-    scale = np.array([limits.max_speed, limits.max_sideways, limits.max_turn])
+    scale = np.array(limits.twist_scale)
 
     def clipped(levels) -> list[np.ndarray]:
         found: list[np.ndarray] = []
@@ -161,7 +161,7 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
     """Record the IK gait over the command grid and along the transition walk (module docstring)."""
     gait = IkGait(robot, gait_params)
     limits = gait.limits
-    scale = np.array([limits.max_speed, limits.max_sideways, limits.max_turn])
+    scale = np.array(limits.twist_scale)
     per_cycle = recording.points // recording.cycles
     dt = gait.period / per_cycle
     commands, held_out = grid_commands(gait, spec)
