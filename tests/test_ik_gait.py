@@ -3,6 +3,7 @@ feet that move with the ground, steps that follow the command, standing and star
 limits, and the gait registry."""
 
 import dataclasses
+import json
 import math
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import pytest
 from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits import GAITS, Gait, make_gait, play
-from hexbot.gaits.ik import PATTERNS, IkGait, IkParams
+from hexbot.gaits.ik import PATTERNS, SWING_SPEED_SHARE, IkGait, IkParams
 from hexbot.kinematics import body_fk, body_ik, standing_feet
 from hexbot.robot import load_robot
 from hexbot.safety import SafetyFilter
@@ -238,6 +239,76 @@ def test_uniform_limits_bound_every_direction_alike():
     limits = CommandLimits.uniform(0.2, [(0.1, 0.0), (-0.1, 0.0)], (-0.01, 0.01), 0.1)
     assert limits.max_speed == pytest.approx(0.2) and limits.max_sideways == pytest.approx(0.2)
     assert limits.max_turn == pytest.approx(2.0)
+
+
+# --- cadence ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("pattern", list(PATTERNS))
+def test_within_the_stride_limit_the_gait_keeps_its_own_cadence(pattern):
+    """The cadence changes nothing below the stride limit: the same angles, to the bit, as the gait
+    whose limits cannot step faster."""
+    stepping, steady = IkGait(ROBOT, IkParams(pattern=pattern)), IkGait(ROBOT, IkParams(pattern=pattern))
+    steady.limits = steady.limits.one_cadence()
+    stride, turn = steady.limits.max_speed, steady.limits.max_turn
+    script = [(Command(vx=stride), 2.0), (Command(vx=-0.5 * stride, wz=0.4 * turn), 2.0), (STAND, 3.0)]
+    assert np.array_equal(walk(stepping, script)[0], walk(steady, script)[0])
+    assert stepping.cadence == 1.0 and stepping.period == stepping.own_period
+
+
+@pytest.mark.parametrize("pattern", list(PATTERNS))
+@pytest.mark.parametrize("direction", [(1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.6, 0.0, 0.9)],
+                         ids=["forward", "right", "turn", "arc"])
+def test_beyond_the_stride_limit_it_steps_the_same_stances_faster(pattern, direction):
+    """A twist k times the stride limit walks the stride limit's stances k times as fast: its joint
+    angles are those of the stride limit's walk at k times the time, which the CPG's tempo relies
+    on; up to the top cadence, where the fastest joint turns at about the swing's share of the cap."""
+    gait = IkGait(ROBOT, IkParams(pattern=pattern))
+    fastest, _ = gait.limits.clip(Command(*(100.0 * np.array(direction))))
+    k = gait.limits.cadence(fastest)
+    assert k > 1.05 and gait.limits.stride_load(fastest) == pytest.approx(k)
+    stride = Command(fastest.vx / k, fastest.vy / k, fastest.wz / k)
+    assert gait.limits.stride_load(stride) == pytest.approx(1.0)
+    dt = 0.01
+    ticks = int(3 * gait.own_period / dt)
+    fast = play(gait, fastest, dt, ticks)
+    assert gait.period == pytest.approx(gait.own_period / k)
+    slow = play(IkGait(ROBOT, IkParams(pattern=pattern)), stride, dt * k, ticks)
+    np.testing.assert_allclose(fast, slow, atol=1e-9)
+    # The top cadence is worked out on straight stances at an even pace: the walk comes near the
+    # swing's share of the cap, and within the cap itself (a turning foot's stance is an arc).
+    speed = np.abs(np.diff(fast, axis=0)).max() / dt
+    assert 0.9 * SWING_SPEED_SHARE * ROBOT.max_joint_speed < speed <= ROBOT.max_joint_speed
+
+
+def test_the_cadence_changes_smoothly_with_the_command():
+    """From a slow walk to the top speed and back: no foot jumps, every joint under the cap, the
+    cadence rising with the twist and falling again to the own one."""
+    gait = IkGait(ROBOT)
+    top, stride = gait.limits.max_speed, gait.limits.one_cadence().max_speed
+    assert top > 1.4 * stride
+    dt = 0.02
+    angles, feet, down = [gait.start(Command(vx=0.05))], [gait.feet], [gait.down]
+    cadences = []
+    for command, seconds in ((Command(vx=0.05), 1.0), (Command(vx=top), 3.0), (Command(vx=0.05), 3.0)):
+        for _ in range(int(seconds / dt)):
+            angles.append(gait.step(dt, command))
+            feet.append(gait.feet)
+            down.append(gait.down)
+            cadences.append(gait.cadence)
+    assert max(cadences) == pytest.approx(top / stride, rel=1e-6) and cadences[-1] == 1.0
+    assert np.abs(np.diff(cadences)).max() <= dt / (0.5 * gait.own_period) * top / stride + 1e-9
+    assert np.abs(np.diff(angles, axis=0)).max() / dt <= ROBOT.max_joint_speed
+    assert np.linalg.norm(np.diff(feet, axis=0), axis=2).max() < 0.02
+    assert np.array(down).sum(axis=1).min() >= 3
+
+
+def test_limits_with_cadence_round_trip_through_json_and_older_files_step_at_one_cadence():
+    limits = IkGait(ROBOT).limits
+    assert CommandLimits.from_json(limits.to_json()) == limits
+    older = json.loads(limits.to_json())
+    del older["cadences"]
+    assert CommandLimits.from_json(json.dumps(older)) == limits.one_cadence()
+    assert limits.one_cadence().max_speed < limits.max_speed
 
 
 # --- parameters ---------------------------------------------------------------------------------

@@ -92,12 +92,22 @@ class CommandLimits:
     moves over it in direction k * 360 / K deg from straight ahead, with the body's height offset
     at h / (H - 1) of its limit on its side and its tilt at t / (T - 1) of its limit (0: nominal,
     1: at the limit), interpolated between. The pose part is bounded axis by axis.
+
+    Those foot speeds are the stride limit: the longest stances the legs make at the gait's own
+    cadence. A gait that also steps faster (`cadences`, per foot and direction: how many times its
+    own cadence a stance of a share of its stride limit may be stepped at, at the nominal pose) walks beyond
+    it: a twist that needs `stride_load` times the stride limit is stepped at that many times the
+    cadence, with the stride kept at the limit, up to `top_cadence` (a foot whose stance is shorter
+    than its limit may step faster, as less of its swing is the stride).
+    `load` and everything derived from it (clip, max_speed, line) are of that whole envelope; with
+    no cadences (the default, and every limits file written before them) it is the stride limit.
     """
 
     feet: tuple[tuple[float, float], ...]  # (x, y) of each neutral foot, m, body frame
     foot_speeds: tuple  # m/s, nested [height level][tilt level][foot][direction]
     height: tuple[float, float]  # m, the lowest and highest body offset
     tilt: float  # rad, the largest roll and the largest pitch
+    cadences: tuple = ()  # [foot][share of its stride limit, 0 to 1][direction]: the fastest cadence, >= 1; (): 1
 
     @classmethod
     def uniform(cls, foot_speed: float, feet: Sequence[Sequence[float]], height: tuple[float, float],
@@ -108,11 +118,21 @@ class CommandLimits:
     def nominal(self) -> CommandLimits:
         """These walking limits at the nominal pose only, with no pose range: what a gait that
         walks at its own pose alone can follow (the steerable CPG)."""
-        return CommandLimits(self.feet, ((self.foot_speeds[0][0],),), (0.0, 0.0), 0.0)
+        return CommandLimits(self.feet, ((self.foot_speeds[0][0],),), (0.0, 0.0), 0.0, self.cadences)
+
+    def one_cadence(self) -> CommandLimits:
+        """These limits without stepping faster: the stride limit alone."""
+        return replace(self, cadences=())
+
+    def with_cadences(self, cadences: tuple) -> CommandLimits:
+        """These limits, stepped up to `cadences` (another limits' table: the same feet and directions)."""
+        if cadences and len(cadences) != len(self.feet):
+            raise ValueError("the cadence table does not match the feet")
+        return replace(self, cadences=cadences)
 
     def to_json(self) -> str:
         return json.dumps({"feet": self.feet, "foot_speeds": self.foot_speeds, "height": self.height,
-                           "tilt": self.tilt})
+                           "tilt": self.tilt, "cadences": self.cadences})
 
     @classmethod
     def from_json(cls, text: str) -> CommandLimits:
@@ -122,10 +142,13 @@ class CommandLimits:
         def frozen(x):
             return tuple(frozen(item) for item in x) if isinstance(x, list) else float(x)
 
-        limits = cls(frozen(data["feet"]), frozen(data["foot_speeds"]), frozen(data["height"]), float(data["tilt"]))
+        limits = cls(frozen(data["feet"]), frozen(data["foot_speeds"]), frozen(data["height"]), float(data["tilt"]),
+                     frozen(data.get("cadences", [])))
         if not (len(limits.feet) and all(len(speeds) == len(limits.feet)
                                          for table in limits.foot_speeds for speeds in table)):
             raise ValueError("the foot speed tables do not match the feet")
+        if limits.cadences and len(limits.cadences) != len(limits.feet):
+            raise ValueError("the cadence table does not match the feet")
         return limits
 
     def pose_levels(self, command: Command) -> tuple[float, float]:
@@ -136,18 +159,59 @@ class CommandLimits:
         return min(1.0, height), min(1.0, tilt)
 
     def load(self, command: Command) -> float:
-        """How much of the walking limit the command's twist takes at its pose: 1 at the limit."""
+        """How much of the walking limit the command's twist takes at its pose: 1 at the limit
+        (of the stride stepped at up to the top cadence)."""
+        return self.stride_load(command) / self.top_cadence(command)
+
+    def stride_load(self, command: Command) -> float:
+        """How much of the stride limit the command's twist takes at its pose: 1 at the limit,
+        beyond it the cadence the twist needs."""
         corners = _bilinear(self.pose_levels(command), len(self.foot_speeds), len(self.foot_speeds[0]))
         worst = 0.0
-        for i, (x, y) in enumerate(self.feet):
-            ux, uy = command.vx - command.wz * y, command.vy + command.wz * x
-            speed = math.hypot(ux, uy)
-            if speed == 0.0:
-                continue
-            direction = math.atan2(uy, ux)
+        for i, (speed, direction) in self._feet_moving(command):
             limit = sum(weight * _around(self.foot_speeds[h][t][i], direction) for (h, t), weight in corners)
             worst = max(worst, speed / limit) if limit > 0 else math.inf
         return worst
+
+    def top_cadence(self, command: Command) -> float:
+        """The fastest cadence the twist's direction may be stepped at (times the gait's own): the
+        lowest of its moving feet's, each at the share of its stride limit it walks when the
+        busiest foot is on its own (at the nominal pose); 1 with no cadences."""
+        if not self.cadences:
+            return 1.0
+        moving = list(self._feet_moving(command))
+        loads = [speed / _around(self.foot_speeds[0][0][i], direction) for i, (speed, direction) in moving]
+        busiest = max(loads, default=0.0)
+        top = math.inf
+        for (i, (_, direction)), load in zip(moving, loads):
+            shares = self.cadences[i]  # [stance share][direction], shares evenly from 0 to 1
+            position = load / busiest * (len(shares) - 1)
+            below = min(int(position), len(shares) - 2)
+            weight = position - below
+            # Between shares in the time a cycle takes at the top cadence, as the joint speeds grow
+            # with the stride about linearly.
+            top = min(top, 1.0 / ((1.0 - weight) / _around(shares[below], direction)
+                                  + weight / _around(shares[below + 1], direction)))
+        return top if moving else 1.0
+
+    @property
+    def max_cadence(self) -> float:
+        """The fastest cadence of any twist, times the gait's own (1 with no cadences): its busiest
+        foot's at the foot's whole stride limit, at the most."""
+        return max((k for foot in self.cadences for k in foot[-1]), default=1.0)
+
+    def cadence(self, command: Command) -> float:
+        """The cadence the twist is stepped at, times the gait's own: 1 within the stride limit,
+        beyond it as much faster as the twist needs (up to top_cadence)."""
+        return min(max(1.0, self.stride_load(command)), self.top_cadence(command))
+
+    def _feet_moving(self, command: Command):
+        """(foot index, (speed, direction of its motion)) of each foot the twist moves."""
+        for i, (x, y) in enumerate(self.feet):
+            ux, uy = command.vx - command.wz * y, command.vy + command.wz * x
+            speed = math.hypot(ux, uy)
+            if speed > 0.0:
+                yield i, (speed, math.atan2(uy, ux))
 
     @property
     def max_speed(self) -> float:
@@ -213,6 +277,8 @@ class CommandLimits:
         low, high = self.height
         walk = (f"forward up to {self.max_speed:.3f} m/s, sideways up to {self.max_sideways:.3f} m/s, turn up to "
                 f"{self.max_turn:.2f} rad/s on the spot")
+        if self.cadences:
+            walk += f", stepping faster beyond a stride limit of {self.one_cadence().max_speed:.3f} m/s forward"
         if low == high == 0.0 and self.tilt == 0.0:
             return walk + ", at the nominal pose only"
         return (walk + f" (less with the body tilted), height {1e3 * low:+.0f} to {1e3 * high:+.0f} mm, roll and pitch "

@@ -20,7 +20,7 @@ Every tick moves each foot, in the body frame at the nominal pose:
             mid-swing.
 
 The twist and the pose the feet follow approach the command at a limited rate (the twist within
-a stance from rest to the top speed, the pose at POSE_RATE), so a command that jumps from full
+a stance from rest to the stride limit, and on at that rate beyond it; the pose at POSE_RATE), so a command that jumps from full
 forward to full reverse is a smooth change: the feet on the ground slow with the body, and each
 swinging foot's foothold moves with the twist until it lands (one fixed at lift-off would leave
 the next stance off-centre by half a stance's travel at the speed the body gained or lost while
@@ -43,7 +43,19 @@ what it is commanded; the limits are in the body's speeds.
 
 Limits (`derive_limits`): the gait works out the longest stance its legs can make in every
 direction, at every body pose within the pose limits, with the swing's joint speeds under the
-robot's cap; a command the gait would need a longer stance for is scaled down (hexbot.command).
+robot's cap: the stride limit, at the pattern's own cadence.
+
+Cadence: a twist beyond the stride limit is walked by stepping faster. The stride stays at the
+limit and the cycle shortens by the factor the twist needs (`CommandLimits.cadence`, the `cadence`
+here), so the legs make the stride limit's stances, only faster: the walk at k times the cadence
+is the stride limit's walk with time running k times as fast, and its joint speeds are k times
+theirs. That sets the top cadence (`cadence_table`): where the steady walk's fastest joint turns
+at SWING_SPEED_SHARE of the robot's joint speed cap (the rest, as for a swing at the own cadence,
+is for a foothold that moves with the command), at most TOP_CADENCE. The swing's joint speeds
+are much of them the lift's, which a shorter cycle speeds up as much as the stride's, so the top
+cadence is where the joints run out, not the legs' reach (docs/driving.md has the figures). Within the stride limit nothing changes: the cadence is
+the own one, and the walk is the one it was before cadence, to the bit. A command over the
+whole envelope is scaled down (hexbot.command).
 """
 
 from __future__ import annotations
@@ -113,6 +125,14 @@ and 0.033 at the limits). Height alone costs the tripod no speed (0.155 m/s at -
 DIRECTIONS = 24
 """Directions of travel the limits are worked out for, evenly around from straight ahead."""
 
+STRIDE_SHARES = tuple(np.linspace(0.0, 1.0, 5))
+"""Shares of a foot's stride limit the cadence table is worked out at (CommandLimits.top_cadence):
+in a twist at the stride limit only the busiest foot makes its longest stance."""
+
+TOP_CADENCE = 2.0
+"""The fastest the gait steps, times its own cadence, whatever the joint speeds allow: the tripod's
+0.94 s cycle at 0.47 s, a swing of 12 ticks at 50 Hz."""
+
 _AT_NEUTRAL = 1e-4  # m: a foot this close to its neutral point needs no step to stand
 
 
@@ -174,9 +194,9 @@ class IkGait:
         self.robot = robot
         self.params = params
         self.pattern = PATTERNS[params.pattern]
-        self.period = params.period
         self.duty = self.pattern.duty
-        self.stance_time = self.duty * self.period  # s a foot is down each cycle
+        self.own_period = params.period  # s, one cycle at the gait's own cadence (within the stride limit)
+        self.cadence = 1.0  # times the own cadence the legs step at now (limits.cadence of the twist followed)
         self.joint_names = robot.joint_names
         self.neutral = standing_feet(robot, params.foot_reach, params.stance_height)  # (n, 3), body frame
         self._starts = _stance_starts(robot, self.pattern)
@@ -184,11 +204,11 @@ class IkGait:
         self._lower = np.array([joint.lower for joint in robot.joints]) - 1e-9
         self._upper = np.array([joint.upper for joint in robot.joints]) + 1e-9
         self.default_command = params.default_command(robot)
-        if self.limits.load(self.default_command) > 1.0:
+        if self.limits.stride_load(self.default_command) > 1.0:
             raise HexbotError(
                 f"ik gait: a step_length of {params.step_length:g} m walks at {params.speed:.3f} m/s, but the legs of "
-                f"{robot.source} follow {self.limits.max_speed:.3f} m/s forward ({self.limits.line()}); use a "
-                "shorter step or another stance")
+                f"{robot.source} make stances of {self.limits.one_cadence().max_speed:.3f} m/s forward at "
+                f"{params.period:g} s a cycle; use a shorter step or another stance")
         self.start(STAND)
 
     # --- the Gait protocol ------------------------------------------------------------------
@@ -199,6 +219,7 @@ class IkGait:
         self._given = command
         command, _ = self.limits.clip(command)
         self._target = self._now = command
+        self.cadence = self.limits.cadence(command)
         self._cycle = 0.0  # where in the cycle the legs are, [0, 1)
         self._feet = self.neutral.copy()  # foot targets at the nominal body pose
         self._air = np.zeros(len(self.neutral), dtype=bool)
@@ -222,6 +243,7 @@ class IkGait:
         if command != self._given:  # a source repeats its command tick after tick: clip it once
             self._given, (self._target, _) = command, self.limits.clip(command)
         self._now = self._approach(self._now, self._target, dt)
+        self.cadence = self.limits.cadence(self._now)
         if self._standing:
             if not (self._now.walking or self._target.walking):
                 return self._angles()  # standing still; only the pose may move
@@ -248,11 +270,21 @@ class IkGait:
         return ~self._air
 
     @property
+    def period(self) -> float:
+        """s, one cycle at the cadence the legs step at now."""
+        return self.own_period / self.cadence
+
+    @property
+    def stance_time(self) -> float:
+        """s a foot is down each cycle, at the cadence now."""
+        return self.duty * self.period
+
+    @property
     def settle_time(self) -> float:
         """s, the longest from a command that stops walking to standing: the body slows to a halt
-        within a stance, then every leg off its neutral point steps there at its turn, within a
-        cycle."""
-        return self.stance_time + self.period
+        within as many stances at the own cadence as its fastest cadence (_approach), then every
+        leg off its neutral point steps there at its turn, within a cycle."""
+        return (self.limits.max_cadence * self.duty + 1.0) * self.own_period
 
     @property
     def standing(self) -> bool:
@@ -353,14 +385,16 @@ class IkGait:
         return np.hypot(*(self._feet[:, :2] - self.neutral[:, :2]).T) <= _AT_NEUTRAL
 
     def _approach(self, now: Command, target: Command, dt: float) -> Command:
-        """`now` moved toward `target` by what dt allows: the twist by at most dt / stance_time of
-        the walking limit (limits.load), the pose at POSE_RATE.
+        """`now` moved toward `target` by what dt allows: the twist by at most dt / (duty *
+        own_period) of the stride limit (limits.stride_load), the pose at POSE_RATE.
 
-        That acceleration takes a stance that begins at rest to the fastest walk as it ends, so
-        such a stance ends no further back than STANCE_RANGE allows."""
+        That acceleration takes a stance that begins at rest to the fastest stride as it ends, so
+        such a stance ends no further back than STANCE_RANGE allows. Beyond the stride limit the
+        twist grows at the same rate and the cadence with it (limits.cadence), the stride staying
+        at the limit: the legs step as they do at the limit, only faster."""
         dvx, dvy, dwz = target.vx - now.vx, target.vy - now.vy, target.wz - now.wz
-        change = self.limits.load(Command(dvx, dvy, dwz, now.height, now.roll, now.pitch))
-        scale = min(1.0, dt / self.stance_time / change) if change > 0 else 1.0
+        change = self.limits.stride_load(Command(dvx, dvy, dwz, now.height, now.roll, now.pitch))
+        scale = min(1.0, dt / (self.duty * self.own_period) / change) if change > 0 else 1.0
         return Command(now.vx + scale * dvx, now.vy + scale * dvy, now.wz + scale * dwz,
                        _toward(now.height, target.height, POSE_RATE[0] * dt),
                        _toward(now.roll, target.roll, POSE_RATE[1] * dt),
@@ -474,7 +508,44 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
         return tuple(legs)
 
     speeds = tuple(tuple(table(poses(h, t)) for t in POSE_LEVELS) for h in POSE_LEVELS)
-    return CommandLimits(feet=neutral_xy(neutral), foot_speeds=speeds, height=params.height, tilt=params.max_tilt)
+    return CommandLimits(feet=neutral_xy(neutral), foot_speeds=speeds, height=params.height, tilt=params.max_tilt,
+                         cadences=cadence_table(robot, params, neutral, speeds[0][0]))
+
+
+def cadence_table(robot: Robot, params: IkParams, neutral: np.ndarray, strides: tuple) -> tuple:
+    """Per leg and direction (as `strides`, the stride limit at the nominal pose), how many times
+    its own cadence the gait may step a stance of the stride limit: the cadence at which the
+    fastest joint of the steady walk there, swing or stance, turns at the robot's joint speed
+    cap, at most TOP_CADENCE.
+
+    At k times its cadence the gait walks k times the speed with the same stances (IkGait): its
+    joint paths are those of the stride limit, k times faster, so its joint speeds are k times
+    theirs. The steady walk's stance runs on the ground from the foothold, half a stance ahead
+    of the neutral point, to half a stance behind; its swing back over the same line, lifted on
+    the triangle, both at an even pace."""
+    pattern = PATTERNS[params.pattern]
+    directions = np.linspace(0.0, math.tau, DIRECTIONS, endpoint=False)
+    along = np.stack([np.cos(directions), np.sin(directions)], axis=1)  # (k, 2)
+    progress = np.linspace(0.0, 1.0, 65)
+    stance_time, swing_time = pattern.duty * params.period, (1.0 - pattern.duty) * params.period
+    table = []
+    for i, leg in enumerate(robot.legs):
+        shares = []
+        for share in STRIDE_SHARES:
+            stance = share * np.asarray(strides[i]) * stance_time * robot.stride_gain  # m, per direction
+            ahead = neutral[i, :2] + 0.5 * stance[:, None] * along  # (k, 2): the foothold
+            line = ahead[:, None, :] - progress[None, :, None] * stance[:, None, None] * along[:, None, :]  # (k, p, 2)
+            ground = np.concatenate([line, np.full(line.shape[:2] + (1,), neutral[i, 2])], axis=2)
+            swing = ground[:, ::-1].copy()
+            swing[..., 2] += params.step_height * np.array([_triangle(s) for s in progress])
+            fastest = []
+            for path, seconds in ((ground, stance_time), (swing, swing_time)):
+                angles = leg_ik_many(robot.geometry, leg, path.reshape(-1, 3)).reshape(len(directions), len(progress), 3)
+                fastest.append(np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) * (len(progress) - 1) / seconds)
+            top = SWING_SPEED_SHARE * robot.max_joint_speed / np.maximum(*fastest)
+            shares.append(tuple(float(k) for k in np.clip(top, 1.0, TOP_CADENCE)))
+        table.append(tuple(shares))
+    return tuple(table)
 
 
 

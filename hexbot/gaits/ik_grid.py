@@ -130,8 +130,9 @@ def _fields(params) -> dict:
 
 
 def grid_commands(gait: IkGait, spec: GridSpec = GridSpec()) -> tuple[list[Command], list[bool]]:
-    """The recorded commands (module docstring) and, for each, whether it is held out."""
-    limits = gait.limits
+    """The recorded commands (module docstring) and, for each, whether it is held out: within the
+    stride limit, where the gait steps at its own cadence (faster, the CPG's tempo takes over)."""
+    limits = gait.limits.one_cadence()
     scale = np.array(limits.twist_scale)
 
     def clipped(levels) -> list[np.ndarray]:
@@ -159,7 +160,7 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
                 recording: Recording = Recording()) -> CommandGrid:
     """Record the IK gait over the command grid and along the transition walk (module docstring)."""
     gait = IkGait(robot, gait_params)
-    limits = gait.limits
+    limits = gait.limits.one_cadence()
     scale = np.array(limits.twist_scale)
     per_cycle = recording.points // recording.cycles
     dt = gait.period / per_cycle
