@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -136,10 +137,11 @@ def test_a_missing_file_is_refused(tmp_path):
 
 def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_limits(model_file):
     model = load_cpg(model_file, ROBOT)
-    gait = CpgGait(model, ROBOT, Command(vx=0.17))
+    gait = CpgGait(model, ROBOT, Command(vx=0.15))
     assert gait.limits == LIMITS
-    assert gait.default_command == LIMITS.clip(Command(vx=0.17))[0]  # beyond the range: clipped
-    default = torch.tensor([[gait.default_command.vx, 0.0, 0.0]])
+    assert gait.default_command == Command(vx=0.15) and gait.cadence == 1.0  # within the stride limit
+    assert CpgGait(model, ROBOT, Command(vx=1.0)).default_command == LIMITS.clip(Command(vx=1.0))[0]
+    default = torch.tensor([[0.15, 0.0, 0.0]])
     # Reference: the warm-up at the default command, then one Euler step per 2 ms of gait time.
     state = model.initial_state()
     with torch.no_grad():
@@ -151,12 +153,50 @@ def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_
         for _ in range(10):  # one 50 Hz tick
             state, angles = model(state, torch.tensor([[0.05, 0.0, 0.3]]))
         np.testing.assert_array_equal(gait.step(0.02, turn), angles[0].double().numpy())
-        far = Command(vx=-1.0)  # beyond the limits: scaled down to them
+        # Beyond the limits: scaled down to them, then, beyond the stride limit, given to the
+        # network on the stride limit, at a cadence that rises toward the one the twist needs.
+        far = Command(vx=-1.0)
         clipped = LIMITS.clip(far)[0]
-        for _ in range(10):
-            state, angles = model(state, torch.tensor([[clipped.vx, 0.0, 0.0]]))
+        k = LIMITS.cadence(clipped)
+        assert k > 1.2 and LIMITS.one_cadence().load(Command(vx=clipped.vx / k)) == pytest.approx(1.0)
+        for _ in range(10):  # the cadence is 1.04 after one tick: still 10 steps
+            state, angles = model(state, torch.tensor([[clipped.vx / k, 0.0, 0.0]]))
         np.testing.assert_array_equal(gait.step(0.02, far), angles[0].double().numpy())
-    assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94)
+        assert gait.cadence == pytest.approx(1.0 + 0.02 / 0.47)
+    assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94 / gait.cadence)
+
+
+def test_beyond_the_stride_limit_the_network_runs_faster_on_the_stride_limit(model_file):
+    """At cadence k the network is the stride limit's, k times as fast: the same angles as a walk
+    on the stride limit at ticks k times as long, and as many Euler steps a second more."""
+    model = load_cpg(model_file, ROBOT)
+    fast, slow = CpgGait(model, ROBOT, Command(vx=0.1)), CpgGait(model, ROBOT, Command(vx=0.1))
+    top = LIMITS.clip(Command(vx=1.0))[0]
+    k = LIMITS.cadence(top)
+    stride = Command(vx=top.vx / k)
+    for _ in range(50):  # the cadence reaches k within a stance; then both walk the stride limit
+        fast.step(0.02, top)
+        slow.step(0.02, stride)
+    assert fast.cadence == k and slow.cadence == 1.0 and fast.period == pytest.approx(0.94 / k)
+    fast._state, fast._time, fast._steps_done = slow._state.clone(), 0.0, 0
+    slow._time, slow._steps_done = 0.0, 0
+    # k is not a whole number of steps per tick: the two run the same steps, counted from here.
+    for _ in range(40):
+        a, b = fast.step(0.01, top), slow.step(0.01 * k, stride)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    assert fast._steps_done == slow._steps_done == round(0.4 * k * fast.steps_per_second)
+
+
+def test_a_robot_with_other_legs_is_refused_and_another_stride_gain_followed(model_file):
+    model = load_cpg(model_file, ROBOT)
+    slipping = dataclasses.replace(ROBOT, stride_gain=ROBOT.stride_gain * 1.1)
+    gait = CpgGait(model, slipping, Command(vx=0.1))
+    # Its stances are the same for a command 1.1 times slower: the network is given 1.1 times the twist.
+    assert gait.limits.max_speed == pytest.approx(LIMITS.max_speed / 1.1, rel=1e-9)
+    assert gait._stride_command(Command(vx=0.1))[0, 0] == pytest.approx(0.11)
+    shorter = dataclasses.replace(ROBOT, geometry=dataclasses.replace(ROBOT.geometry, tibia=ROBOT.geometry.tibia * 0.8))
+    with pytest.raises(HexbotError, match="trained on legs that walk .* train a model for this robot"):
+        CpgGait(model, shorter, Command(vx=0.1))
 
 
 def test_a_stop_command_settles_the_robot_on_the_standing_pose_with_the_network_running(model_file):

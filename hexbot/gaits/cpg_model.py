@@ -39,6 +39,7 @@ reason, before any motor moves. `CpgGait` steps the model at whatever rate the r
 
 # No "from __future__ import annotations" here: TorchScript reads the class annotations below.
 import json
+import math
 import warnings
 from pathlib import Path
 from typing import List, Optional
@@ -58,6 +59,9 @@ FORMAT_VERSION = 3
 """Version 3: forward takes the command (version 2 ran the one gait learned; version 1 one step a call)."""
 READABLE_VERSIONS = (2, 3)
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
+SAME_STANCES = 0.02
+"""How far a robot's stride limits may be from a model's, direction by direction, beyond a common
+ratio (a stride gain of its own), for the model to walk it (`stride_limits`)."""
 
 
 class CpgPolicy(nn.Module):
@@ -212,28 +216,44 @@ class CpgGait:
 
     The network is run from its restart state through `warmup_steps` at construction, under the
     default command, so the start pose is already on the limit cycle and the runtime's start ramp
-    leads smoothly into it. A model trained on commands follows the runtime's command within the
-    limits it was trained in (`limits`: clipped there, the pose held at the nominal one); one
-    that takes no command (`limits` None, e.g. a version 2 file) walks the gait it learned and
-    a run refuses a command source for it. Its default command is the IK gait's, clipped.
+    leads smoothly into it. A model that takes a command (`limits`) follows the runtime's
+    command within the robot's own tripod limits at the nominal pose (`stride_limits` below; the
+    pose held at the nominal one); one that takes no command (`limits` None, e.g. a version 2
+    file) walks the gait it learned and a run refuses a command source for it. Its default
+    command is the IK gait's, clipped.
+
+    Tempo: as the IK gait does, the network steps faster beyond the stride limit. At `cadence` k
+    (the limits' cadence of the command, approached at the IK gait's rate of one own cadence per
+    stance) it runs k times its Euler steps per second, which scales its time constants Ta and Tr
+    by 1 / k in wall time: its whole motion, k times as fast. It is given the command divided by
+    k, which lies on the stride limit it was trained on, so its output is the stride limit's walk
+    at k times the time, as the IK gait's is. Nothing in the network changes with the tempo, so
+    its guarantee (no stable fixed point, hexbot.gaits.cpg) is the trained network's.
     """
 
     def __init__(self, model, robot: Robot, default_command: Command):
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
-        self.limits = command_limits(model)
+        self.limits, self._stride_scale = stride_limits(model, robot)
         self.default_command = default_command if self.limits is None else self.limits.clip(default_command)[0]
-        self.period = float(model.period)
+        self.own_period = float(model.period)
         self.steps_per_second = float(model.steps_per_second)
+        self._rate = 1.0 / (0.5 * self.own_period)  # cadence per second: one own cadence a tripod stance
         self._state = model.initial_state()
         self._given = self.default_command
-        self._command = _twist(self.default_command)
+        self._aim = self.cadence = self._cadence_of(self.default_command)
+        self._command = self._stride_command(self.default_command)
         self._step(max(1, int(model.warmup_steps)))
-        self._time = 0.0  # s of walking since the start
+        self._time = 0.0  # s of network time since the start: wall time times the cadence
         self._steps_done = 0
         # torch brings ~160k long-lived Python objects, whose full collection takes ~75 ms: the
         # runtime moves them out of the collector's reach before its loop starts (Runtime.run).
+
+    @property
+    def period(self) -> float:
+        """s, one cycle at the cadence the network steps at now."""
+        return self.own_period / self.cadence
 
     def start(self, command: Command) -> np.ndarray:
         """The pose the network is in: a walk goes on from where the last one left the network."""
@@ -244,9 +264,10 @@ class CpgGait:
     def step(self, dt: float, command: Command) -> np.ndarray:
         """Joint angles (18,) in radians after `dt` more seconds under `command`."""
         self._follow(command)
-        self._time += dt
+        self.cadence = _toward(self.cadence, self._aim, self._rate * dt)
+        self._time += dt * self.cadence
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
-        # wall time exactly whatever the rate: its Euler step need not divide the tick.
+        # its time exactly whatever the rate: its Euler step need not divide the tick.
         target = int(round(self._time * self.steps_per_second))
         if target > self._steps_done:
             self._step(target - self._steps_done)  # one call for the whole tick
@@ -256,7 +277,17 @@ class CpgGait:
     def _follow(self, command: Command) -> None:
         if self.limits is not None and command != self._given:  # a source repeats its command: clip it once
             self._given = command
-            self._command = _twist(self.limits.clip(command)[0])
+            clipped = self.limits.clip(command)[0]
+            self._aim = self._cadence_of(clipped)
+            self._command = self._stride_command(clipped)
+
+    def _cadence_of(self, command: Command) -> float:
+        return 1.0 if self.limits is None else self.limits.cadence(command)
+
+    def _stride_command(self, command: Command) -> Tensor:
+        """What the network is given for `command`: its twist at the own cadence, in the model's terms."""
+        k = self._cadence_of(command) * self._stride_scale
+        return torch.tensor([[command.vx / k, command.vy / k, command.wz / k]], dtype=torch.float32)
 
     def _step(self, steps: int) -> None:
         with torch.no_grad():
@@ -264,8 +295,38 @@ class CpgGait:
         self._angles = angles[0].double().numpy()
 
 
-def _twist(command: Command) -> Tensor:
-    return torch.tensor([[command.vx, command.vy, command.wz]], dtype=torch.float32)
+def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
+    """What a loaded model follows on `robot`, and by what the robot's twist is divided for it.
+
+    The model's limits are those of the IK tripod it learned, at its own cadence; the robot's
+    tripod makes the same stances if its legs are the same, whatever its stride gain (which only
+    says how far the body travels on them). So the limits are the robot's (at the nominal pose,
+    stepping faster beyond the stride limit as its tripod does), and a twist is given to the
+    model scaled by the ratio of the two stride gains: the stance the robot's tripod would make
+    for it. A robot whose legs make other stances (its stride limit in some direction more than
+    SAME_STANCES off that ratio) is refused: the model would walk them wrong.
+    None and 1 for a model that takes no command."""
+    trained = command_limits(model)
+    if trained is None:
+        return None, 1.0
+    from hexbot.gaits.ik import IkParams, derive_limits
+
+    mine = derive_limits(robot, IkParams()).nominal()
+    ratios = np.array(_flat(mine.one_cadence().foot_speeds)) / np.array(_flat(trained.foot_speeds))
+    same_feet = np.allclose(np.array(mine.feet), np.array(trained.feet), atol=1e-6)
+    if not same_feet or np.ptp(ratios) > SAME_STANCES * ratios.mean():
+        raise HexbotError(f"the CPG model was trained on legs that walk {trained.max_speed:.3f} m/s forward at its "
+                          f"own cadence; the legs of {robot.source} walk {mine.one_cadence().max_speed:.3f} (other "
+                          "stances): train a model for this robot ('hexbot record-ik', 'hexbot train')")
+    return mine, float(ratios.mean())
+
+
+def _flat(table) -> list[float]:
+    return [x for item in table for x in _flat(item)] if isinstance(table, tuple) else [table]
+
+
+def _toward(value: float, target: float, step: float) -> float:
+    return target if abs(target - value) <= step else value + math.copysign(step, target - value)
 
 
 def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:
