@@ -63,6 +63,7 @@ class RunSpec:
     fast: bool = False  # a simulated clock: the world advances only while the loop sleeps
     seed: int = 0  # the simulated world's draw: start pose, floor friction, servo figures (and the blocks' heights)
     terrain: str = "flat"  # the simulated ground: a hexbot.sim.terrain spec (flat, blocks:H, step:H, slope:DEG, PATH.toml)
+    records: Path | None = None  # keep the simulator's records (truth.csv, contacts.csv) here; default: beside the video
     # What the loop asks of the scheduler (hexbot.realtime); the emulators of fake and sim get what it got.
     realtime: RealtimeRequest = field(default_factory=RealtimeRequest)
 
@@ -263,11 +264,11 @@ class SimBackend:
             from hexbot.sim.run_video import SimVideo
 
             self.video = SimVideo.prepare(spec.video, spec.camera)
-        # The simulator's records: beside the video when there is one (the user may want the
-        # truth), else in a directory of the run's own.
-        if self.video:
-            self.records = self.video.path.with_name(self.video.path.name + ".sim")
-            self.records.mkdir(exist_ok=True)
+        # The simulator's records: where the spec says, else beside the video when there is one
+        # (the user may want the truth), else in a directory of the run's own.
+        if spec.records or self.video:
+            self.records = spec.records or self.video.path.with_name(self.video.path.name + ".sim")
+            self.records.mkdir(parents=True, exist_ok=True)
         else:
             self._tmp = tempfile.TemporaryDirectory(prefix="hexbot-sim-")
             self.records = Path(self._tmp.name)

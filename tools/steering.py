@@ -1,19 +1,27 @@
 """The steering table: does the simulated robot walk what it is commanded?
 
 Runs a gait (the IK gait, or with --gait cpg the steerable CPG) on the simulated robot (`hexbot run
---backend sim --fast --video`) under
-commands: forward at 0.05, 0.10 and 0.15 m/s, sideways at 0.05 m/s, turning on the spot at
-0.3 rad/s, an arc of 0.10 m/s and 0.3 rad/s, and a scripted sequence (stand, forward, turn,
-sideways, stop). Each walk is measured twice: by the camera tracker on the rendered video (as
-`hexbot track` measures a real robot's) and by the simulator's truth of the trunk. Speeds, turn
-rates and the arc's radius are taken over the walk after its first STEADY_AFTER seconds (the
-body settling onto the gait); the sequence is judged at every change of command: how far the
-trunk dropped below its height just before the change, and how far it tipped from level.
+--backend sim --fast --video`) under commands: forward at 0.05, 0.10 and 0.15 m/s (within the
+tripod's stride limit, 0.155 m/s) and at 0.20 and 0.22 m/s (beyond it: stepping faster),
+sideways at 0.05 and 0.15 m/s, turning on the spot at 0.3 and 1.2 rad/s, an arc of 0.10 m/s and
+0.3 rad/s, and two scripted sequences (stand, forward, turn, sideways, stop; and one through the
+cadence: stand, forward 0.10, 0.22, turn 1.2, forward 0.10, stop). Each walk is measured by the
+simulator's truth of the trunk and, on the nominal world (or with --camera), by the camera
+tracker on the rendered video (as `hexbot track` measures a real robot's). Speeds, turn rates and
+the arc's radius are taken over the walk after its first STEADY_AFTER seconds (the body settling
+onto the gait); a sequence is judged at every change of command: how far the trunk dropped below
+its height just before the change, and how far it tipped from level.
+
+The robot file's stride gain was fitted on the nominal world (seed 0); `--seeds 0-10` judges the
+table on the drawn worlds 1-10 as well, which no gain was fitted on (hexbot.sim: floor friction,
+supply voltage, servo strength and speed, backlash drawn per seed), and prints beside the
+nominal world's figures the median and the worst of the drawn ones.
 
     python tools/steering.py --out /tmp/steering        # prints the table, writes steering.json
     python tools/steering.py --gait cpg --out /tmp/steering-cpg [--model FILE.pt]
+    python tools/steering.py --seeds 0-10 --out /tmp/steering-worlds [--gait cpg]
 
-Prints a markdown table (docs/simulation.md, "Steering", holds one); takes a few minutes.
+Prints a markdown table (docs/simulation.md, "Steering", holds them); a few minutes a world.
 """
 
 from __future__ import annotations
@@ -53,8 +61,14 @@ CASES = (
     Case("sideways 0.05 m/s", ((Command(vy=0.05), 10.0),), "speed", 0.05),
     Case("turn 0.3 rad/s", ((Command(wz=0.3), 10.0),), "turn", 0.3),
     Case("arc 0.10 m/s, 0.3 rad/s", ((Command(vx=0.10, wz=0.3), 6.0),), "arc", 0.10 / 0.3),
+    Case("forward 0.20 m/s", ((Command(vx=0.20), 10.0),), "speed", 0.20),
+    Case("forward 0.22 m/s", ((Command(vx=0.22), 10.0),), "speed", 0.22),
+    Case("sideways 0.15 m/s", ((Command(vy=0.15), 10.0),), "speed", 0.15),
+    Case("turn 1.2 rad/s", ((Command(wz=1.2), 10.0),), "turn", 1.2),
     Case("sequence", ((STAND, 2.0), (Command(vx=0.10), 4.0), (Command(wz=0.3), 4.0), (Command(vy=0.05), 4.0),
                       (STAND, 3.0)), "sequence"),
+    Case("cadence sequence", ((STAND, 2.0), (Command(vx=0.10), 3.0), (Command(vx=0.22), 4.0), (Command(wz=1.2), 4.0),
+                              (Command(vx=0.10), 3.0), (STAND, 3.0)), "sequence"),
 )
 
 
@@ -62,39 +76,50 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("steering"), help="folder for the videos and the JSON")
     parser.add_argument("--seed", type=int, default=0, help="the simulated world's draw (default 0, nominal)")
+    parser.add_argument("--seeds", help="several worlds, FIRST-LAST (e.g. 0-10): the table over them")
+    parser.add_argument("--camera", action="store_true", help="track the video on every world, not the nominal alone")
     parser.add_argument("--gait", default="ik", choices=("ik", "cpg"), help="the gait to steer (default ik)")
     parser.add_argument("--model", type=Path, help="--gait cpg: the CPG file (default: the shipped model)")
     parser.add_argument("--pattern", default="tripod", help="the IK gait's pattern (default tripod)")
     parser.add_argument("--only", help="run only the cases whose name contains this")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for case in CASES:
-        if args.only and args.only not in case.name:
-            continue
-        began = time.perf_counter()
-        result = measure(case, args)
-        result["wall_s"] = round(time.perf_counter() - began, 1)
-        results.append(result)
-        print(f"{case.name}: {json.dumps(result)}", file=sys.stderr)
-    (args.out / "steering.json").write_text(json.dumps(results, indent=2) + "\n")
-    print(table(results))
+    seeds = [args.seed]
+    if args.seeds:
+        first, _, last = args.seeds.partition("-")
+        seeds = list(range(int(first), int(last or first) + 1))
+    worlds = {}
+    for seed in seeds:
+        results = []
+        for case in CASES:
+            if args.only and args.only not in case.name:
+                continue
+            began = time.perf_counter()
+            result = measure(case, args, seed, camera=args.camera or seed == 0)
+            result["wall_s"] = round(time.perf_counter() - began, 1)
+            results.append(result)
+            print(f"seed {seed}, {case.name}: {json.dumps(result)}", file=sys.stderr)
+        worlds[seed] = results
+    (args.out / "steering.json").write_text(json.dumps(worlds if args.seeds else worlds[seeds[0]], indent=2) + "\n")
+    print(table(worlds[seeds[0]]) if len(seeds) == 1 else worlds_table(worlds))
     return 0
 
 
-def measure(case: Case, args) -> dict:
-    """Run one case on the simulator and measure it by the truth and by the camera."""
+def measure(case: Case, args, seed: int, camera: bool) -> dict:
+    """Run one case on the simulator and measure it by the truth and (camera) by the camera."""
     from hexbot.experiment.filmed import track_film
     from hexbot.vision.velocity import VelocityWindow
 
-    slug = case.name.split(" ")[0] + "".join(c for c in case.name if c.isdigit())
-    video = args.out / f"{slug}.mp4"
+    slug = case.name.replace(" ", "-").replace(".", "").replace("/", "")
+    video = args.out / f"seed{seed}" / f"{slug}.mp4"
+    records = video.with_name(video.name + ".sim")
     duration = sum(seconds for _, seconds in case.steps)
     source = Script(tuple(ScriptStep(command, seconds) for command, seconds in case.steps), case.name)
-    spec = RunSpec(gait=args.gait, model=args.model, backend="sim", fast=True, duration=duration, video=video,
-                   seed=args.seed, pattern=args.pattern if args.gait == "ik" else None)
+    spec = RunSpec(gait=args.gait, model=args.model, backend="sim", fast=True, duration=duration,
+                   video=video if camera else None, records=records, seed=seed,
+                   pattern=args.pattern if args.gait == "ik" else None)
     outcome = run(spec, warn=lambda line: print(f"warning: {line}", file=sys.stderr), commands=lambda gait: source)
-    rows = read_truth_rows(video.with_name(video.name + ".sim") / "truth.csv")
+    rows = read_truth_rows(records / "truth.csv")
     start, end = _walk_window(outcome)
     truth = np.array([(r.t - start, r.x, r.y, r.z, r.roll, r.pitch, r.yaw) for r in rows if start <= r.t <= end])
     result = {"case": case.name, "gait": args.gait, "measure": case.measure, "wanted": case.wanted,
@@ -104,11 +129,12 @@ def measure(case: Case, args) -> dict:
         result.update(_transitions(truth, case.steps))
         return result
     result["truth"] = _figures(case, truth[:, 0], truth[:, 1], truth[:, 2], truth[:, 6])
-    if outcome.film is not None:
-        track_film(outcome.film, args.out / f"{slug}.track.csv", VelocityWindow())
-        camera = _camera_rows(args.out / f"{slug}.track.csv")
-        if len(camera):
-            result["camera"] = _figures(case, *camera.T)
+    if camera and outcome.film is not None:
+        track = video.with_suffix(".track.csv")
+        track_film(outcome.film, track, VelocityWindow())
+        rows = _camera_rows(track)
+        if len(rows):
+            result["camera"] = _figures(case, *rows.T)
     return result
 
 
@@ -166,17 +192,19 @@ def _transitions(truth: np.ndarray, steps) -> dict:
             "tilt_deg": max(w["tilt_deg"] for w in worst)}
 
 
+UNITS = {"speed": ("speed", "m/s"), "turn": ("turn", "rad/s"), "arc": ("radius", "m")}
+
+
 def table(results: list[dict]) -> str:
     """The results as a markdown table: commanded, truth, camera and their errors."""
     lines = ["| walk | commanded | simulator truth | camera tracker |", "|---|---|---|---|"]
     for r in results:
         if r["measure"] == "sequence":
-            lines.append(f"| {r['case']} (stand, forward 0.10, turn 0.3, sideways 0.05, stand) | at each change: drop "
-                         f"< 10 mm, tilt < 5 deg | worst drop {r['drop_mm']:.1f} mm, worst tilt {r['tilt_deg']:.1f} deg "
-                         f"| - |")
+            lines.append(f"| {_sequence_name(r)} | at each change: drop < 10 mm, tilt < 5 deg | worst drop "
+                         f"{r['drop_mm']:.1f} mm, worst tilt {r['tilt_deg']:.1f} deg | - |")
             continue
         wanted = r["wanted"]
-        key, unit = {"speed": ("speed", "m/s"), "turn": ("turn", "rad/s"), "arc": ("radius", "m")}[r["measure"]]
+        key, unit = UNITS[r["measure"]]
         cells = []
         for source in ("truth", "camera"):
             if source not in r:
@@ -186,6 +214,44 @@ def table(results: list[dict]) -> str:
             cells.append(f"{value:.3f} {unit} ({100 * (value - wanted) / wanted:+.1f} %)")
         lines.append(f"| {r['case']} | {wanted:.3f} {unit} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines)
+
+
+def worlds_table(worlds: dict[int, list[dict]]) -> str:
+    """By the simulator's truth: the nominal world's figure (if run) beside the drawn worlds' median and worst."""
+    drawn = [seed for seed in worlds if seed != 0]
+    lines = [f"| walk | commanded | nominal world | drawn worlds {min(drawn)}-{max(drawn)}: median | worst | falls |",
+             "|---|---|---|---|---|---|"]
+    for row, first in enumerate(next(iter(worlds.values()))):
+        runs = {seed: results[row] for seed, results in worlds.items()}
+        falls = sum(r["falls"] for seed, r in runs.items() if seed != 0)
+        nominal = runs.get(0)
+        if first["measure"] == "sequence":
+            drop = [runs[s]["drop_mm"] for s in drawn]
+            tilt = [runs[s]["tilt_deg"] for s in drawn]
+            home = f"drop {nominal['drop_mm']:.1f} mm, tilt {nominal['tilt_deg']:.1f} deg" if nominal else "-"
+            lines.append(f"| {_sequence_name(first)} | drop < 10 mm, tilt < 5 deg | {home} | drop {np.median(drop):.1f} "
+                         f"mm, tilt {np.median(tilt):.1f} deg | drop {max(drop):.1f} mm, tilt {max(tilt):.1f} deg | "
+                         f"{falls} |")
+            continue
+        wanted = first["wanted"]
+        key, unit = UNITS[first["measure"]]
+        errors = {seed: 100 * (abs(r["truth"][key]) - wanted) / wanted for seed, r in runs.items()}
+        spread = [errors[s] for s in drawn]
+        worst = max(spread, key=abs)
+        home = f"{abs(nominal['truth'][key]):.3f} {unit} ({errors[0]:+.1f} %)" if nominal else "-"
+        lines.append(f"| {first['case']} | {wanted:.3f} {unit} | {home} | {np.median(spread):+.1f} % | {worst:+.1f} % | "
+                     f"{falls} |")
+    return "\n".join(lines)
+
+
+def _sequence_name(result: dict) -> str:
+    """The sequence's name and its commands, short: (stand, vx 0.1, wz 1.2, ...)."""
+    parts = []
+    for line in result["command"]:
+        values = dict(zip(("vx", "vy", "wz"), (float(p.split()[1]) for p in line.split(",")[:3])))
+        moving = [f"{axis} {value:g}" for axis, value in values.items() if value]
+        parts.append(" ".join(moving) if moving else "stand")
+    return f"{result['case']} ({', '.join(parts)})"
 
 
 if __name__ == "__main__":
