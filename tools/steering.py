@@ -113,6 +113,7 @@ def measure(case: Case, args, seed: int, camera: bool) -> dict:
     slug = case.name.replace(" ", "-").replace(".", "").replace("/", "")
     video = args.out / f"seed{seed}" / f"{slug}.mp4"
     records = video.with_name(video.name + ".sim")
+    video.parent.mkdir(parents=True, exist_ok=True)
     duration = sum(seconds for _, seconds in case.steps)
     source = Script(tuple(ScriptStep(command, seconds) for command, seconds in case.steps), case.name)
     spec = RunSpec(gait=args.gait, model=args.model, backend="sim", fast=True, duration=duration,
