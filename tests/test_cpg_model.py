@@ -35,7 +35,6 @@ def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
     if steerable:
         pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
         with torch.no_grad():
-            pathway.tonic_gain.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))
             pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
         step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
     else:
@@ -53,7 +52,7 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 3
+    assert model.format == "hexbot-cpg" and model.version == 4
     assert list(model.joint_names) == list(ROBOT.joint_names)
     assert list(model.command_axes) == ["vx", "vy", "wz"]
     assert CommandLimits.from_json(model.command_limits) == LIMITS

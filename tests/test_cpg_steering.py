@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_point_margins, oscillation_period, random_init
-from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, drive_rate, exponents, features
+from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, exponents, features, stance_steps
 from hexbot.gaits.cpg_eval import PeriodicTarget
-from hexbot.gaits.cpg_training.steering import _samples, fit_readout, run_at
+from hexbot.gaits.cpg_training.steering import _samples, fit_readout, run_at, scripted
 from hexbot.gaits.ik import IkGait
 from hexbot.gaits.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
 from hexbot.robot import load_robot
@@ -22,7 +22,8 @@ from hexbot.robot import load_robot
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
 
 ROBOT = load_robot()
-RATE = drive_rate(0.5)
+R = stance_steps(0.5)  # the tripod's: 235 Euler steps a stance
+RATE = 1.0 / R
 
 
 def body(units: int = 6, seed: int = 0):
@@ -67,10 +68,12 @@ def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walki
         drives.append(state[0, -4:-1].clone())
         gates.append(float(state[0, -1]))
     drives = torch.stack(drives)
+    # The command's target rounded to whole steps of the rate: -0.25 is -58.75 steps, so -59.
+    target = torch.tensor([[R, -59.0, 0.0]])
     k = torch.arange(1, 301, dtype=torch.float32)[:, None]
-    expected = torch.minimum(k * RATE, torch.tensor([[1.0, 0.25, 0.0]])) * torch.tensor([[1.0, -1.0, 1.0]])
-    torch.testing.assert_close(drives, expected, rtol=0, atol=1e-5)
-    assert drives[-1].tolist() == [1.0, -0.25, 0.0]  # exactly on it once within reach
+    expected = torch.minimum(k, target.abs()) * target.sign() / R
+    assert torch.equal(drives, expected)  # a step of the rate at a time, exactly
+    assert torch.equal(drives[-1], target[0] / R) and drives[-1, 0] == 1.0  # exactly on it once within reach
     assert gates[0] == pytest.approx(RATE) and gates[-1] == 1.0
     # Stop: the drive runs down first; the gate only once the drive is zero.
     stop = torch.zeros(1, 3)
@@ -84,20 +87,67 @@ def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walki
 
 
 def test_the_units_keep_their_rhythm_while_the_robot_stands():
-    step = pathway(gains=0.5).freeze()
+    step = pathway().freeze()
     states = run_at(step, torch.zeros(1, 3), list(range(5 * STEPS_PER_PERIOD // 3, 20 * STEPS_PER_PERIOD // 3)))
     assert (states[0, :, -1] == 0).all()  # the gate never opened
     assert (unit_swings(states, step.n_units) > 0.01).all()
 
 
 def test_one_call_of_ten_steps_is_ten_calls_of_one_during_a_change_of_command():
-    step = pathway(gains=0.5).freeze()
+    step = pathway().freeze()
     state = step.initial_state()
     command = torch.tensor([[0.3, 0.2, -0.8]])
     one, y_one = step(state, command, 10)
     for _ in range(10):
         state, y = step(state, command)
     assert torch.equal(one, state) and torch.equal(y_one, y)
+
+
+def test_calls_of_any_length_step_as_calls_of_one_through_starts_changes_and_stops():
+    """The drive and the gate move in closed form over a call: cut anyhow into calls, a walk
+    through starts, changes of command and stops (where the gate begins to close within a call,
+    once the drive is zero) gives the same states and outputs, bit for bit, for each of a batch."""
+    step = scripted(pathway().freeze())
+    commands = [[1.0, 0.0, 0.0], [0.3, -0.7, 0.2], [0.0, 0.0, 0.0], [-0.5, 0.0, 1.0], [0.0, 0.0, 0.0]]
+    sizes = np.random.default_rng(0).integers(1, 80, (len(commands), 12))
+    one = cut = step.initial_state(2)
+    closed_within_a_call = False
+    with torch.no_grad():
+        for command, other, chunk in zip(commands, commands[::-1], sizes):
+            both = torch.tensor([command, other])  # the second row of the batch walks them backwards
+            for size in chunk.tolist():
+                before = cut
+                cut, y_cut = step(cut, both, size)
+                for _ in range(size):
+                    one, y_one = step(one, both)
+                assert torch.equal(cut, one) and torch.equal(y_cut, y_one)
+                ran_down = (before[:, -4:-1] != 0).any(1) & (cut[:, -4:-1] == 0).all(1) & (cut[:, -1] < before[:, -1])
+                closed_within_a_call |= bool(ran_down.any())
+    assert closed_within_a_call  # the case the closed form splits in two: the drive zeroed, then the gate closing
+
+
+def test_the_step_is_the_matsuoka_euler_step_read_out_by_the_gated_polynomial():
+    """What the two matrices of the step compute, against the equations written out
+    (hexbot.gaits.cpg.euler_step, and the readout polynomial blended by the gate)."""
+    from hexbot.gaits.cpg import euler_step
+
+    path = pathway()
+    step = path.freeze()
+    p = path.body.params()
+    gen = generator(7)
+    n = step.n_units
+    units = torch.cat([torch.rand(5, 2 * n, generator=gen) - 0.5, 0.5 * torch.rand(5, 2 * n, generator=gen)], 1)
+    held = torch.cat([torch.randint(-R, R + 1, (5, 3), generator=gen), torch.randint(0, R + 1, (5, 1), generator=gen)], 1)
+    state = torch.cat([units, held / R], 1)
+    after, y = step(state, state[:, -4:-1], 1)  # the command the drive is on: the drive stays
+    expected = euler_step(units, *(x.reshape(-1, 1, 1) for x in (p.ta, p.tr, p.w_fe, p.beta)), p.w, p.c, step.dt)
+    torch.testing.assert_close(after[:, :4 * n], expected, rtol=0, atol=1e-6)
+    drive, gate = after[:, -4:-1].double(), after[:, -1:].double()
+    u = after[:, :2 * n].double()
+    walking = torch.einsum("bp,bi,pio->bo", features(drive, path.powers.double()), u, (path.w_out * path.mask).double())
+    walking = walking + features(drive, path.powers.double()) @ path.b_out.double()
+    stand = path.stand.double()
+    torch.testing.assert_close(y.double(), stand + gate * (walking - stand), rtol=0, atol=1e-6)
 
 
 def test_tonic_inputs_stay_in_range_for_any_drive_so_the_guarantee_holds_for_every_command():
@@ -111,7 +161,7 @@ def test_tonic_inputs_stay_in_range_for_any_drive_so_the_guarantee_holds_for_eve
 
 
 def test_scaling_both_tonic_inputs_of_a_unit_keeps_its_period_and_scales_its_swing():
-    """The homogeneity the command's way in relies on (cpg_command's docstring)."""
+    """The Matsuoka equations with ReLU are homogeneous of degree one in (u, v, c)."""
     net = body(units=1)
     config = net.config
     states = {}

@@ -40,11 +40,13 @@
 
     With --model FILE.pt (a trained hexbot CPG file, e.g. the shipped default), the perturbation
     test also runs on that trained body and on its first leg alone (its three units, the coxa's
-    coupling to the other legs left out). A version 3 file (steerable) is kicked at each of
+    coupling to the other legs left out). A steerable file (version 3 or 4) is kicked at each of
     several steady commands (--commands; default: stop, the fastest forward, backward, sideways
     and turn, and an arc at half speed and half turn, from its command limits), each with the
     tonic inputs and readout the network has once its drive has settled on that command
-    (file_params); a version 2 file has one network, kicked once.
+    (file_params; a version 4 file's tonic inputs are the same under every command, so its units
+    are one network kicked at each, read out differently); a version 2 file has one network,
+    kicked once.
 
     python tools/cpg_claims.py [--networks 1000] [--kicked 20] [--seed 0] [--model FILE.pt]
                                [--commands VX,VY,WZ ...] [--model-only]
@@ -64,8 +66,8 @@ import numpy as np
 import torch
 
 from hexbot.command import Command
-from hexbot.gaits.cpg_command import features, readout_weights, tonic_inputs
-from hexbot.gaits.cpg_model import as_version_3, command_limits
+from hexbot.gaits.cpg_command import features, readout_weights
+from hexbot.gaits.cpg_model import command_limits, with_command
 from hexbot.gaits.cpg import (DT, STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, CPGNetwork, CPGParams,
                               InitDistribution, euler_step, fixed_point_margins, fixed_points, max_coupling,
                               merge_legs, oscillation_period, random_init)
@@ -243,17 +245,30 @@ def random_bodies(batch: int, seed: int, copies: bool) -> CPGNetwork:
     return merge_legs(legs, coupling)
 
 
+def tonic_inputs(model, states: torch.Tensor) -> torch.Tensor:
+    """The tonic inputs c (B, 2N) a loaded hexbot CPG file's network runs with in states (B, 4N + 4).
+
+    A version 3 file's follow the drive and the gate of the state through its gains K, c = c_min
+    + c_span sigmoid(c_hat + (drive, gate) K); the other versions' are their step's c, the same in
+    every state."""
+    step = model.step
+    if int(model.version) == 3:
+        held = states[:, 4 * int(step.n_units):]
+        return step.c_min + step.c_span * torch.sigmoid(step.c_hat + held @ step.tonic_gain)
+    return step.c.reshape(1, -1).expand(len(states), -1)
+
+
 def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, CPGConfig]:
     """The effective parameters of a loaded hexbot CPG file's network (batch of one) and its
     config (raw parametrization, the file's dt and tonic-input range).
 
-    A version 3 file is read at a steady command (1, 3) in SI (default: stop): the drive it
-    settles on (command / command_scale, clamped to [-1, 1]) and the gate (1 if the command
-    walks, else 0) give the tonic inputs c = c_min + c_span sigmoid(c_hat + [drive, gate] K) the
-    network runs with once the drive has settled, and the readout at that drive. At stop the
-    gated output is the standing pose alone; the readout returned is then the walking one at
-    zero drive, ungated, so that the units' motion still shows in it. A version 2 file has one
-    c and one readout, and the tonic range of CPGConfig's defaults.
+    A steerable file (version 3 or 4) is read at a steady command (1, 3) in SI (default: stop):
+    the drive it settles on (command / command_scale, clamped to [-1, 1], and for version 4
+    rounded to its grid of 1/R) and the gate (1 if the drive walks, else 0) give the tonic inputs
+    the network runs with once the drive has settled (`tonic_inputs`), and the readout at that
+    drive. At stop the gated output is the standing pose alone; the readout returned is then the
+    walking one at zero drive, ungated, so that the units' motion still shows in it. A version 2
+    file has one c and one readout, and the tonic range of CPGConfig's defaults.
     """
     step = model.step
     n = step.inhibition.shape[-1] // 2
@@ -268,8 +283,10 @@ def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, 
         config = CPGConfig(parametrization="raw", dt=dt, c_min=c_min, c_max=c_min + c_span)
         command = torch.zeros(1, 3) if command is None else command.reshape(1, 3)
         drive = (command / model.command_scale).clamp(-1.0, 1.0)
+        if int(model.version) > 3:
+            drive = torch.round(drive * step.stance_steps) / step.stance_steps
         gate = (drive != 0).any(dim=1, keepdim=True).float()
-        c = tonic_inputs(step.c_hat, step.tonic_gain, step.c_min, step.c_span, drive, gate).reshape(1, 2, n)
+        c = tonic_inputs(model, torch.cat([torch.zeros(1, 4 * n), drive, gate], 1)).reshape(1, 2, n)
         phi = features(drive, step.powers)
         w_out = readout_weights(phi, step.w_out).transpose(1, 2)  # (1, n_out, 2N)
         b_out = phi @ step.b_out
@@ -279,7 +296,7 @@ def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, 
 def trained_network(path: str, units: slice | None = None, command: torch.Tensor | None = None) -> CPGNetwork:
     """The network of a hexbot CPG file as a CPGNetwork (raw parametrization: the effective
     parameters as they are), or the sub-network of `units` alone (e.g. slice(0, 3), a leg); a
-    version 3 file at a steady `command` (see file_params)."""
+    steerable file at a steady `command` (see file_params)."""
     model = torch.jit.load(path, map_location="cpu")
     p, config = file_params(model, command)
     n = p.w.shape[-1]
@@ -428,7 +445,7 @@ def model_commands(path: str, given: list[str] | None) -> list[tuple[str, torch.
     or the defaults of --commands within the file's command limits; one unnamed entry (None)
     for a model that takes no command. A command beyond the limits is refused."""
     model = torch.jit.load(path, map_location="cpu")
-    limits = command_limits(as_version_3(model))
+    limits = command_limits(with_command(model))
     if limits is None:
         if given:
             raise SystemExit(f"{path} takes no command: --commands does not apply")
@@ -459,7 +476,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", help="also kick this trained CPG file's body and its first leg")
     parser.add_argument("--commands", nargs="+", metavar="VX,VY,WZ",
-                        help="steady commands (m/s, m/s, rad/s) a version 3 --model is kicked at (default: stop, "
+                        help="steady commands (m/s, m/s, rad/s) a steerable --model is kicked at (default: stop, "
                              "the fastest forward, backward, sideways, turn, and an arc at half speed and half turn)")
     parser.add_argument("--model-only", action="store_true", help="with --model: its tables alone, no random networks")
     args = parser.parse_args()

@@ -54,7 +54,7 @@ from hexbot.gaits.cpg_model import DEFAULT_MODEL, command_limits
 from hexbot.gaits.ik import IkParams
 from hexbot.robot import load_robot
 
-from cpg_claims import file_params  # tools/ is the script's directory, first on sys.path
+from cpg_claims import file_params, tonic_inputs  # tools/ is the script's directory, first on sys.path
 
 CHUNK = 100  # commands per batched forward call
 JUDGED_PERIODS = 20
@@ -102,13 +102,9 @@ def run(model, commands: np.ndarray, periods: int) -> Run:
     command = torch.tensor(commands, dtype=torch.float32)
     state = model.initial_state().repeat(len(command), 1)
     c_seen = []
-
-    def tonic(state: torch.Tensor) -> torch.Tensor:
-        return step.c_min + step.c_span * torch.sigmoid(step.c_hat + state[:, 4 * n:] @ step.tonic_gain)
-
     for _ in range(STEPS_PER_PERIOD):
         state, _ = model(state, command)
-        c_seen.append(tonic(state))
+        c_seen.append(tonic_inputs(model, state))
     settled = state[:, 4 * n:].clone()
     state, _ = model(state, command, (periods - JUDGED_PERIODS - 1) * STEPS_PER_PERIOD)
     if not torch.equal(state[:, 4 * n:], settled):
@@ -118,7 +114,7 @@ def run(model, commands: np.ndarray, periods: int) -> Run:
         state, y = model(state, command, SAMPLE)
         diff.append(state[:, :n] - state[:, n:2 * n])
         angles.append(y)
-        c_seen.append(tonic(state))
+        c_seen.append(tonic_inputs(model, state))
     diff, angles = torch.stack(diff, 1).double().numpy(), torch.stack(angles, 1).double().numpy()  # (B, T, .)
     stand = (model.lower + step.stand * model.span).double().numpy()  # the standing pose in radians
     c_all = torch.stack(c_seen)

@@ -68,10 +68,10 @@ class Timing:
 
 
 def load(model_path: str):
-    """The file as torch.jit.load gives it, a version 2 file seen through the version 3 contract."""
-    from hexbot.gaits.cpg_model import as_version_3
+    """The file as torch.jit.load gives it, a version 2 file seen through the later versions' contract."""
+    from hexbot.gaits.cpg_model import with_command
 
-    return as_version_3(torch.jit.load(model_path, map_location="cpu"))
+    return with_command(torch.jit.load(model_path, map_location="cpu"))
 
 
 def trace_digest(model_path: str, steps: int) -> str:

@@ -1,27 +1,28 @@
-"""How a command steers the CPG: through its tonic inputs and its readout, never its rhythm's guarantee.
+"""How a command steers the CPG: through its readout and a gate, never its rhythm.
 
 The command is the twist (vx, vy, wz), normalized axis by axis by the range the model was trained
 on (`scale`: the IK gait's limit on each axis), so each lies in [-1, 1]. Inside the network it is
 not followed at once: a drive d (3 values, part of the state) approaches it by at most one full
-range per stance (1 / 235 of the range per Euler step), the rate at which the IK gait's twist
-approaches its command, and a gate gamma in [0, 1] (part of the state too) goes to 1 while the
-robot walks (the command or the drive not zero) and to 0 once it stands, at the same rate.
+range per stance (1 / 235 of the range per Euler step for the tripod), the rate at which the IK
+gait's twist approaches its command, and a gate gamma in [0, 1] (part of the state too) goes to 1
+while the robot walks (the command or the drive not zero) and to 0 once it stands, at the same
+rate.
 
-The tonic inputs
-    c = c_min + (c_max - c_min) sigmoid(c_hat + K (d, gamma))
-always lie in [c_min, c_max], which is all the normalization layer's proof asks of them
-(hexbot.gaits.cpg): for every command, moving or not, the network has no stable fixed point. The
-unit parameters and the coupling do not depend on the command. The learned gains K let each
-unit's amplitude and waveform follow the command; as the Matsuoka equations with ReLU are
-homogeneous of degree one in (u, v, c), a unit whose two tonic inputs scale together keeps its
-frequency exactly and scales its amplitude, so the rhythm of the whole body is kept while the
-legs' shapes change (the IK gait's cadence does not change with the command either).
-
-The readout is a polynomial in the drive,
+The units never see the command: their parameters, their coupling and their tonic inputs are
+those the body learned, the same under every command, so the rhythm is the same under every
+command and the normalization layer's proof (hexbot.gaits.cpg) that the network has no stable
+fixed point holds whatever the robot is told (the IK gait's cadence does not change with the
+command either). The command enters through what is read from the units: a polynomial in the
+drive,
     y_walk = sum_p phi_p(d) (W_p u + b_p),   phi_p(d) = d_x^i d_y^j d_w^k  (i + j + k <= degree)
-and the gate blends it with the standing pose: y = stand + gamma (y_walk - stand). A stop command
+blended by the gate with the standing pose: y = stand + gamma (y_walk - stand). A stop command
 thus settles the readout to the IK gait's standing pose, exactly, while the units keep running on
 their cycle: the next walking command finds the rhythm where it left it, with no restart.
+
+The drive and the gate move in whole steps of 1/R (R = `stance_steps`, 235 for the tripod): the
+command's target is rounded to that grid (a resolution of 1/235 of each axis's range, 0.7 mm/s
+forward for the shipped model), so, counted in those steps, the drive and the gate are integers
+and a call of n Euler steps moves them in closed form, exactly as n calls of one would.
 
 `SteerableStep` is the frozen form the exported file runs (TorchScript); `CommandPathway` holds the
 learnable parts for training (hexbot.gaits.cpg_training.steering).
@@ -66,44 +67,96 @@ def readout_weights(phi: Tensor, w_out: Tensor) -> Tensor:
     return torch.einsum("bp,pio->bio", phi, w_out)
 
 
-def drive_rate(duty: float) -> float:
-    """The drive's largest change per Euler step: a full range per stance (duty of a period)."""
-    return 1.0 / (duty * STEPS_PER_PERIOD)
+def stance_steps(duty: float) -> int:
+    """R, the Euler steps the drive takes across a full range: one stance (duty of a period)."""
+    return round(duty * STEPS_PER_PERIOD)
+
+
+def euler_map(a: Tensor, b: Tensor, beta: Tensor, inhibition: Tensor, c: Tensor) -> Tensor:
+    """The Euler step of the units as one matrix E (8N + 1, 4N), x <- [g(x), x, 1] E for the
+    units' state x = (u, v) (B, 4N), given a = dt/Tr, b = dt/Ta, beta, the inhibition K (2N, 2N)
+    [[W, w_fe I], [w_fe I, W]] and the tonic inputs c (1, 2N):
+
+        u <- u + a (c - beta v - g(u) K - u),   v <- v + b (g(u) - v)
+
+    Built in float64 and rounded once; the rows of g(v) are zero (v is the units' adaptation)."""
+    a, b, beta, k, c = (x.double() for x in (a, b, beta, inhibition, c))
+    n2 = k.shape[0]
+    eye, zero = torch.eye(n2, dtype=torch.float64), torch.zeros(n2, n2, dtype=torch.float64)
+    return torch.cat([torch.cat([-a * k, b * eye], 1),  # g(u)
+                      torch.cat([zero, zero], 1),  # g(v)
+                      torch.cat([(1 - a) * eye, zero], 1),  # u
+                      torch.cat([-a * beta * eye, (1 - b) * eye], 1),  # v
+                      torch.cat([a * c, torch.zeros(1, n2, dtype=torch.float64)], 1)]).float()  # 1
+
+
+def gated_readout(w_out: Tensor, b_out: Tensor, stand: Tensor) -> Tensor:
+    """The readout and the gate as one matrix G (4N + 1, (P + 1) n_out) of [x, 1] for the units'
+    state x = (u, v), given W_p (P, 2N, n_out), b_p (P, n_out) and the standing pose (1, n_out).
+
+    The blend is one more term of the polynomial, in (d, gamma): with phi_0 = 1,
+
+        y = stand + gamma (y_walk - stand)
+          = sum_p gamma phi_p(d) (W_p u + b_p - [p = 0] stand) + 1 stand,
+
+    so [x, 1] G holds every term's W_p u + b_p (the first less the stand) and the stand last,
+    to be weighed by gamma phi_p(d) and 1. At gamma = 0 that is the stand exactly."""
+    n2, n_out = w_out.shape[1], w_out.shape[2]
+    weights = torch.cat([w_out, torch.zeros(1, n2, n_out)]).permute(1, 0, 2).reshape(n2, -1)
+    biases = torch.cat([b_out[:1] - stand, b_out[1:], stand]).reshape(1, -1)
+    return torch.cat([weights, torch.zeros_like(weights), biases])
 
 
 class SteerableStep(nn.Module):
     """A frozen steerable CPG: forward(state, command, steps) -> (state, y), batched.
 
     state (B, 4N + 4): [u_e, u_f, v_e, v_f (N each), drive (3), gate]; command (B, 3), the twist
-    already normalized (each axis in [-1, 1]; clamped there); y (B, n_out) in the [0, 1] units of
-    training. Each of `steps` Euler steps moves the drive and the gate, then the units; the
-    readout is computed once, at the end (the module docstring gives the equations).
+    already normalized (each axis in [-1, 1]; clamped there, then rounded to a multiple of 1/R);
+    y (B, n_out) in the [0, 1] units of training. A call runs `steps` Euler steps of the units
+    (one matrix product each, `euler_map`), moves the drive and the gate as far as those steps
+    take them (`_follow`), and reads the output once, at the end (`gated_readout`).
+
+    A call costs about a microsecond for each torch operation it runs, whatever their size, so it
+    runs few: a ReLU, a concatenation and a product an Euler step, with a 1 appended to the state
+    for the constant terms; one comparison, under a command the drive and the gate have settled
+    on (the drive on it, the gate at its end), where they stay as they are; and two products for
+    the readout and the gate together.
     """
 
-    def __init__(self, params: CPGParams, config: CPGConfig, c_hat: Tensor, tonic_gain: Tensor, w_out: Tensor,
-                 b_out: Tensor, powers: Tensor, stand: Tensor, rate: float, takes_command: bool = True):
+    def __init__(self, params: CPGParams, config: CPGConfig, w_out: Tensor, b_out: Tensor, powers: Tensor,
+                 stand: Tensor, stance_steps: int, takes_command: bool = True):
         super().__init__()
+        if len(powers) == 0 or bool(powers[0].any()):
+            raise ValueError("the readout polynomial's first monomial must be its constant term (exponents)")
         p = CPGParams(*(x.detach()[0] for x in params))  # one network
         n = int(p.w.shape[-1])
         self.n_units = n
         self.n_out = int(w_out.shape[-1])
+        self.n_features = int(powers.shape[0])
         self.dt = float(config.dt)
-        self.rate = float(rate)
+        self.stance_steps = int(stance_steps)
+        self.takes_command = bool(takes_command)
         eye = torch.eye(n, dtype=p.w.dtype) * p.w_fe
         column = (lambda x: x.reshape(1).clone())
+        # The network and its readout as they are (what tools read) ...
         self.register_buffer("a", column(self.dt / p.tr))
         self.register_buffer("b", column(self.dt / p.ta))
         self.register_buffer("beta", column(p.beta))
         self.register_buffer("inhibition", torch.cat([torch.cat([p.w, eye], 1), torch.cat([eye, p.w], 1)], 0).clone())
-        self.register_buffer("c_min", torch.tensor([float(config.c_min)]))
+        self.register_buffer("c", p.c.reshape(1, 2 * n).clone())
+        self.register_buffer("c_min", torch.tensor([float(config.c_min)]))  # the range the guarantee was made for
         self.register_buffer("c_span", torch.tensor([float(config.c_max - config.c_min)]))
-        self.register_buffer("c_hat", c_hat.detach().reshape(1, 2 * n).clone())
-        self.register_buffer("tonic_gain", tonic_gain.detach().reshape(TONIC_INPUTS, 2 * n).clone())
         self.register_buffer("w_out", w_out.detach().clone())  # (P, 2N, n_out)
         self.register_buffer("b_out", b_out.detach().clone())  # (P, n_out)
         self.register_buffer("powers", powers.detach().clone())  # (P, 3)
         self.register_buffer("stand", stand.detach().reshape(1, -1).clone())
-        self.takes_command = bool(takes_command)
+        # ... and as the loop and the readout multiply by them.
+        self.register_buffer("euler", euler_map(self.a, self.b, self.beta, self.inhibition, self.c))
+        self.register_buffer("readout", gated_readout(self.w_out, self.b_out, self.stand))
+        self.register_buffer("gated_powers", torch.cat([torch.cat([self.powers, torch.ones(len(self.powers), 1)], 1),
+                                                        torch.zeros(1, 4)]))  # (P + 1, 4): of (d, gamma)
+        self.register_buffer("one", torch.ones(1, 1))
+        self.register_buffer("r", torch.tensor([float(self.stance_steps)]))  # R as a tensor: cheaper in a product
         drive_and_gate = torch.tensor([[0.0, 0.0, 0.0, 0.0 if takes_command else 1.0]])
         self.register_buffer("start", torch.cat([initial_state(1, n), drive_and_gate], dim=1))
 
@@ -113,41 +166,42 @@ class SteerableStep(nn.Module):
         moved (the gate stays 1: it never stands)."""
         net = network.select(member)
         p = net.params()
-        n2 = 2 * net.n_units
-        return cls(p, net.config, net.c_hat, torch.zeros(TONIC_INPUTS, n2), p.w_out[0].T[None], p.b_out,
-                   exponents(0), torch.zeros(net.n_out), drive_rate(0.5), takes_command=False)
+        return cls(p, net.config, p.w_out[0].T[None], p.b_out, exponents(0), torch.zeros(net.n_out),
+                   stance_steps(0.5), takes_command=False)
 
     def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
-        n2 = 2 * self.n_units
-        u, v = state[:, :n2], state[:, n2:2 * n2]
-        drive, gate = state[:, 2 * n2:2 * n2 + 3], state[:, 2 * n2 + 3:2 * n2 + 4]
-        target = command.clamp(-1.0, 1.0)
-        asked = (target != 0).any(dim=1, keepdim=True)
-        c = self._tonic(drive, gate)
-        # Under a command it has reached (the drive on it, the gate open or shut for good) the
-        # tonic inputs stay as they are: only the units move, and the step costs what an
-        # unsteered one does.
-        settled = not self.takes_command or self._settled(drive, gate, target, asked)
+        x, held = state.split([4 * self.n_units, 4], dim=1)
+        one = self.one.expand(x.shape[0], 1)
         for _ in range(steps):
-            if not settled:
-                drive = _toward(drive, target, self.rate)
-                moving = (asked | (drive != 0).any(dim=1, keepdim=True)).to(gate.dtype)
-                gate = _toward(gate, moving, self.rate)
-                c = self._tonic(drive, gate)
-                settled = self._settled(drive, gate, target, asked)
-            g = torch.relu(u)
-            u, v = torch.lerp(u, c - self.beta * v - g @ self.inhibition, self.a), torch.lerp(v, g, self.b)
-        phi = features(drive, self.powers)
-        walking = torch.bmm(u.unsqueeze(1), readout_weights(phi, self.w_out)).squeeze(1) + phi @ self.b_out
-        y = self.stand + gate * (walking - self.stand)
-        return torch.cat([u, v, drive, gate], dim=1), y
+            x = torch.mm(torch.cat([torch.relu(x), x, one], 1), self.euler)
+        if self.takes_command:
+            held = self._follow(held, command, steps)
+        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), held)
 
-    def _settled(self, drive: Tensor, gate: Tensor, target: Tensor, asked: Tensor) -> bool:
-        """Whether the drive is on the command and the gate where the command leaves it."""
-        return bool(torch.equal(drive, target)) and bool(torch.equal(gate, asked.to(gate.dtype)))
+    def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
+        """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.
 
-    def _tonic(self, drive: Tensor, gate: Tensor) -> Tensor:
-        return tonic_inputs(self.c_hat, self.tonic_gain, self.c_min, self.c_span, drive, gate)
+        Counted in steps of 1/R they are integers, which float32 adds exactly: each axis of the
+        drive moves a count a step toward the command's count, and the gate a count a step toward
+        R while the robot walks, else toward 0. Under a walking command it walks every step;
+        under a stop, until the step that brings the drive to zero (its largest axis's count)."""
+        target = torch.round(command.clamp(-1.0, 1.0) * self.r)
+        walks = _largest(target).clamp(max=1.0)  # 1 under a walking command, else 0
+        if torch.equal(held, torch.cat([target / self.r, walks], 1)):  # settled: nothing moves
+            return held
+        drive, gate = torch.round(held * self.r).split([3, 1], dim=1)
+        s, r = float(max(steps, 0)), float(self.stance_steps)
+        walked = torch.maximum(_largest(drive) - 1.0, walks * s).clamp(0.0, s)
+        drive = drive + (target - drive).clamp(-s, s)
+        gate = ((gate + walked).clamp(max=r) + walked - s).clamp(min=0.0)
+        return torch.cat([drive, gate], 1) / self.r
+
+    def _read(self, x_one: Tensor, held: Tensor) -> Tensor:
+        """y (B, n_out) of the units' state with a 1 appended, at the drive and the gate: every
+        term of `gated_readout` at once, weighed by its monomial of (d, gamma)."""
+        terms = torch.mm(x_one, self.readout).view(-1, self.n_features + 1, self.n_out)
+        monomials = torch.prod(held.reshape(-1, 1, 1, 4) ** self.gated_powers, dim=3)  # (B, 1, P + 1)
+        return torch.bmm(monomials, terms).squeeze(1)
 
     @torch.jit.export
     def initial_state(self, batch: int = 1) -> Tensor:
@@ -156,9 +210,9 @@ class SteerableStep(nn.Module):
         return self.start.expand(batch, -1).clone()
 
 
-def _toward(x: Tensor, target: Tensor, rate: float) -> Tensor:
-    """x moved toward target by at most rate, landing on it exactly when within reach."""
-    return torch.where((target - x).abs() <= rate, target, x + rate * torch.sign(target - x))
+def _largest(x: Tensor) -> Tensor:
+    """max_i |x_i| of each row (B, 1), in one operation."""
+    return torch.linalg.vector_norm(x, float("inf"), dim=1, keepdim=True)
 
 
 class CommandPathway(nn.Module):
@@ -173,7 +227,7 @@ class CommandPathway(nn.Module):
         self.body = body
         self.register_buffer("powers", exponents(degree))
         self.register_buffer("stand", torch.as_tensor(stand, dtype=torch.float32).reshape(-1))
-        self.rate = drive_rate(duty)
+        self.stance_steps = stance_steps(duty)
         n2, n_out, p = 2 * body.n_units, body.n_out, len(self.powers)
         self.tonic_gain = nn.Parameter(torch.zeros(TONIC_INPUTS, n2))
         self.w_out = nn.Parameter(torch.zeros(p, n2, n_out))
@@ -195,5 +249,5 @@ class CommandPathway(nn.Module):
         return torch.matmul(u, weights) + (phi @ self.b_out).unsqueeze(1)
 
     def freeze(self) -> SteerableStep:
-        return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, self.tonic_gain,
-                             self.w_out * self.mask, self.b_out, self.powers, self.stand, self.rate)
+        return SteerableStep(self.body.params(), self.body.config, self.w_out * self.mask, self.b_out, self.powers,
+                             self.stand, self.stance_steps)

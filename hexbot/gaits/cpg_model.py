@@ -1,21 +1,24 @@
 """The exported CPG: a TorchScript file with a documented step contract, and the gait that runs it.
 
-The step contract of a hexbot CPG file (format "hexbot-cpg", version 3), loadable with
+The step contract of a hexbot CPG file (format "hexbot-cpg", version 4), loadable with
 `torch.jit.load` alone:
 
     initial_state() -> state            the restart state, (1, 4N + 4) float32: the units
                                         (u_e = 0.1, u_f = -0.1, v = 0), then the drive (3) and
-                                        the gate (1) the command moves (hexbot.gaits.cpg_command)
+                                        the gate (1) the command moves (hexbot.gaits.cpg_command),
+                                        each a multiple of 1/R (R = step.stance_steps)
     forward(state, command, steps=1)    `steps` Euler steps of the network under `command`, (1, 3)
         -> (state, angles)              float32: vx, vy, wz in m/s, m/s, rad/s (a 50 Hz tick of
-                                        the 0.94 s gait is 10 steps): the state after the last
-                                        step, and its 18 joint angles in radians, canonical joint
-                                        order, (1, 18). Ten calls of one step and one call of ten
-                                        give bit-identical results.
+                                        the 0.94 s gait is 10 steps; any number of steps is one
+                                        call): the state after the last step, and its 18 joint
+                                        angles in radians, canonical joint order, (1, 18). Ten
+                                        calls of one step and one call of ten give bit-identical
+                                        results.
 
-and its metadata, attributes of the module:
+The command reaches the readout and the gate, not the units: their rhythm is the same under every
+command. Its metadata, attributes of the module:
 
-    format, version      "hexbot-cpg", 3
+    format, version      "hexbot-cpg", 4
     joint_names          the canonical joint order the angles follow
     dt                   the Euler step in model time units
     steps_per_second     Euler steps per second of wall time (the real-time scaling: the model's
@@ -25,13 +28,17 @@ and its metadata, attributes of the module:
     lower, upper         per-joint ranges (rad) that undo the [0, 1] normalization of training
     command_axes         ["vx", "vy", "wz"], the order of the command's values
     command_scale        (1, 3): the command is divided by it, then clamped to [-1, 1] on each axis
+                         and rounded to the nearest multiple of 1/R
     command_limits       the walking limits the model was trained within, as JSON
                          (hexbot.command.CommandLimits.to_json); "" for a model that takes no
                          command (it walks the one gait it learned whatever it is given)
     training_report      a JSON string: how the model was trained and how well it fits
 
-Version 2 files (forward(state, steps), no command: the models before steering) still load: they
-walk the gait they learned, and take no command (`CpgGait.limits` is None).
+Older files still load, each running the step it was saved with. Version 3 files have the same
+contract, with a drive that lands on the command unrounded and a tonic pathway (tonic inputs that
+follow the drive and the gate through learned gains); version 2 files (forward(state, steps), no
+command: the models before steering) walk the gait they learned, and take no command
+(`CpgGait.limits` is None).
 
 `load_cpg` checks all of it and refuses a file that does not keep the contract with a one-line
 reason, before any motor moves. `CpgGait` steps the model at whatever rate the runtime asks.
@@ -54,9 +61,10 @@ from hexbot.gaits.cpg_command import COMMAND_AXES, SteerableStep
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
-FORMAT_VERSION = 3
-"""Version 3: forward takes the command (version 2 ran the one gait learned; version 1 one step a call)."""
-READABLE_VERSIONS = (2, 3)
+FORMAT_VERSION = 4
+"""Version 4: the command reaches the readout and the gate only, the drive on a grid of 1/R (version
+3 also fed it to the tonic inputs; version 2 ran the one gait learned; version 1 one step a call)."""
+READABLE_VERSIONS = (2, 3, 4)
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
 
 
@@ -101,7 +109,7 @@ class CpgPolicy(nn.Module):
 
     def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
         state, y = self.step(state, command / self.command_scale, steps)
-        return state, self.lower + y * self.span
+        return state, torch.addcmul(self.lower, y, self.span)
 
     @torch.jit.export
     def initial_state(self) -> Tensor:
@@ -119,7 +127,7 @@ def export_cpg(policy: CpgPolicy, path: str | Path) -> None:
 
 
 class Version2:
-    """A version 2 file seen through the version 3 contract: it takes a command and ignores it."""
+    """A version 2 file seen through the contract of the later versions: it takes a command and ignores it."""
 
     def __init__(self, model):
         self.model = model
@@ -138,7 +146,7 @@ class Version2:
 def load_cpg(path: str | Path, robot: Robot):
     """Load a CPG file and check its contract against the robot; HexbotError with the reason.
 
-    A version 2 file comes back wrapped in `Version2`, so every caller steps it as version 3."""
+    A version 2 file comes back wrapped in `Version2`, so every caller steps it as the later versions."""
     model = _load_script(Path(path))
     where = f"{path}: not a hexbot CPG model"
     try:
@@ -150,7 +158,7 @@ def load_cpg(path: str | Path, robot: Robot):
     if format_ != FORMAT or version not in READABLE_VERSIONS:
         raise HexbotError(f"{where} (format {format_!r} version {version}, expected {FORMAT!r} "
                           f"{' or '.join(map(str, READABLE_VERSIONS))})")
-    model = as_version_3(model)
+    model = with_command(model)
     if names != list(robot.joint_names):
         raise HexbotError(f"{path}: the model drives {len(names)} joints {_first_difference(names, robot)}; "
                           f"robot {robot.name!r} has {len(robot.joint_names)}")
@@ -164,8 +172,9 @@ def load_cpg(path: str | Path, robot: Robot):
     return model
 
 
-def as_version_3(model):
-    """A loaded file as version 3 steps it: a version 2 file wrapped in `Version2`, others as they are."""
+def with_command(model):
+    """A loaded file stepped as forward(state, command, steps): a version 2 file wrapped in
+    `Version2`, the later ones as they are."""
     return Version2(model) if int(model.version) == 2 else model
 
 
