@@ -15,7 +15,7 @@ from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
 from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
-from hexbot.gaits.cpg_model import CpgPolicy, CpgGait, Version2, export_cpg, load_cpg
+from hexbot.gaits.cpg_model import DEFAULT_MODEL, CpgGait, CpgPolicy, Version2, command_limits, export_cpg, load_cpg
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 from process_helpers import after_robot_line
@@ -26,6 +26,7 @@ UPPER = LOWER + 0.5
 LIMITS = IkGait(ROBOT).limits.nominal()
 SCALE = LIMITS.twist_scale
 VERSION_2 = Path(__file__).with_name("data") / "cpg_v2.pt"  # the model hexbot shipped before steering
+VERSION_3 = Path(__file__).with_name("data") / "cpg_v3.pt"  # the one it shipped before version 4 (gains at zero)
 WALK = torch.tensor([[0.1, -0.05, 0.2]])
 
 
@@ -184,6 +185,40 @@ def test_a_version_2_file_still_loads_and_walks_the_gait_it_learned():
     np.testing.assert_array_equal(gait.step(0.02, Command(vx=-0.1, wz=0.3)), angles[0].double().numpy())
 
 
+def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with():
+    model = load_cpg(VERSION_3, ROBOT)
+    assert model.version == 3 and model.step.tonic_gain.shape == (4, 36)  # its tonic pathway, in its own code
+    raw = torch.jit.load(str(VERSION_3))
+    gait = CpgGait(model, ROBOT, Command(vx=0.1))
+    assert gait.limits == command_limits(raw)
+    state = raw.initial_state()
+    with torch.no_grad():
+        state, angles = raw(state, torch.tensor([[0.1, 0.0, 0.0]]), int(raw.warmup_steps))
+        np.testing.assert_array_equal(gait.start(Command(vx=0.1)), angles[0].double().numpy())
+        state, angles = raw(state, torch.tensor([[0.05, 0.0, 0.3]]), 10)
+    np.testing.assert_array_equal(gait.step(0.02, Command(vx=0.05, wz=0.3)), angles[0].double().numpy())
+
+
+def test_the_shipped_model_walks_as_the_version_3_file_it_was_exported_from():
+    """The shipped file is the trained network of tests/data/cpg_v3.pt written as version 4
+    (tools/cpg_upgrade.py): the same joints but for rounding, under a command on the drive's grid
+    (the fastest forward walk, five periods), and both on the standing pose after a stop."""
+    old, new = torch.jit.load(str(VERSION_3)), torch.jit.load(str(DEFAULT_MODEL))
+    assert new.version == 4 and torch.equal(new.lower, old.lower) and torch.equal(new.span, old.span)
+    walk = torch.tensor([[float(old.command_scale[0, 0]), 0.0, 0.0]])
+    states = [old.initial_state(), new.initial_state()]
+    worst = 0.0
+    with torch.no_grad():
+        for _ in range(235):  # 50 Hz ticks
+            (s_old, a_old), (s_new, a_new) = old(states[0], walk, 10), new(states[1], walk, 10)
+            states, worst = [s_old, s_new], max(worst, float((a_old - a_new).abs().max()))
+        (_, a_old), (_, a_new) = old(states[0], torch.zeros(1, 3), 1000), new(states[1], torch.zeros(1, 3), 1000)
+    assert worst < 1e-4  # rad: the rounding of another order of sums, over 2350 Euler steps
+    standing = new.lower + new.step.stand * new.span
+    torch.testing.assert_close(a_new, standing, rtol=0, atol=1e-6)
+    torch.testing.assert_close(a_old, standing, rtol=0, atol=1e-6)
+
+
 def test_a_model_that_takes_no_command_walks_its_gait_whatever_it_is_given(tmp_path):
     path = tmp_path / "fixed.pt"
     export_cpg(policy(steerable=False), path)
@@ -226,15 +261,15 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
     assert gait.period == pytest.approx(0.94)
 
 
-def test_the_shipped_model_follows_the_command_through_its_readout_alone_as_the_readme_says():
-    # The README and docs/cpg.md say the tonic pathway is unused by the shipped model (its training
-    # kept the least-squares readout, the gains at zero): retrain, and this says what to update.
+def test_the_shipped_model_follows_the_command_through_its_readout_and_gate_alone_as_the_readme_says():
+    # The README and docs/cpg.md say the command never reaches the shipped model's units, and that
+    # the version 4 file lost nothing of the version 3 one: its training kept the gains at zero.
     import json
 
-    model = torch.jit.load(str(Path(__file__).parents[1] / "hexbot" / "gaits" / "cpg_default.pt"))
-    assert not model.step.tonic_gain.any()
+    model = torch.jit.load(str(DEFAULT_MODEL))
+    assert model.version == 4 and not hasattr(model.step, "tonic_gain")
     command = next(p for p in json.loads(model.training_report)["phases"] if p["name"] == "command")
-    assert command["notes"]["kept"] == "least_squares"
+    assert command["notes"]["kept"] == "least_squares" and command["notes"]["tonic_gain_largest"] == 0.0
     assert model.step.w_out.shape[0] > 1  # a readout polynomial in the command (degree 2), not one matrix
 
 
