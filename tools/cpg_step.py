@@ -3,26 +3,28 @@
 Loads the model file with torch.jit.load alone (as the robot does), on one thread, runs a warm-up,
 then times 10000 calls of forward -> (state, angles), each on its own with time.perf_counter_ns:
 one Euler step a call, and one 50 Hz tick a call (the model's steps per tick, 10 for the 0.94 s
-gait, fused into one call as CpgGait runs it). A version 3 file runs forward(state, command,
-steps) under the fastest forward walk it was trained on (command_scale's vx, the command its
-digest is taken under); a version 2 file forward(state, steps), as it takes no command. For a
-model that takes a command, ticks are also timed under a command that changes every tick (full
-and half speed in turn): then the drive and the gate move, and the tonic inputs are recomputed,
-at every Euler step, where a steady command leaves them settled. Median and p99 per call, and
-per Euler step, against targets of median <= 30 us and p99 <= 150 us a step: a 50 Hz tick's 10
-steps then take at most 0.3 ms (median) and 1.5 ms (p99) of the 20 ms tick, which the bus cycle
-(3.5 ms of wire time at least) and the rest of the loop share. The same figures are taken of a
-second file (--compare, default the model shipped before steering, tests/data/cpg_v2.pt) and
-printed beside them; the targets are judged on --model.
+gait, fused into one call as CpgGait runs it). A file that takes a command (version 3 or 4) runs
+forward(state, command, steps) under the fastest forward walk it was trained on (command_scale's
+vx, the command its digest is taken under); a version 2 file forward(state, steps), as it takes
+no command. For a model that takes a command, ticks are also timed under a command that changes
+every tick (full and half speed in turn), so that the drive and the gate never settle: a version
+4 file then moves them in closed form once a call, where a steady command leaves them as they
+are after one comparison; a version 3 file moves them, and recomputes its tonic inputs, at every
+Euler step. Median and p99 per call, and per Euler step, against targets of median <= 30 us and
+p99 <= 150 us a step: a 50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99)
+of the 20 ms tick, which the bus cycle (3.5 ms of wire time at least) and the rest of the loop
+share. The same figures are taken of other files (--compare, default the model shipped before
+steering, tests/data/cpg_v2.pt, and the one shipped before version 4, tests/data/cpg_v3.pt), in
+turn in the same run, and printed beside them; the targets are judged on --model.
 Then, for each file, a fresh Python process loads it and runs DIGEST_STEPS steps from
-initial_state() (under the same walking command for a version 3 file:
-cpg_training.export.output_digest); the SHA-256 of its angles must equal the one the training
-process computed before export (kept in the file's training metadata, "output_digest") and this
-process's. The stored digest holds only where MKL computes as it did in training: for the
-shipped model on an AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md,
+initial_state() (under the same walking command for a file that takes one:
+cpg_training.export.output_digest); the SHA-256 of its angles must equal the one the exporting
+process computed (kept in the file's training metadata, "output_digest") and this process's. The
+stored digest holds only where MKL computes as the exporting process did: for the model shipped
+in version 3 on an AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md,
 "TorchScript").
 
-    python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--compare tests/data/cpg_v2.pt] [--steps 10000]
+    python tools/cpg_step.py [--model hexbot/gaits/cpg_default.pt] [--compare FILE ...] [--steps 10000]
 
 Prints the figures; run by hand, not a test.
 """
@@ -42,7 +44,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = ROOT / "hexbot" / "gaits" / "cpg_default.pt"
-COMPARED = ROOT / "tests" / "data" / "cpg_v2.pt"
+COMPARED = [ROOT / "tests" / "data" / "cpg_v2.pt", ROOT / "tests" / "data" / "cpg_v3.pt"]
 WARMUP_STEPS = 1000
 MEDIAN_TARGET_US, P99_TARGET_US = 30.0, 150.0
 
@@ -110,8 +112,7 @@ def timings(model_path: str, calls: int) -> list[Timing]:
     found = [Timing("one Euler step a call", 1, time_calls(model, calls, 1, [walk])),
              Timing(f"one 50 Hz tick ({tick} steps) a call", tick, time_calls(model, calls, tick, [walk]))]
     if model.command_limits:
-        # Full and half speed in turn: the drive never reaches its target, so every Euler step
-        # moves the drive and the gate and recomputes the tonic inputs.
+        # Full and half speed in turn: the drive never reaches its target.
         found.append(Timing("one tick a call, the command changing every tick", tick,
                             time_calls(model, calls, tick, [walk, walk / 2])))
     return found
@@ -137,11 +138,11 @@ def digest_check(model_path: str) -> bool:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=DEFAULT_MODEL)
-    parser.add_argument("--compare", type=Path, default=COMPARED,
-                        help="a second model timed beside it (default: the model shipped before steering)")
+    parser.add_argument("--compare", type=Path, nargs="*", default=COMPARED,
+                        help="models timed beside it (default: the ones shipped before steering and before version 4)")
     parser.add_argument("--steps", type=int, default=10000, help="calls timed per row")
     args = parser.parse_args()
-    paths = [str(args.model), str(args.compare)]
+    paths = [str(args.model)] + [str(path) for path in args.compare]
     rows = {path: timings(path, args.steps) for path in paths}
 
     print(f"{args.steps} calls a row on 1 thread, microseconds; targets per Euler step: median <= "
