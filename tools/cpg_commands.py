@@ -1,10 +1,11 @@
 """The steerable CPG's guarantee checked, not assumed: does every unit oscillate, at the gait's period, under every command?
 
 The normalization layer rules out a stable fixed point for any tonic inputs c in [c_min, c_max]
-(hexbot.gaits.cpg), and the command reaches the units only through c, kept in that range by a
-sigmoid (hexbot.gaits.cpg_command): so the network cannot come to rest under any command. That
-says nothing of the period or of how wide the units swing, and the proof could be misapplied in
-the code; this script runs the exported file to see.
+(hexbot.gaits.cpg). In a version 4 file the command does not reach the units at all (it is read
+out of them: hexbot.gaits.cpg_command); in a version 3 file it reaches them through c alone, kept
+in that range by a sigmoid: so the network cannot come to rest under any command. That says
+nothing of the period or of how wide the units swing, and the proof could be misapplied in the
+code; this script runs the exported file to see.
 
 It draws --commands twists (vx, vy, wz) uniformly from the box of the model's command limits
 (+-max_speed, +-max_sideways, +-max_turn) and keeps those the legs can follow
@@ -14,8 +15,9 @@ All of them run batched, CHUNK at a time, through the file as torch.jit.load giv
 initial_state() for --periods gait periods (470 Euler steps each); the last JUDGED_PERIODS are
 judged, and counted twice: the commands under which every unit's u_e - u_f swings (what the
 normalization layer guarantees for any tonic inputs in range), and those under which every unit
-also keeps the gait's period (what the training must add: tonic inputs that move far enough with
-the command change the rhythm, though never stop it). Under each command every unit's u_e - u_f must
+also keeps the gait's period (what a version 3 file's training must add: tonic inputs that move
+far enough with the command change the rhythm, though never stop it). Under each command every
+unit's u_e - u_f must
 
   swing: its peak-to-peak above SWING_FRACTION of that unit's peak-to-peak under the default
          command (a unit heading for a fixed point shrinks toward 0, a unit that still moves a
@@ -91,12 +93,12 @@ class Run:
 def run(model, commands: np.ndarray, periods: int) -> Run:
     """The commands (B, 3) run together from initial_state() for `periods` gait periods.
 
-    The drive and the gate reach their command within one period (rate = 1/235 per step, and
+    The drive and the gate reach their command within one period (a full range per stance, and
     no axis has more than a full range to go), so the tonic inputs are read at every step of the
-    first period, checked to be settled after it (the step keeps c fixed once drive and gate are
-    on the command) and read again over the judged periods, sampled every SAMPLE steps like the
-    units and the angles (a period's 235 samples put the crossing-based period and the
-    peak-to-peak well within the tolerances)."""
+    first period, the drive and the gate checked to be settled after it, and the tonic inputs
+    read again over the judged periods, sampled every SAMPLE steps like the units and the angles
+    (a period's 235 samples put the crossing-based period and the peak-to-peak well within the
+    tolerances)."""
     step = model.step
     n = int(step.n_units)
     command = torch.tensor(commands, dtype=torch.float32)

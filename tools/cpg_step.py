@@ -125,12 +125,12 @@ def fresh_process_digest(model_path: str, steps: int) -> str:
 
 
 def digest_check(model_path: str) -> bool:
-    """Whether this process and a fresh one reproduce the digest the training process stored."""
+    """Whether this process and a fresh one reproduce the digest the exporting process stored."""
     stored = json.loads(torch.jit.load(model_path, map_location="cpu").training_report)["output_digest"]
     steps = stored["steps"]
     mine, fresh = trace_digest(model_path, steps), fresh_process_digest(model_path, steps)
     same = mine == fresh == stored["sha256"]
-    print(f"{model_path}: {steps} steps from initial_state(): training process {stored['sha256'][:16]}..., this "
+    print(f"{model_path}: {steps} steps from initial_state(): stored at export {stored['sha256'][:16]}..., this "
           f"process {mine[:16]}..., fresh process {fresh[:16]}...: {'bit-identical' if same else 'DIFFERENT'}")
     return same
 
