@@ -230,7 +230,7 @@ def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with(
     assert model.version == 3 and model.step.tonic_gain.shape == (4, 36)  # its tonic pathway, in its own code
     raw = torch.jit.load(str(VERSION_3))
     gait = CpgGait(model, ROBOT, Command(vx=0.1))
-    assert gait.limits == command_limits(raw)
+    assert gait.limits.one_cadence() == command_limits(raw)  # the robot's tripod's, stepping faster beyond
     state = raw.initial_state()
     with torch.no_grad():
         state, angles = raw(state, torch.tensor([[0.1, 0.0, 0.0]]), int(raw.warmup_steps))
