@@ -1,5 +1,5 @@
 """The steerable CPG: how the command enters the network (hexbot.gaits.cpg_command), the command
-grid it learns from (hexbot.gaits.ik_grid) and phase (d) (hexbot.gaits.cpg_training.steering).
+grid it learns from (hexbot.training.ik_grid) and phase (d) (hexbot.training.steering).
 
 Small networks and small grids throughout: these check that each piece does what it claims; the
 shipped model's figures are checked against its training report in test_cpg_train.py.
@@ -13,10 +13,10 @@ import torch
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_point_margins, oscillation_period, random_init
 from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, drive_rate, exponents, features
-from hexbot.gaits.cpg_eval import PeriodicTarget
-from hexbot.gaits.cpg_training.steering import _samples, fit_readout, run_at
+from hexbot.training.evaluation import PeriodicTarget
+from hexbot.training.steering import _samples, fit_readout, run_at
 from hexbot.gaits.ik import IkGait
-from hexbot.gaits.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
+from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
 from hexbot.robot import load_robot
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
@@ -234,7 +234,7 @@ def test_a_grid_file_that_is_not_one_is_refused(tmp_path):
 
 def small_body():
     from hexbot.gaits.cpg import merge_legs
-    from hexbot.gaits.cpg_training.phases import initial_coupling, leg_copies
+    from hexbot.training.phases import initial_coupling, leg_copies
 
     legs = random_init(1, 3, generator(5), n_out=18, target_omega=TARGET_OMEGA)
     mask = torch.zeros(18, 6, dtype=torch.bool)
@@ -244,9 +244,9 @@ def small_body():
 
 
 def test_phase_d_learns_the_grid_judges_what_it_held_out_and_keeps_the_better_of_its_two_ways(small_grid):
-    from hexbot.gaits.cpg_training.reports import Progress
-    from hexbot.gaits.cpg_training.settings import SteeringConfig
-    from hexbot.gaits.cpg_training.steering import train_steering
+    from hexbot.training.reports import Progress
+    from hexbot.training.settings import SteeringConfig
+    from hexbot.training.steering import train_steering
 
     config = SteeringConfig(fit_windows=((2.0, 3.0),), iterations=3, commands_per_iteration=4, skip_periods=1.0,
                             eval_windows=((2.0, 3.0), (4.0, 5.0)))
@@ -266,8 +266,8 @@ def test_phase_d_learns_the_grid_judges_what_it_held_out_and_keeps_the_better_of
 
 
 def test_check_targets_holds_phase_d_to_its_held_out_worst():
-    from hexbot.gaits.cpg_training.pipeline import check_targets
-    from hexbot.gaits.cpg_training.reports import PhaseReport
+    from hexbot.training.pipeline import check_targets
+    from hexbot.training.reports import PhaseReport
 
     def phase(name, evaluation):
         return PhaseReport(name, 1.0, 1, 1, 0.1, 0.1, 0, evaluation)

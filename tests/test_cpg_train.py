@@ -17,16 +17,16 @@ import torch
 from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
-from hexbot.gaits.cpg_eval import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
+from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
-from hexbot.gaits.cpg_training.loop import fit, restart, window_states
-from hexbot.gaits.cpg_training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
+from hexbot.training.loop import fit, restart, window_states
+from hexbot.training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
                                              tie_leg_copies, train_unit)
-from hexbot.gaits.cpg_training.reports import Progress
-from hexbot.gaits.cpg_training.selection import calibrate_frequency, measured_period
-from hexbot.gaits.cpg_training.settings import PhaseConfig, TrainConfig
-from hexbot.gaits.ik_dataset import record_ik
-from hexbot.gaits.ik_grid import record_at
+from hexbot.training.reports import Progress
+from hexbot.training.selection import calibrate_frequency, measured_period
+from hexbot.training.settings import PhaseConfig, TrainConfig
+from hexbot.training.ik_dataset import record_ik
+from hexbot.training.ik_grid import record_at
 from hexbot.robot import load_robot
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
@@ -249,9 +249,9 @@ def test_the_shipped_model_does_what_its_training_report_claims():
 
 
 def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():
-    from hexbot.gaits.cpg_eval import Evaluation, WindowFit
-    from hexbot.gaits.cpg_training.selection import best
-    from hexbot.gaits.cpg_training.settings import TARGETS, UNIT_LOCK
+    from hexbot.training.evaluation import Evaluation, WindowFit
+    from hexbot.training.selection import best
+    from hexbot.training.settings import TARGETS, UNIT_LOCK
 
     def body(rmse, spread):
         return Evaluation(periods=150.0, windows=(WindowFit(5, 10, rmse, 0.0), WindowFit(145, 150, rmse, 0.0)),
@@ -269,8 +269,8 @@ def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():
 
 
 def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm():
-    from hexbot.gaits.cpg_training.pipeline import check_targets
-    from hexbot.gaits.cpg_training.reports import PhaseReport
+    from hexbot.training.pipeline import check_targets
+    from hexbot.training.reports import PhaseReport
 
     def phase(name, evaluation):
         return PhaseReport(name, 1.0, 1, 1, 0.1, 0.05, 0, evaluation)
@@ -286,7 +286,7 @@ def test_check_targets_requires_every_unit_of_the_leg_and_the_body_in_the_rhythm
 
 
 def test_a_leg_network_whose_own_coupling_leaves_no_room_is_not_merged(target):
-    from hexbot.gaits.cpg_training.phases import coupling_room, initial_coupling, leg_copies, train_body
+    from hexbot.training.phases import coupling_room, initial_coupling, leg_copies, train_body
 
     unit = random_init(1, 1, generator(0), target_omega=TARGET_OMEGA)
     legs = legs_of(unit, inits=3)

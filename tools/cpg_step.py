@@ -16,7 +16,7 @@ second file (--compare, default the model shipped before steering, tests/data/cp
 printed beside them; the targets are judged on --model.
 Then, for each file, a fresh Python process loads it and runs DIGEST_STEPS steps from
 initial_state() (under the same walking command for a version 3 file:
-cpg_training.export.output_digest); the SHA-256 of its angles must equal the one the training
+hexbot.training.export.output_digest); the SHA-256 of its angles must equal the one the training
 process computed before export (kept in the file's training metadata, "output_digest") and this
 process's. The stored digest holds only where MKL computes as it did in training: for the
 shipped model on an AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md,
@@ -76,7 +76,7 @@ def load(model_path: str):
 
 def trace_digest(model_path: str, steps: int) -> str:
     """SHA-256 of the angles of `steps` steps from initial_state() of the file, loaded here."""
-    from hexbot.gaits.cpg_training.export import output_digest
+    from hexbot.training.export import output_digest
 
     torch.set_num_threads(1)
     return output_digest(load(model_path), steps)
@@ -101,7 +101,7 @@ def time_calls(model, calls: int, steps_per_call: int, commands: list[torch.Tens
 def timings(model_path: str, calls: int) -> list[Timing]:
     """One Euler step a call and one 50 Hz tick a call under the walking command; for a model
     that takes a command, also ticks under a command that changes every tick."""
-    from hexbot.gaits.cpg_training.export import digest_command
+    from hexbot.training.export import digest_command
 
     torch.set_num_threads(1)
     model = load(model_path)

@@ -18,7 +18,7 @@ is and does instead:
   the metadata the runtime reads (format, version, joint_names, dt, steps_per_second, period,
   warmup_steps);
 - outputs: SHA-256 of the joint angles of the first DIGEST_STEPS steps from initial_state(),
-  computed here (hexbot.gaits.cpg_training.export.output_digest, the same fingerprint the training process
+  computed here (hexbot.training.export.output_digest, the same fingerprint the training process
   stores in the file's training report as output_digest).
 
 It prints both digests of both files, which archive entries differ in bytes (for information),
@@ -63,7 +63,7 @@ METADATA = ("format", "version", "joint_names", "dt", "steps_per_second", "perio
 MKL_SETTINGS = (None, "AVX512", "AVX2", "SSE4_2")  # None: MKL's own choice for this CPU
 DIGEST_CODE = """
 import json, sys, torch
-from hexbot.gaits.cpg_training.export import DIGEST_STEPS, output_digest
+from hexbot.training.export import DIGEST_STEPS, output_digest
 torch.set_num_threads(1)
 model = torch.jit.load(sys.argv[1], map_location="cpu")
 stored = json.loads(model.training_report).get("output_digest", {})
@@ -139,7 +139,7 @@ def archive_entries(path: Path) -> dict[str, bytes]:
 def describe(path: Path) -> dict:
     import torch
 
-    from hexbot.gaits.cpg_training.export import DIGEST_STEPS, output_digest
+    from hexbot.training.export import DIGEST_STEPS, output_digest
 
     torch.set_num_threads(1)  # as the export computed its fingerprint
     model = torch.jit.load(str(path), map_location="cpu")
@@ -168,7 +168,7 @@ def training(old: Path, new: Path) -> None:
 
 
 def compare(new: Path, old: Path) -> bool:
-    from hexbot.gaits.cpg_training.export import DIGEST_STEPS
+    from hexbot.training.export import DIGEST_STEPS
 
     a, b = describe(old), describe(new)
     print()

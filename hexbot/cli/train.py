@@ -41,13 +41,13 @@ def register(commands) -> None:
 
 def cmd_record_ik(args) -> int:
     from hexbot.config import load_config
-    from hexbot.gaits.ik_dataset import record_ik
+    from hexbot.training.ik_dataset import record_ik
     from hexbot.robot import load_robot
 
     robot = load_robot(robot_file(args.robot, load_config()))
     check_parent("--out", args.out)
     if args.grid:
-        from hexbot.gaits.ik_grid import record_grid
+        from hexbot.training.ik_grid import record_grid
 
         grid = record_grid(robot)
         grid.save(args.out)
@@ -66,11 +66,11 @@ def cmd_train(args) -> int:
     """`hexbot train`: train phases (a)-(c) (and (d) with --grid), write the model, its report and,
     if asked, the figures (of the body at the dataset's command)."""
     from hexbot.errors import HexbotError
-    from hexbot.gaits.cpg_eval import PeriodicTarget, free_run, write_figures
-    from hexbot.gaits.cpg_training.export import export_model
-    from hexbot.gaits.cpg_training.pipeline import train
-    from hexbot.gaits.cpg_training.settings import TrainConfig
-    from hexbot.gaits.ik_dataset import IkDataset
+    from hexbot.training.evaluation import PeriodicTarget, free_run, write_figures
+    from hexbot.training.export import export_model
+    from hexbot.training.pipeline import train
+    from hexbot.training.settings import TrainConfig
+    from hexbot.training.ik_dataset import IkDataset
 
     out = Path(args.out)
     check_parent("--out", out)
@@ -79,7 +79,7 @@ def cmd_train(args) -> int:
     dataset = IkDataset.load(args.dataset)
     grid = None
     if args.grid is not None:
-        from hexbot.gaits.ik_grid import CommandGrid
+        from hexbot.training.ik_grid import CommandGrid
 
         grid = CommandGrid.load(args.grid)
     config = TrainConfig()

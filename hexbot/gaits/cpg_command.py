@@ -24,7 +24,7 @@ thus settles the readout to the IK gait's standing pose, exactly, while the unit
 their cycle: the next walking command finds the rhythm where it left it, with no restart.
 
 `SteerableStep` is the frozen form the exported file runs (TorchScript); `CommandPathway` holds the
-learnable parts for training (hexbot.gaits.cpg_training.steering).
+learnable parts for training (hexbot.training.steering).
 """
 
 from __future__ import annotations

@@ -18,8 +18,8 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, CPGNetwork, oscillation_period
-from hexbot.gaits.cpg_eval import Evaluation, PeriodicTarget, evaluate, free_run
-from hexbot.gaits.cpg_training.settings import TrainConfig
+from hexbot.training.evaluation import Evaluation, PeriodicTarget, evaluate, free_run
+from hexbot.training.settings import TrainConfig
 
 
 @torch.no_grad()

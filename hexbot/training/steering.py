@@ -1,5 +1,5 @@
 """Phase (d), the command: the body of phase (c) learns to follow the IK gait at every command of
-the grid (hexbot.gaits.ik_grid), through its tonic inputs and its readout (hexbot.gaits.cpg_command).
+the grid (hexbot.training.ik_grid), through its tonic inputs and its readout (hexbot.gaits.cpg_command).
 
 The body's rhythm (its unit parameters, its coupling, its tonic biases) is kept as (c) left it:
 the IK gait walks every command at one cadence, and the no-fixed-point guarantee rests on those
@@ -31,12 +31,12 @@ from torch import Tensor
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork, initial_state
 from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, features
-from hexbot.gaits.cpg_eval import FreeRun, PeriodicTarget, evaluate
-from hexbot.gaits.cpg_training.loop import RMSPROP_ALPHA, window_states
-from hexbot.gaits.cpg_training.reports import PhaseReport, Progress
-from hexbot.gaits.cpg_training.settings import SteeringConfig
+from hexbot.training.evaluation import FreeRun, PeriodicTarget, evaluate
+from hexbot.training.loop import RMSPROP_ALPHA, window_states
+from hexbot.training.reports import PhaseReport, Progress
+from hexbot.training.settings import SteeringConfig
 from hexbot.gaits.ik import PATTERNS
-from hexbot.gaits.ik_grid import CommandGrid
+from hexbot.training.ik_grid import CommandGrid
 
 
 def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: SteeringConfig, progress: Progress,
@@ -215,9 +215,9 @@ def _settle(body: CPGNetwork, c: Tensor, steps: int) -> Tensor:
 
 @torch.no_grad()
 def judge_commands(step: SteerableStep, drives: Tensor, targets: PeriodicTarget, config: SteeringConfig) -> dict:
-    """Free runs from the initial state at each drive, judged as the body is (cpg_eval.evaluate):
+    """Free runs from the initial state at each drive, judged as the body is (evaluation.evaluate):
     each command's figures, and the worst of each over the commands."""
-    from hexbot.gaits.cpg_training.phases import joint_names
+    from hexbot.training.phases import joint_names
 
     periods = config.eval_windows[-1][1]
     n4 = 4 * step.n_units

@@ -107,7 +107,7 @@ TARGETS = {
     "pipeline_seconds": 15 * 60,
 }
 """The limits a trained model is held to, the shipped one included: per phase, figures of its free
-run from the initial state (hexbot.gaits.cpg_eval.Evaluation), so that a model is judged on what
+run from the initial state (hexbot.training.evaluation.Evaluation), so that a model is judged on what
 the robot will get, and the pipeline's time, so that retraining stays a matter of minutes.
 tripod_phase_error (periods): "antiphase kept" means the second tripod lags the first by the
 target's half period within 5 % of a period.

@@ -12,10 +12,10 @@ import torch
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGNetwork
 from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
 from hexbot.gaits.cpg_model import CpgPolicy, export_cpg
-from hexbot.gaits.cpg_training.reports import TrainingReport
-from hexbot.gaits.cpg_training.settings import TrainConfig
-from hexbot.gaits.ik_dataset import IkDataset
-from hexbot.gaits.ik_grid import CommandGrid
+from hexbot.training.reports import TrainingReport
+from hexbot.training.settings import TrainConfig
+from hexbot.training.ik_dataset import IkDataset
+from hexbot.training.ik_grid import CommandGrid
 
 
 DIGEST_STEPS = 2000

@@ -18,11 +18,11 @@ from torch import Tensor
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import (STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, UnitParams, max_coupling,
                               merge_legs, random_init, refit_readout)
-from hexbot.gaits.cpg_eval import JOINTS_PER_LEG, LEGS, FreeRun, PeriodicTarget, evaluate, free_run
-from hexbot.gaits.cpg_training.loop import fit, restart
-from hexbot.gaits.cpg_training.reports import PhaseReport, Progress
-from hexbot.gaits.cpg_training.selection import best, calibrate_frequency, judge
-from hexbot.gaits.cpg_training.settings import TARGETS, TrainConfig
+from hexbot.training.evaluation import JOINTS_PER_LEG, LEGS, FreeRun, PeriodicTarget, evaluate, free_run
+from hexbot.training.loop import fit, restart
+from hexbot.training.reports import PhaseReport, Progress
+from hexbot.training.selection import best, calibrate_frequency, judge
+from hexbot.training.settings import TARGETS, TrainConfig
 
 
 def train_unit(config: TrainConfig, generator: torch.Generator, progress: Progress) -> tuple[CPGNetwork, PhaseReport]:

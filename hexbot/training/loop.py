@@ -29,9 +29,9 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, euler_step, frequency_penalty
-from hexbot.gaits.cpg_eval import PeriodicTarget
-from hexbot.gaits.cpg_training.reports import Progress
-from hexbot.gaits.cpg_training.settings import PhaseConfig
+from hexbot.training.evaluation import PeriodicTarget
+from hexbot.training.reports import Progress
+from hexbot.training.settings import PhaseConfig
 
 
 RMSPROP_ALPHA = 0.99
