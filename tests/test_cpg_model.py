@@ -14,10 +14,11 @@ from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
-from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
+from hexbot.gaits.cpg_command import SteerableStep
 from hexbot.gaits.cpg_model import CpgPolicy, CpgGait, Version2, export_cpg, load_cpg
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
+from hexbot.training.steering import CommandPathway
 from process_helpers import after_robot_line
 
 ROBOT = load_robot()

@@ -12,12 +12,12 @@ import pytest
 import torch
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_point_margins, oscillation_period, random_init
-from hexbot.gaits.cpg_command import CommandPathway, SteerableStep, drive_rate, exponents, features
-from hexbot.training.evaluation import PeriodicTarget
-from hexbot.training.steering import _samples, fit_readout, run_at
+from hexbot.gaits.cpg_command import SteerableStep, drive_rate, exponents, features
 from hexbot.gaits.ik import IkGait
-from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
 from hexbot.robot import load_robot
+from hexbot.training.evaluation import PeriodicTarget
+from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
+from hexbot.training.steering import CommandPathway, _samples, fit_readout, run_at
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
 

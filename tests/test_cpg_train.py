@@ -17,17 +17,17 @@ import torch
 from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
-from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
+from hexbot.robot import load_robot
+from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
+from hexbot.training.ik_dataset import record_ik
+from hexbot.training.ik_grid import record_at
 from hexbot.training.loop import fit, restart, window_states
 from hexbot.training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
-                                             tie_leg_copies, train_unit)
+                                    tie_leg_copies, train_unit)
 from hexbot.training.reports import Progress
 from hexbot.training.selection import calibrate_frequency, measured_period
 from hexbot.training.settings import PhaseConfig, TrainConfig
-from hexbot.training.ik_dataset import record_ik
-from hexbot.training.ik_grid import record_at
-from hexbot.robot import load_robot
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
 

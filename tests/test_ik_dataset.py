@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from hexbot.errors import HexbotError
-from hexbot.training.ik_dataset import IkDataset, Recording, record_ik
 from hexbot.gaits import play
 from hexbot.gaits.ik import TRIPODS, IkGait
 from hexbot.robot import load_robot
+from hexbot.training.ik_dataset import IkDataset, Recording, record_ik
 
 ROBOT = load_robot()
 

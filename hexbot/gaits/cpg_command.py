@@ -23,8 +23,8 @@ and the gate blends it with the standing pose: y = stand + gamma (y_walk - stand
 thus settles the readout to the IK gait's standing pose, exactly, while the units keep running on
 their cycle: the next walking command finds the rhythm where it left it, with no restart.
 
-`SteerableStep` is the frozen form the exported file runs (TorchScript); `CommandPathway` holds the
-learnable parts for training (hexbot.training.steering).
+`SteerableStep` is the frozen form the exported file runs (TorchScript); training makes one
+(hexbot.training.steering's CommandPathway.freeze).
 """
 
 from __future__ import annotations
@@ -159,41 +159,3 @@ class SteerableStep(nn.Module):
 def _toward(x: Tensor, target: Tensor, rate: float) -> Tensor:
     """x moved toward target by at most rate, landing on it exactly when within reach."""
     return torch.where((target - x).abs() <= rate, target, x + rate * torch.sign(target - x))
-
-
-class CommandPathway(nn.Module):
-    """The learnable command parts of a steerable CPG around a trained body (whose parameters it
-    keeps fixed): the tonic gains K (4, 2N) and the readout's W_p (P, 2N, n_out), b_p (P, n_out),
-    W_p masked to the body's readout structure (each leg reads its own units)."""
-
-    def __init__(self, body: CPGNetwork, degree: int, stand: Tensor, duty: float = 0.5):
-        super().__init__()
-        if body.batch != 1:
-            raise ValueError("a command pathway steers one body network")
-        self.body = body
-        self.register_buffer("powers", exponents(degree))
-        self.register_buffer("stand", torch.as_tensor(stand, dtype=torch.float32).reshape(-1))
-        self.rate = drive_rate(duty)
-        n2, n_out, p = 2 * body.n_units, body.n_out, len(self.powers)
-        self.tonic_gain = nn.Parameter(torch.zeros(TONIC_INPUTS, n2))
-        self.w_out = nn.Parameter(torch.zeros(p, n2, n_out))
-        self.b_out = nn.Parameter(torch.zeros(p, n_out))
-        self.register_buffer("mask", body.output_mask.T.float())  # (2N, n_out): each leg reads its own units
-
-    def tonic_input(self, drive: Tensor, gate: Tensor) -> Tensor:
-        """c (B, 2, N) for drives (B, 3) and gates (B, 1)."""
-        cfg = self.body.config
-        c = tonic_inputs(self.body.c_hat.reshape(1, -1), self.tonic_gain, torch.tensor(cfg.c_min),
-                         torch.tensor(cfg.c_max - cfg.c_min), drive, gate)
-        return c.reshape(-1, 2, self.body.n_units)
-
-    def readout(self, states: Tensor, drive: Tensor) -> Tensor:
-        """y_walk (B, T, n_out) of states (B, T, 4N...) at constant drives (B, 3) (gate 1)."""
-        phi = features(drive, self.powers)
-        weights = readout_weights(phi, self.w_out * self.mask)
-        u = states[..., :2 * self.body.n_units]
-        return torch.matmul(u, weights) + (phi @ self.b_out).unsqueeze(1)
-
-    def freeze(self) -> SteerableStep:
-        return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, self.tonic_gain,
-                             self.w_out * self.mask, self.b_out, self.powers, self.stand, self.rate)

@@ -10,12 +10,13 @@ from pathlib import Path
 import torch
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGNetwork
-from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
+from hexbot.gaits.cpg_command import SteerableStep
 from hexbot.gaits.cpg_model import CpgPolicy, export_cpg
-from hexbot.training.reports import TrainingReport
-from hexbot.training.settings import TrainConfig
 from hexbot.training.ik_dataset import IkDataset
 from hexbot.training.ik_grid import CommandGrid
+from hexbot.training.reports import TrainingReport
+from hexbot.training.settings import TrainConfig
+from hexbot.training.steering import CommandPathway
 
 
 DIGEST_STEPS = 2000

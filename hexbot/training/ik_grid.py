@@ -38,9 +38,9 @@ import numpy as np
 from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits.ik import IkGait, IkParams
-from hexbot.training.ik_dataset import Recording, _gaussian_smooth_periodic
 from hexbot.robot import Robot
 from hexbot.safety import SafetyFilter
+from hexbot.training.ik_dataset import Recording, _gaussian_smooth_periodic
 
 @dataclass(frozen=True)
 class GridSpec:

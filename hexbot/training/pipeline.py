@@ -10,14 +10,13 @@ import torch
 
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGNetwork
-from hexbot.gaits.cpg_command import CommandPathway
 from hexbot.training.evaluation import LEGS, PeriodicTarget
+from hexbot.training.ik_dataset import IkDataset
+from hexbot.training.ik_grid import CommandGrid
 from hexbot.training.phases import joint_names, report_member, train_body, train_legs, train_unit
 from hexbot.training.reports import PhaseReport, Progress, TrainingReport
 from hexbot.training.settings import TARGETS, TrainConfig
-from hexbot.training.steering import train_steering
-from hexbot.training.ik_dataset import IkDataset
-from hexbot.training.ik_grid import CommandGrid
+from hexbot.training.steering import CommandPathway, train_steering
 
 
 def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig(), progress: bool = True,
