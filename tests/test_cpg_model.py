@@ -35,10 +35,9 @@ def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
                       target_omega=TARGET_OMEGA)
     if steerable:
         pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
-        with torch.no_grad():
-            pathway.tonic_gain.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))
-            pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
+        pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
         step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
+        step.tonic_gain.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))  # a file may carry gains
     else:
         step, command = SteerableStep.fixed(net), {}
     return CpgPolicy(step, list(joint_names), LOWER[:len(joint_names)], UPPER[:len(joint_names)],

@@ -29,13 +29,18 @@ def body(units: int = 6, seed: int = 0):
     return random_init(1, units, generator(seed), n_out=units, target_omega=TARGET_OMEGA)
 
 
-def pathway(units: int = 6, degree: int = 2, gains: float = 0.0, seed: int = 0) -> CommandPathway:
+def pathway(units: int = 6, degree: int = 2, seed: int = 0) -> CommandPathway:
     path = CommandPathway(body(units, seed), degree, torch.linspace(0.2, 0.8, units))
-    with torch.no_grad():
-        path.tonic_gain.copy_(gains * torch.randn(path.tonic_gain.shape, generator=generator(seed + 1)))
-        path.w_out.copy_(0.3 * torch.randn(path.w_out.shape, generator=generator(seed + 2)))
-        path.b_out.copy_(0.1 * torch.randn(path.b_out.shape, generator=generator(seed + 3)))
+    path.w_out.copy_(0.3 * torch.randn(path.w_out.shape, generator=generator(seed + 2)))
+    path.b_out.copy_(0.1 * torch.randn(path.b_out.shape, generator=generator(seed + 3)))
     return path
+
+
+def steerable(units: int = 6, degree: int = 2, gains: float = 0.0, seed: int = 0) -> SteerableStep:
+    """A random pathway's step, with random tonic gains (the step still reads them; training gives none)."""
+    step = pathway(units, degree, seed).freeze()
+    step.tonic_gain.copy_(gains * torch.randn(step.tonic_gain.shape, generator=generator(seed + 1)))
+    return step
 
 
 def unit_swings(states: torch.Tensor, n: int) -> torch.Tensor:
@@ -58,7 +63,7 @@ def test_the_polynomial_has_every_monomial_up_to_its_degree_once():
 
 
 def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walking():
-    step = pathway().freeze()
+    step = steerable()
     state = step.initial_state()
     command = torch.tensor([[1.0, -0.25, 0.0]])
     drives, gates = [], []
@@ -84,14 +89,14 @@ def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walki
 
 
 def test_the_units_keep_their_rhythm_while_the_robot_stands():
-    step = pathway(gains=0.5).freeze()
+    step = steerable(gains=0.5)
     states = run_at(step, torch.zeros(1, 3), list(range(5 * STEPS_PER_PERIOD // 3, 20 * STEPS_PER_PERIOD // 3)))
     assert (states[0, :, -1] == 0).all()  # the gate never opened
     assert (unit_swings(states, step.n_units) > 0.01).all()
 
 
 def test_one_call_of_ten_steps_is_ten_calls_of_one_during_a_change_of_command():
-    step = pathway(gains=0.5).freeze()
+    step = steerable(gains=0.5)
     state = step.initial_state()
     command = torch.tensor([[0.3, 0.2, -0.8]])
     one, y_one = step(state, command, 10)
@@ -101,9 +106,10 @@ def test_one_call_of_ten_steps_is_ten_calls_of_one_during_a_change_of_command():
 
 
 def test_tonic_inputs_stay_in_range_for_any_drive_so_the_guarantee_holds_for_every_command():
-    path = pathway(gains=50.0)  # gains far beyond any trained, to push the sigmoid to its ends
+    path = pathway()
+    step = steerable(gains=50.0)  # gains far beyond any trained, to push the sigmoid to its ends
     drives = torch.rand(500, 3, generator=generator(4)) * 2 - 1
-    c = path.tonic_input(drives, torch.ones(500, 1))
+    c = step._tonic(drives, torch.ones(500, 1))
     config = path.body.config
     assert c.min() >= config.c_min and c.max() <= config.c_max
     margins = fixed_point_margins(path.body.params(), config)  # the proof reads c's range alone
@@ -148,7 +154,7 @@ def test_a_network_that_takes_no_command_ignores_it_and_never_stands():
 def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its_units():
     """Against any periodic target, the fitted readout errs less than the one it replaced or any
     nudge of it, reports the error it leaves, and keeps the structural zeros of the body's mask."""
-    path = pathway(units=6, degree=2, gains=0.3)
+    path = pathway(units=6, degree=2)
     path.body.output_mask[:, :] = False
     for j in range(6):  # output j reads unit j alone (both channels), as a leg reads its own
         path.body.output_mask[j, j] = path.body.output_mask[j, 6 + j] = True
@@ -243,17 +249,17 @@ def small_body():
     return merge_legs(leg_copies(legs), initial_coupling(legs, 0.5), keep_beta=True)
 
 
-def test_phase_d_learns_the_grid_judges_what_it_held_out_and_keeps_the_better_of_its_two_ways(small_grid):
+def test_phase_d_fits_the_readout_to_the_grid_keeps_the_rhythm_and_judges_what_it_held_out(small_grid):
     from hexbot.training.reports import Progress
     from hexbot.training.settings import SteeringConfig
     from hexbot.training.steering import train_steering
 
-    config = SteeringConfig(fit_windows=((2.0, 3.0),), iterations=3, commands_per_iteration=4, skip_periods=1.0,
-                            eval_windows=((2.0, 3.0), (4.0, 5.0)))
-    pathway, report = train_steering(small_body(), small_grid, 0, config, Progress(enabled=False), generator(0))
+    config = SteeringConfig(fit_windows=((2.0, 3.0),), eval_windows=((2.0, 3.0), (4.0, 5.0)))
+    body = small_body()
+    pathway, report = train_steering(body, small_grid, 0, config, Progress(enabled=False))
     notes, evaluation = report.notes, report.evaluation
-    assert notes["kept"] in ("learned", "least_squares")
-    assert notes["fit_rmse_" + notes["kept"]] == min(notes["fit_rmse_learned"], notes["fit_rmse_least_squares"])
+    assert report.iterations == 0 and report.window_rmse_end == notes["fit_rmse"] and np.isfinite(notes["fit_rmse"])
+    assert notes["commands_trained"] == int(small_grid.trained.sum())
     held_out = evaluation["held_out"]["commands"]
     assert len(held_out) == notes["commands_held_out"] == int(small_grid.held_out.sum())
     expected = small_grid.normalized[small_grid.held_out]
@@ -261,8 +267,13 @@ def test_phase_d_learns_the_grid_judges_what_it_held_out_and_keeps_the_better_of
     assert evaluation["rmse"] == max(c["rmse"] for c in held_out) and np.isfinite(evaluation["rmse"])
     assert evaluation["stop"]["steps_to_standing"] is not None and evaluation["stop"]["unit_swing_after"] > 0.01
     assert np.isfinite(evaluation["transitions"]["rmse"])
-    if notes["kept"] == "least_squares":
-        assert float(pathway.tonic_gain.detach().abs().max()) == 0.0  # the gains learned were let go
+    # The command reaches the readout only: under every command the units run the body's own cycle.
+    drives = torch.as_tensor(small_grid.normalized[:5], dtype=torch.float32)
+    samples = list(range(1, 2 * STEPS_PER_PERIOD // 3))
+    units = run_at(pathway.freeze(), drives, samples)[..., :4 * body.n_units]
+    with torch.no_grad():
+        alone = body.trajectory(body.initial_state(), len(samples), stride=3)
+    torch.testing.assert_close(units, alone.expand_as(units), rtol=0, atol=1e-5)
 
 
 def test_check_targets_holds_phase_d_to_its_held_out_worst():

@@ -26,7 +26,7 @@ def register(commands) -> None:
     train = commands.add_parser("train", help="learn a CPG from an IK dataset and export it (TorchScript)",
                                 description="Train the CPG in three inductive phases (one unit, six legs, "
                                 "the whole robot) to imitate the IK gait, and with --grid a fourth (the command, "
-                                "through the tonic inputs and the readout), write the model and its training "
+                                "through the readout), write the model and its training "
                                 "report (.json next to it), and, if asked, figures.")
     train.add_argument("--dataset", type=Path, required=True, help="IK dataset from 'hexbot record-ik' (.npz)")
     train.add_argument("--grid", type=Path, help="command grid from 'hexbot record-ik --grid' (.npz): also learn "

@@ -41,7 +41,7 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
         if grid is not None:
             _check_grid(grid, dataset)
             shift = round(body_report.evaluation["windows"][0]["shift"] * STEPS_PER_PERIOD) % STEPS_PER_PERIOD
-            pathway, command_report = train_steering(body, grid, shift, config.steering, display, generator)
+            pathway, command_report = train_steering(body, grid, shift, config.steering, display)
             phases.append(command_report)
     seconds = time.monotonic() - started
     evaluation = phases[-1].evaluation

@@ -10,7 +10,8 @@ from dataclasses import asdict, dataclass, field
 
 @dataclass
 class PhaseReport:
-    """What one phase did: its time, the training-window error before and after, and the free-run
+    """What one phase did: its time, the training-window error before and after (a phase fitted by
+    least squares alone, with no iterations, gives its fit's error as both), and the free-run
     evaluation of the member it kept (its index in the batch as `kept`)."""
 
     name: str

@@ -46,24 +46,16 @@ class PhaseConfig:
 
 @dataclass(frozen=True)
 class SteeringConfig:
-    """How phase (d) learns.
+    """How phase (d) fits and judges.
 
     degree: of the readout's polynomial in the command; fit_windows: the periods of the free runs
-    the readout is fitted on by least squares (the early cycle and the settled one); iterations,
-    lr, commands_per_iteration, window_periods, skip_periods: the back-propagation (each iteration
-    one window of a free run at that many trained commands drawn at random, after skip_periods);
-    eval_windows: the periods the free runs are judged on; chunk: commands run at once in a
-    judgement (its memory grows with it).
+    the readout is fitted on by least squares (the early cycle and the settled one); eval_windows:
+    the periods the free runs are judged on; chunk: commands run at once in a judgement (its
+    memory grows with it).
     """
 
     degree: int = 2
     fit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
-    iterations: int = 100
-    lr: float = 0.0003
-    commands_per_iteration: int = 8
-    window_periods: float = 2.0
-    skip_periods: float = 5.0
-    grad_clip: float = 1.0
     eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
     chunk: int = 16
 

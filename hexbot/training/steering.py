@@ -1,48 +1,37 @@
 """Phase (d), the command: the body of phase (c) learns to follow the IK gait at every command of
-the grid (hexbot.training.ik_grid), through its tonic inputs and its readout (hexbot.gaits.cpg_command).
+the grid (hexbot.training.ik_grid) through its readout (hexbot.gaits.cpg_command).
 
-The body's rhythm (its unit parameters, its coupling, its tonic biases) is kept as (c) left it:
+The body's rhythm (its unit parameters, its coupling, its tonic inputs) is kept as (c) left it:
 the IK gait walks every command at one cadence, and the no-fixed-point guarantee rests on those
-parameters alone. What is learned:
-
-1. the readout's polynomial in the command, by least squares on free runs at every trained
-   command (each leg's outputs from its own units, as in (c)), with the target at the phase shift
-   the body settled on at the default command: one shift for every command, so that the phase of
-   the legs does not jump when the command changes;
-2. the tonic gains, by back-propagation through windows of free runs at a few trained commands an
-   iteration (after a restart, and of a run at each command that is never restarted, as phases
-   (b) and (c) train), the readout of 1 held meanwhile and the target at that same shift, then the
-   readout refitted by least squares;
-
-and the better of 1 and 2 on the trained commands is kept (the held-out ones are never looked at
-to choose). The kept model is then judged on the held-out commands, the stop, and the
-transition walk, by free runs from the initial state.
+parameters alone. What is learned is the readout's polynomial in the command (`CommandPathway`),
+by least squares on free runs at every trained command (each leg's outputs from its own units, as
+in (c)), with the target at the phase shift the body settled on at the default command: one shift
+for every command, so that the phase of the legs does not jump when the command changes
+(`fit_readout`). The model is then judged on the held-out commands (never looked at while
+fitting), the stop, and the transition walk, by free runs from the initial state.
 """
 
 from __future__ import annotations
 
-import math
 import time
 import warnings
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork, initial_state
-from hexbot.gaits.cpg_command import (TONIC_INPUTS, SteerableStep, drive_rate, exponents, features, readout_weights,
-                                      tonic_inputs)
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
+from hexbot.gaits.cpg_command import TONIC_INPUTS, SteerableStep, drive_rate, exponents, features, readout_weights
 from hexbot.gaits.ik import PATTERNS
 from hexbot.training.evaluation import FreeRun, PeriodicTarget, evaluate
 from hexbot.training.ik_grid import CommandGrid
-from hexbot.training.loop import RMSPROP_ALPHA, window_states
 from hexbot.training.reports import PhaseReport, Progress
 from hexbot.training.settings import SteeringConfig
 
 
-def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: SteeringConfig, progress: Progress,
-                   generator: torch.Generator) -> tuple[CommandPathway, PhaseReport]:
-    """Phase (d) (module docstring): the kept pathway and its report. shift: the body's phase
+def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: SteeringConfig,
+                   progress: Progress) -> tuple[CommandPathway, PhaseReport]:
+    """Phase (d) (module docstring): the fitted pathway and its report. shift: the body's phase
     shift at the default command, in Euler steps (its evaluation's first window)."""
     started = time.monotonic()
     trained = np.flatnonzero(grid.trained)
@@ -50,15 +39,7 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
     drives = torch.as_tensor(grid.normalized, dtype=torch.float32)
 
     pathway = CommandPathway(body, config.degree, torch.as_tensor(grid.stand), duty=PATTERNS[grid.gait.pattern].duty)
-    least_squares = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
-    by_least_squares = _state_dict(pathway)
-    start_rmse, end_rmse = learn(pathway, drives[trained], targets.select(trained), shift, config, progress,
-                                 generator)
-    learned = (fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
-               if config.iterations else None)  # nothing learned: nothing to refit
-    kept = "learned" if learned is not None and learned < least_squares else "least_squares"
-    if kept == "least_squares":
-        pathway.load_state_dict(by_least_squares)
+    fit_rmse = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
     step = scripted(pathway.freeze())
     held_out = np.flatnonzero(grid.held_out)
     evaluation = {
@@ -67,40 +48,29 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
         "transitions": judge_transitions(step, grid, shift),
     }
     evaluation["rmse"] = evaluation["held_out"]["worst"]["rmse"]
-    notes = {"kept": kept, "fit_rmse_least_squares": least_squares, "fit_rmse_learned": learned,
-             "tonic_gain_largest": float(pathway.tonic_gain.detach().abs().max()), "shift_steps": shift,
-             "commands_trained": len(trained), "commands_held_out": len(held_out)}
-    report = PhaseReport("command", time.monotonic() - started, config.iterations, 1, start_rmse, end_rmse, 0,
-                         evaluation, notes)
-    progress.done(f"command: held-out free-run rmse up to {evaluation['rmse']:.4f} ({kept}), {report.seconds:.0f} s")
+    notes = {"fit_rmse": fit_rmse, "shift_steps": shift, "commands_trained": len(trained),
+             "commands_held_out": len(held_out)}
+    report = PhaseReport("command", time.monotonic() - started, 0, 1, fit_rmse, fit_rmse, 0, evaluation, notes)
+    progress.done(f"command: held-out free-run rmse up to {evaluation['rmse']:.4f}, {report.seconds:.0f} s")
     return pathway, report
 
 
-class CommandPathway(nn.Module):
-    """The learnable command parts of a steerable CPG around a trained body (whose parameters it
-    keeps fixed): the tonic gains K (4, 2N) and the readout's W_p (P, 2N, n_out), b_p (P, n_out),
-    W_p masked to the body's readout structure (each leg reads its own units)."""
+class CommandPathway:
+    """The command's part of a steerable CPG around a trained body, whose parameters it leaves as
+    they are: the readout's W_p (P, 2N, n_out), b_p (P, n_out) (`fit_readout` fits them), W_p
+    masked to the body's readout structure (each leg reads its own units)."""
 
     def __init__(self, body: CPGNetwork, degree: int, stand: Tensor, duty: float = 0.5):
-        super().__init__()
         if body.batch != 1:
             raise ValueError("a command pathway steers one body network")
         self.body = body
-        self.register_buffer("powers", exponents(degree))
-        self.register_buffer("stand", torch.as_tensor(stand, dtype=torch.float32).reshape(-1))
+        self.powers = exponents(degree)
+        self.stand = torch.as_tensor(stand, dtype=torch.float32).reshape(-1)
         self.rate = drive_rate(duty)
         n2, n_out, p = 2 * body.n_units, body.n_out, len(self.powers)
-        self.tonic_gain = nn.Parameter(torch.zeros(TONIC_INPUTS, n2))
-        self.w_out = nn.Parameter(torch.zeros(p, n2, n_out))
-        self.b_out = nn.Parameter(torch.zeros(p, n_out))
-        self.register_buffer("mask", body.output_mask.T.float())  # (2N, n_out): each leg reads its own units
-
-    def tonic_input(self, drive: Tensor, gate: Tensor) -> Tensor:
-        """c (B, 2, N) for drives (B, 3) and gates (B, 1)."""
-        cfg = self.body.config
-        c = tonic_inputs(self.body.c_hat.reshape(1, -1), self.tonic_gain, torch.tensor(cfg.c_min),
-                         torch.tensor(cfg.c_max - cfg.c_min), drive, gate)
-        return c.reshape(-1, 2, self.body.n_units)
+        self.w_out = torch.zeros(p, n2, n_out)
+        self.b_out = torch.zeros(p, n_out)
+        self.mask = body.output_mask.T.float()  # (2N, n_out): each leg reads its own units
 
     def readout(self, states: Tensor, drive: Tensor) -> Tensor:
         """y_walk (B, T, n_out) of states (B, T, 4N...) at constant drives (B, 3) (gate 1)."""
@@ -110,7 +80,10 @@ class CommandPathway(nn.Module):
         return torch.matmul(u, weights) + (phi @ self.b_out).unsqueeze(1)
 
     def freeze(self) -> SteerableStep:
-        return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, self.tonic_gain,
+        """The steerable step of the body and this readout, the one place a trained model's step is
+        built. Its tonic gains are zero: the command does not reach the units."""
+        no_gains = torch.zeros(TONIC_INPUTS, 2 * self.body.n_units)
+        return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, no_gains,
                              self.w_out * self.mask, self.b_out, self.powers, self.stand, self.rate)
 
 
@@ -119,10 +92,6 @@ def scripted(step: SteerableStep) -> torch.jit.ScriptModule:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         return torch.jit.script(step)
-
-
-def _state_dict(module: torch.nn.Module) -> dict:
-    return {name: value.detach().clone() for name, value in module.state_dict().items()}
 
 
 # --- free runs of the frozen step ---------------------------------------------------------------
@@ -176,77 +145,6 @@ def fit_readout(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget
     pathway.b_out.copy_(b_out.float())
     error = pathway.readout(states, drives).double() - y
     return float(error.pow(2).mean().sqrt())
-
-
-# --- back-propagation -------------------------------------------------------------------------
-
-
-def learn(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shift: int, config: SteeringConfig,
-          progress: Progress, generator: torch.Generator) -> tuple[float, float]:
-    """Train the tonic gains and the readout on windows of free runs at random trained commands.
-
-    Each iteration takes `commands_per_iteration` commands and, for each, a window after a
-    restart (skip_periods from the initial state, at the tonic inputs of now) and the next window
-    of a run at that command that is never restarted (the state carried over from the last time
-    the command was drawn, cut from the graph): the cycle the network settles on, whose phase must
-    not creep away from the common shift. Returns the window RMSE averaged over the first and the
-    last tenth of the iterations."""
-    if config.iterations == 0:
-        return math.nan, math.nan
-    params = [pathway.tonic_gain]
-    optimizer = torch.optim.RMSprop(params, lr=config.lr, alpha=RMSPROP_ALPHA)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda t: math.sqrt(1 - RMSPROP_ALPHA ** (t + 1)))
-    window = round(config.window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
-    skip = round(config.skip_periods * STEPS_PER_PERIOD)
-    body = pathway.body
-    with torch.no_grad():
-        settled = _settle(body, pathway.tonic_input(drives, torch.ones(len(drives), 1)), skip)
-    settled_step = torch.full((len(drives),), skip)
-    history = []
-    for iteration in range(config.iterations):
-        chosen = torch.randperm(len(drives), generator=generator)[:config.commands_per_iteration]
-        drive = drives[chosen]
-        c = pathway.tonic_input(drive, torch.ones(len(chosen), 1))
-        with torch.no_grad():  # the transient, at the tonic inputs of now
-            restarted = _settle(body, c.detach(), skip)
-        network = _AtTonic(body, c.repeat(2, 1, 1), 2 * len(chosen))
-        states = window_states(network, torch.cat([restarted, settled[chosen]]), window)
-        first = torch.cat([torch.full((len(chosen),), skip), settled_step[chosen]])
-        steps = first[:, None] + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
-        y = pathway.readout(states, drive.repeat(2, 1))
-        target = targets.select(chosen.repeat(2)).at(steps, torch.full((len(steps),), shift))
-        mse = (y - target.to(y.dtype)).pow(2).mean()
-        optimizer.zero_grad()
-        mse.backward()
-        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        schedule.step()
-        settled[chosen] = states[len(chosen):, -1].detach()
-        settled_step[chosen] = steps[len(chosen):, -1]
-        history.append(float(mse.detach().sqrt()))
-        progress.update("command", iteration + 1, config.iterations, history[-1])
-    tenth = max(1, len(history) // 10)
-    return float(np.mean(history[:tenth])), float(np.mean(history[-tenth:]))
-
-
-class _AtTonic:
-    """The body, batched over commands, with its tonic inputs c (C, 2, N) replaced: what
-    window_states reads of a network (params(), config)."""
-
-    def __init__(self, body: CPGNetwork, c: Tensor, batch: int):
-        self.body, self.c, self.batch, self.config = body, c, batch, body.config
-
-    def params(self):
-        p = self.body.params()
-        expand = (lambda x: x.expand(self.batch, *x.shape[1:]))
-        return p._replace(ta=expand(p.ta), tr=expand(p.tr), w_fe=expand(p.w_fe), beta=expand(p.beta),
-                          w=expand(p.w), c=self.c, w_out=expand(p.w_out), b_out=expand(p.b_out))
-
-
-@torch.no_grad()
-def _settle(body: CPGNetwork, c: Tensor, steps: int) -> Tensor:
-    """The state `steps` Euler steps after the initial state, at tonic inputs c (C, 2, N)."""
-    return window_states(_AtTonic(body, c, len(c)), initial_state(len(c), body.n_units), 1, stride=steps)[:, -1]
 
 
 # --- judging ----------------------------------------------------------------------------------
