@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -19,10 +21,10 @@ from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
 from hexbot.robot import load_robot
-from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step
+from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step, scripted
 from hexbot.training.ik_dataset import record_ik
 from hexbot.training.ik_grid import record_at
-from hexbot.training.loop import fit, restart, window_states
+from hexbot.training.loop import fit, restart, trajectory, window_states
 from hexbot.training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
                                     tie_leg_copies, train_unit)
 from hexbot.training.reports import Progress
@@ -91,8 +93,7 @@ def test_evaluate_reads_frequency_drift_and_tripods_of_an_exact_copy(target):
     outputs = target.at(steps, torch.tensor([40]))
     t = steps.double() * PERIOD / STEPS_PER_PERIOD
     units = torch.stack([torch.sin(t / 2 + k) for k in range(18)], dim=-1)
-    states = torch.cat([units, -units, torch.zeros_like(units), torch.zeros_like(units)], dim=-1).unsqueeze(0)
-    run = FreeRun(outputs, states)
+    run = FreeRun(outputs, (units - (-units)).unsqueeze(0))  # u_e = sin, u_f = -sin: u_e - u_f kept
     (e,) = evaluate(run, target, SHORT, ROBOT.joint_names)
     assert e.rmse < 1e-12 and abs(e.windows[0].shift - 40 / STEPS_PER_PERIOD) < 1e-12
     assert abs(e.frequency_error) < 1e-3 and e.amplitude_drift < 1e-12
@@ -117,6 +118,26 @@ def test_the_written_out_backward_pass_equals_autograd():
     reference = gradients(lambda s, n, k: net.trajectory(s, n, stride=k))
     for a, b in zip(mine, reference):
         assert torch.allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+def test_the_compiled_runs_are_the_networks_own_bit_for_bit():
+    """Training runs its Euler steps and free runs compiled (TorchScript) for speed: the same
+    states and outputs as the network's own Python code, to the last bit."""
+    net = random_init(4, 3, generator(7), n_out=18)
+    with torch.no_grad():
+        reference = net.trajectory(net.initial_state(), 50, stride=3)
+    assert torch.equal(trajectory(net, net.initial_state(), 50, stride=3), reference)
+    assert torch.equal(window_states(net, net.initial_state(), 50, 3).detach(), reference)
+    assert torch.equal(restart(net, 0.5)[0], net.trajectory(net.initial_state(), 1, stride=235)[:, -1].detach())
+    step = net.freeze()
+    eager, compiled = (free_run(f, net.initial_state(), 2.0, net.n_units) for f in (step, scripted(step)))
+    assert torch.equal(eager.outputs, compiled.outputs) and torch.equal(eager.units, compiled.units)
+    state, outputs, units = net.initial_state(), [], []
+    for _ in range(2 * STEPS_PER_PERIOD):
+        state, y = step(state)
+        outputs.append(y.double())
+        units.append(state[:, :3].double() - state[:, 3:6].double())  # u_e - u_f of each unit
+    assert torch.equal(compiled.outputs, torch.stack(outputs, 1)) and torch.equal(compiled.units, torch.stack(units, 1))
 
 
 def test_phase_a_reduces_the_error_and_lands_on_the_target_frequency():
@@ -241,11 +262,24 @@ def test_the_shipped_model_does_what_its_training_report_claims():
     assert report["targets"]["command.rmse"]["met"] and limit <= 0.05
     for claimed, twist, signal in zip(picked, twists, signals):
         step, state = policy_step(model, torch.tensor([twist], dtype=torch.float32))
-        (e,) = evaluate(free_run(step, state, 10), PeriodicTarget.from_signals(signal), ((5.0, 10.0),),
+        (e,) = evaluate(free_run(step, state, 10, model.step.n_units), PeriodicTarget.from_signals(signal), ((5.0, 10.0),),
                         ROBOT.joint_names)
         assert e.windows[0].rmse == pytest.approx(claimed["windows"][0]["rmse"], abs=1e-3)
         assert e.windows[0].rmse <= limit and abs(e.frequency_error) <= report["targets"]["command.frequency_error"]["limit"]
     assert model.warmup_steps >= 5 * STEPS_PER_PERIOD  # the transient the evaluation skips
+
+
+def test_walking_a_trained_model_needs_nothing_of_the_training_package():
+    """hexbot.gaits runs a model; hexbot.training only makes one (the robot need not import it)."""
+    code = ("import sys; from hexbot.gaits import make_gait; from hexbot.robot import load_robot; "
+            "robot = load_robot()\n"
+            "for adaptive in (False, True):\n"
+            "    gait = make_gait('cpg', robot, adaptive=adaptive); gait.start(gait.default_command)\n"
+            "    gait.step(0.02, gait.default_command)\n"
+            "print(sorted(m for m in sys.modules if m.startswith('hexbot.training')))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
 
 
 def test_the_body_kept_meets_every_target_and_keeps_every_unit_in_the_rhythm():

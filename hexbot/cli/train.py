@@ -87,7 +87,7 @@ def cmd_train(args) -> int:
     export_model(body, dataset, report, out, config, pathway, grid)
     out.with_suffix(".json").write_text(json.dumps(report.to_dict(), indent=1) + "\n")
     if args.figures is not None:
-        run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1])
+        run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1], body.n_units)
         write_figures(run, PeriodicTarget.from_signals(dataset.signals), dataset.joint_names, args.figures,
                       window=(config.warmup_periods, config.warmup_periods + 2))
     print(_summary(report, out))
@@ -96,10 +96,11 @@ def cmd_train(args) -> int:
 
 def _summary(report, out: Path) -> str:
     """A few lines: per-phase figures, and every target missed."""
-    lines = [f"{out}: trained in {report.seconds:.0f} s (seed {report.seed})"]
+    lines = [f"{out}: trained in {report.seconds:.0f} s, {report.cpu_seconds:.0f} s of CPU (seed {report.seed})"]
     for phase in report.phases:
-        lines.append(f"  {phase.name:<5} {phase.seconds:6.1f} s  window rmse {phase.window_rmse_start:.4f} -> "
-                     f"{phase.window_rmse_end:.4f}  free-run rmse {phase.evaluation['rmse']:.4f}")
+        lines.append(f"  {phase.name:<7} {phase.seconds:6.1f} s (cpu {phase.cpu_seconds:6.1f} s)  window rmse "
+                     f"{phase.window_rmse_start:.4f} -> {phase.window_rmse_end:.4f}  free-run rmse "
+                     f"{phase.evaluation['rmse']:.4f}")
     missed = [name for name, t in report.targets.items() if not t["met"]]
     lines.append("  all targets met" if not missed else "  targets missed: " + ", ".join(
         f"{name} {report.targets[name]['value']:.4g} > {report.targets[name]['limit']:g}" for name in missed))

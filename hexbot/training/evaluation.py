@@ -23,6 +23,7 @@ between the legs; one common shift does not.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -131,11 +132,13 @@ def _circular_correlation(a: Tensor, b: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class FreeRun:
-    """A batch run freely from the initial state: outputs (B, T, J) and states (B, T, 4N) after
-    Euler steps 1..T (every step; T = periods * STEPS_PER_PERIOD)."""
+    """A batch run freely from the initial state: outputs (B, T, J) and each unit's u_e - u_f
+    (B, T, N) after Euler steps 1..T (every step; T = periods * STEPS_PER_PERIOD), in float64.
+    Of the state the figures read only u_e - u_f (a unit's period, from its crossings), so the
+    rest is not kept."""
 
     outputs: Tensor
-    states: Tensor
+    units: Tensor
 
     def steps(self, first_period: float, last_period: float) -> Tensor:
         """The step numbers (1-based, as in PeriodicTarget.at) of periods [first, last)."""
@@ -148,14 +151,28 @@ class FreeRun:
 
 
 @torch.no_grad()
-def free_run(step: StepFunction, state: Tensor, periods: float) -> FreeRun:
-    """Run `step` from `state` (B, 4N) for `periods` gait periods, recording every step."""
-    outputs, states = [], []
-    for _ in range(round(periods * STEPS_PER_PERIOD)):
+def free_run(step: StepFunction, state: Tensor, periods: float, n_units: int) -> FreeRun:
+    """Run `step` from `state` (B, 4N...: u_e (N), u_f (N) first) for `periods` gait periods,
+    recording every step's outputs and units' u_e - u_f into tensors filled as it runs (a list of
+    one small tensor a step would cost several times what it holds)."""
+    steps = round(periods * STEPS_PER_PERIOD)
+    outputs = units = None
+    for k in range(steps):
         state, y = step(state)
-        outputs.append(y)
-        states.append(state)
-    return FreeRun(torch.stack(outputs, dim=1).double(), torch.stack(states, dim=1).double())
+        if outputs is None:
+            outputs = torch.empty(len(y), steps, y.shape[-1], dtype=torch.float64)
+            units = torch.empty(len(y), steps, n_units, dtype=torch.float64)
+        outputs[:, k] = y
+        torch.sub(state[:, :n_units].double(), state[:, n_units:2 * n_units], out=units[:, k])
+    return FreeRun(outputs, units)
+
+
+def scripted(code):
+    """A module or function compiled with TorchScript: the same operations, bit for bit, without
+    Python between them (several times faster on networks this small)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch 2.13 deprecates torch.jit; it works
+        return torch.jit.script(code)
 
 
 def policy_step(model, command: Tensor) -> tuple[StepFunction, Tensor]:
@@ -284,12 +301,10 @@ def _frequency_error(run: FreeRun, from_period: float) -> tuple[np.ndarray, np.n
     a Matsuoka unit's u_e - u_f crosses it twice.
     """
     start = round(from_period * STEPS_PER_PERIOD)
-    n_units = run.states.shape[-1] // 4
     dt = PERIOD / STEPS_PER_PERIOD
     errors, spreads = [], []
-    for states in run.states[:, start:]:
-        periods = np.array([oscillation_period((states[:, i] - states[:, n_units + i]).numpy(), dt)
-                            for i in range(n_units)])
+    for units in run.units[:, start:]:
+        periods = np.array([oscillation_period(units[:, i].contiguous().numpy(), dt) for i in range(units.shape[-1])])
         errors.append(np.nanmedian(periods) / PERIOD - 1 if not np.isnan(periods).all() else math.inf)
         spreads.append(np.abs(periods / PERIOD - 1).max() if not np.isnan(periods).any() else math.inf)
     return np.array(errors), np.array(spreads)

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, euler_step, frequency_penalty
-from hexbot.training.evaluation import PeriodicTarget
+from hexbot.training.evaluation import PeriodicTarget, scripted
 from hexbot.training.reports import Progress
 from hexbot.training.settings import PhaseConfig
 
@@ -105,18 +105,16 @@ class _Window(torch.autograd.Function):
     -> the states (B, steps, 4N) after every stride-th step. The arithmetic of euler_step (it
     calls it): the exported CPGStep's equations, which it evaluates in a fused form that differs
     in the last bits only (the free-run judgement runs the exported form). The backward pass is the
-    adjoint of those steps, written out: on networks this small autograd's bookkeeping of ~15
-    tiny operations a step, not the arithmetic, is the cost, and the written-out pass is several
-    times faster (checked against autograd in tests/test_cpg_train.py).
+    adjoint of those steps, written out (`_adjoint`): on networks this small autograd's bookkeeping
+    of ~15 tiny operations a step, not the arithmetic, is the cost, and the written-out pass is
+    several times faster (checked against autograd in tests/test_cpg_train.py). Both loops run
+    compiled (TorchScript, `evaluation.scripted`): the same operations without Python between them.
     """
 
     @staticmethod
     def forward(ctx, state, ta, tr, w_fe, beta, w, c, dt, steps, stride):
-        trace = [state]
-        for _ in range(steps * stride):
-            state = euler_step(state, ta, tr, w_fe, beta, w, c, dt)
-            trace.append(state)
-        trace = torch.stack(trace, dim=1)  # (B, 1 + steps * stride, 4N)
+        trace = torch.cat([state.unsqueeze(1), _euler_steps(state, ta, tr, w_fe, beta, w, c, dt, steps * stride, 1)],
+                          dim=1)  # (B, 1 + steps * stride, 4N)
         ctx.save_for_backward(trace, ta, tr, w_fe, beta, w, c)
         ctx.dt, ctx.stride = dt, stride
         return trace[:, stride::stride].clone()
@@ -124,42 +122,63 @@ class _Window(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_states):
         trace, ta, tr, w_fe, beta, w, c = ctx.saved_tensors
-        dt, stride = ctx.dt, ctx.stride
-        batch, n = w.shape[0], w.shape[-1]
-        x = trace.reshape(batch, trace.shape[1], 4, n)
-        grad_states = grad_states.reshape(batch, -1, 4, n)
-        a, b = dt / tr, dt / ta
-        lam_u = torch.zeros(batch, 2, n, dtype=trace.dtype)
-        lam_v = torch.zeros_like(lam_u)
-        grads = {name: torch.zeros_like(t) for name, t in (("ta", ta), ("tr", tr), ("w_fe", w_fe),
-                                                            ("beta", beta), ("w", w), ("c", c))}
-        sum_a = torch.zeros_like(tr)  # d loss / d a, summed over steps
-        sum_b = torch.zeros_like(ta)
-        for k in range(trace.shape[1] - 1, 0, -1):
-            if k % stride == 0:  # the loss reads the state after step k
-                lam_u = lam_u + grad_states[:, k // stride - 1, :2]
-                lam_v = lam_v + grad_states[:, k // stride - 1, 2:]
-            # step k maps the state before it, x[:, k - 1], to x[:, k]
-            u, v = x[:, k - 1, :2], x[:, k - 1, 2:]
-            active = (u > 0).to(u.dtype)
-            g = u * active
-            flipped = torch.flip(g, [1])
-            drive = c - u - w_fe * flipped - beta * v - torch.matmul(g, w)
-            sum_a += (lam_u * drive).sum(dim=(1, 2), keepdim=True)
-            sum_b += (lam_v * (g - v)).sum(dim=(1, 2), keepdim=True)
-            a_lam = a * lam_u
-            grads["c"] += a_lam
-            grads["w_fe"] -= (a_lam * flipped).sum(dim=(1, 2), keepdim=True)
-            grads["beta"] -= (a_lam * v).sum(dim=(1, 2), keepdim=True)
-            grads["w"] -= torch.matmul(g.transpose(1, 2), a_lam)
-            # through g = relu(u): the other channel (w_fe), the coupled units (W), v's drive
-            through_g = -(w_fe * torch.flip(a_lam, [1]) + torch.matmul(a_lam, w.transpose(1, 2))) + b * lam_v
-            lam_u, lam_v = lam_u - a_lam + active * through_g, lam_v - b * lam_v - beta * a_lam
-        grads["tr"] = -sum_a * dt / tr.pow(2)
-        grads["ta"] = -sum_b * dt / ta.pow(2)
-        grad_state = torch.cat([lam_u, lam_v], dim=1).reshape(batch, 4 * n)
-        return (grad_state, grads["ta"], grads["tr"], grads["w_fe"], grads["beta"], grads["w"], grads["c"],
-                None, None, None)
+        return (*_adjoint(trace, grad_states, ta, tr, w_fe, beta, w, c, ctx.dt, ctx.stride), None, None, None)
+
+
+def _steps(state: Tensor, ta: Tensor, tr: Tensor, w_fe: Tensor, beta: Tensor, w: Tensor, c: Tensor, dt: float,
+           steps: int, stride: int) -> Tensor:
+    """The states (B, steps, 4N) after every stride-th of steps * stride Euler steps (euler_step)."""
+    states: list[Tensor] = []
+    for _ in range(steps):
+        for _ in range(stride):
+            state = euler_step(state, ta, tr, w_fe, beta, w, c, dt)
+        states.append(state)
+    return torch.stack(states, dim=1)
+
+
+def _backward(trace: Tensor, grad_states: Tensor, ta: Tensor, tr: Tensor, w_fe: Tensor, beta: Tensor, w: Tensor,
+              c: Tensor, dt: float, stride: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The adjoint of the Euler steps of trace (B, 1 + K, 4N) under the loss gradients grad_states
+    (B, K / stride, 4N) of every stride-th state: the gradients of the start state, ta, tr, w_fe,
+    beta, w and c."""
+    batch, n = w.shape[0], w.shape[-1]
+    x = trace.reshape(batch, trace.shape[1], 4, n)
+    grad_states = grad_states.reshape(batch, -1, 4, n)
+    a, b = dt / tr, dt / ta
+    lam_u = torch.zeros(batch, 2, n, dtype=trace.dtype)
+    lam_v = torch.zeros_like(lam_u)
+    grad_w_fe, grad_beta = torch.zeros_like(w_fe), torch.zeros_like(beta)
+    grad_w, grad_c = torch.zeros_like(w), torch.zeros_like(c)
+    sum_a = torch.zeros_like(tr)  # d loss / d a, summed over steps
+    sum_b = torch.zeros_like(ta)
+    for k in range(trace.shape[1] - 1, 0, -1):
+        if k % stride == 0:  # the loss reads the state after step k
+            lam_u = lam_u + grad_states[:, k // stride - 1, :2]
+            lam_v = lam_v + grad_states[:, k // stride - 1, 2:]
+        # step k maps the state before it, x[:, k - 1], to x[:, k]
+        u, v = x[:, k - 1, :2], x[:, k - 1, 2:]
+        active = (u > 0).to(u.dtype)
+        g = u * active
+        flipped = torch.flip(g, [1])
+        drive = c - u - w_fe * flipped - beta * v - torch.matmul(g, w)
+        sum_a += (lam_u * drive).sum(dim=(1, 2), keepdim=True)
+        sum_b += (lam_v * (g - v)).sum(dim=(1, 2), keepdim=True)
+        a_lam = a * lam_u
+        grad_c += a_lam
+        grad_w_fe -= (a_lam * flipped).sum(dim=(1, 2), keepdim=True)
+        grad_beta -= (a_lam * v).sum(dim=(1, 2), keepdim=True)
+        grad_w -= torch.matmul(g.transpose(1, 2), a_lam)
+        # through g = relu(u): the other channel (w_fe), the coupled units (W), v's drive
+        through_g = -(w_fe * torch.flip(a_lam, [1]) + torch.matmul(a_lam, w.transpose(1, 2))) + b * lam_v
+        lam_u, lam_v = lam_u - a_lam + active * through_g, lam_v - b * lam_v - beta * a_lam
+    grad_tr = -sum_a * dt / tr.pow(2)
+    grad_ta = -sum_b * dt / ta.pow(2)
+    grad_state = torch.cat([lam_u, lam_v], dim=1).reshape(batch, 4 * n)
+    return grad_state, grad_ta, grad_tr, grad_w_fe, grad_beta, grad_w, grad_c
+
+
+_euler_steps = scripted(_steps)
+_adjoint = scripted(_backward)
 
 
 def window_states(net: CPGNetwork, state: Tensor, steps: int, stride: int = STEPS_PER_SAMPLE) -> Tensor:
@@ -169,13 +188,20 @@ def window_states(net: CPGNetwork, state: Tensor, steps: int, stride: int = STEP
     return _Window.apply(state, ta, tr, w_fe, beta, p.w, p.c, net.config.dt, steps, stride)
 
 
+@torch.no_grad()
+def trajectory(net: CPGNetwork, state: Tensor, steps: int, stride: int = 1) -> Tensor:
+    """net.trajectory(state, steps, stride) compiled, without gradient: the same states, bit for bit."""
+    p = net.params()
+    ta, tr, w_fe, beta = (x.reshape(-1, 1, 1) for x in p.unit)
+    return _euler_steps(state, ta, tr, w_fe, beta, p.w, p.c, net.config.dt, steps, stride)
+
+
 def restart(net: CPGNetwork, skip_periods: float) -> tuple[Tensor, int]:
     """The state skip_periods after the initial state (no gradient), and its step number."""
     steps = round(skip_periods * STEPS_PER_PERIOD)
     state = net.initial_state()
     if steps:
-        with torch.no_grad():
-            state = net.trajectory(state, 1, stride=steps)[:, -1]
+        state = trajectory(net, state, 1, stride=steps)[:, -1]
     return state, steps
 
 

@@ -9,8 +9,6 @@ copies while the body trains.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -18,16 +16,16 @@ from torch import Tensor
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import (STEPS_PER_PERIOD, STEPS_PER_SAMPLE, TARGET_OMEGA, CPGNetwork, UnitParams, max_coupling,
                               merge_legs, random_init, refit_readout)
-from hexbot.training.evaluation import JOINTS_PER_LEG, LEGS, FreeRun, PeriodicTarget, evaluate, free_run
-from hexbot.training.loop import fit, restart
-from hexbot.training.reports import PhaseReport, Progress
+from hexbot.training.evaluation import JOINTS_PER_LEG, LEGS, FreeRun, PeriodicTarget, evaluate, free_run, scripted
+from hexbot.training.loop import fit, restart, trajectory
+from hexbot.training.reports import PhaseReport, Progress, Stopwatch
 from hexbot.training.selection import best, calibrate_frequency, judge
 from hexbot.training.settings import TARGETS, TrainConfig
 
 
 def train_unit(config: TrainConfig, generator: torch.Generator, progress: Progress) -> tuple[CPGNetwork, PhaseReport]:
     """Phase (a): the best of a batch of single units trained on the gait-frequency sinusoid."""
-    started = time.monotonic()
+    watch = Stopwatch()
     phase = config.unit
     target = PeriodicTarget.sinusoid()
     net = random_init(phase.inits, 1, generator, target_omega=TARGET_OMEGA)
@@ -35,9 +33,10 @@ def train_unit(config: TrainConfig, generator: torch.Generator, progress: Progre
     factors = calibrate_frequency(net)
     evaluations = judge(net, target, config)
     kept = best(evaluations)
-    report = PhaseReport("unit", time.monotonic() - started, phase.iterations, phase.inits, start_rmse, end_rmse,
+    report = PhaseReport("unit", watch.seconds, phase.iterations, phase.inits, start_rmse, end_rmse,
                          kept, evaluations[kept].to_dict(),
-                         notes={"time_scale": float(factors[kept]), **_unit_values(net.select(kept))})
+                         notes={"time_scale": float(factors[kept]), **_unit_values(net.select(kept))},
+                         cpu_seconds=watch.cpu_seconds)
     progress.done(f"unit: free-run rmse {evaluations[kept].rmse:.4f}, frequency error "
                   f"{100 * evaluations[kept].frequency_error:+.3f} %, {report.seconds:.0f} s")
     return net.select(kept), report
@@ -67,7 +66,7 @@ def train_legs(unit: CPGNetwork, target: PeriodicTarget, config: TrainConfig, ge
     after training). Windows after each restart teach the transient into the cycle, the settled
     run (PhaseConfig.settled_periods) the cycle itself.
     """
-    started = time.monotonic()
+    watch = Stopwatch()
     phase = config.legs
     legs = random_init(phase.inits, JOINTS_PER_LEG, generator, n_out=len(LEGS) * JOINTS_PER_LEG)
     _share_unit(legs, unit)
@@ -76,16 +75,16 @@ def train_legs(unit: CPGNetwork, target: PeriodicTarget, config: TrainConfig, ge
     start_rmse, end_rmse = fit(legs, target, phase, progress, "legs")
     factors = calibrate_frequency(legs)
     fit_readout_to_run(legs, target, config.refit_windows)
-    run = free_run(legs.freeze(), legs.initial_state(), config.eval_periods)
-    per_leg = [evaluate(FreeRun(run.outputs[:, :, l * JOINTS_PER_LEG:(l + 1) * JOINTS_PER_LEG], run.states),
+    run = free_run(scripted(legs.freeze()), legs.initial_state(), config.eval_periods, legs.n_units)
+    per_leg = [evaluate(FreeRun(run.outputs[:, :, l * JOINTS_PER_LEG:(l + 1) * JOINTS_PER_LEG], run.units),
                         PeriodicTarget(_leg_table(target, l)), config.eval_windows) for l in range(len(LEGS))]
     worst = np.array([[e.rmse for e in leg] for leg in per_leg]).T  # (inits, legs)
     members = [{"rmse": float(worst[m].max()), "leg_rmse": [leg[m].rmse for leg in per_leg],
                 "legs": [leg[m].to_dict() for leg in per_leg], "time_scale": float(factors[m])}
                for m in range(phase.inits)]
     kept = int(np.argmin(np.where(np.isfinite(worst), worst, np.inf).max(axis=1)))
-    report = PhaseReport("legs", time.monotonic() - started, phase.iterations, phase.inits, start_rmse, end_rmse,
-                         kept, members[kept], notes={"members": members})
+    report = PhaseReport("legs", watch.seconds, phase.iterations, phase.inits, start_rmse, end_rmse,
+                         kept, members[kept], notes={"members": members}, cpu_seconds=watch.cpu_seconds)
     progress.done(f"legs: worst leg rmse {members[kept]['rmse']:.4f}, {report.seconds:.0f} s")
     return legs, report
 
@@ -126,7 +125,7 @@ def fit_readout(net: CPGNetwork, target: PeriodicTarget, skip_periods: float,
     """
     state, step = restart(net, skip_periods)
     window = round(window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
-    states = net.trajectory(state, window, stride=STEPS_PER_SAMPLE)
+    states = trajectory(net, state, window, stride=STEPS_PER_SAMPLE)
     steps = step + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
     candidates = torch.arange(0, STEPS_PER_PERIOD, 10)
     scores = []
@@ -153,7 +152,7 @@ def fit_readout_to_run(net: CPGNetwork, target: PeriodicTarget,
         return round(period * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
 
     end = sample(max(last for _, last in windows))
-    states = net.trajectory(net.initial_state(), end, stride=STEPS_PER_SAMPLE)
+    states = trajectory(net, net.initial_state(), end, stride=STEPS_PER_SAMPLE)
     steps = STEPS_PER_SAMPLE * torch.arange(1, end + 1)
     picked, targets = [], []
     for first, last in windows:
@@ -226,7 +225,7 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     merged, untrained: the best of both sets is kept (training the whole body does not always
     improve on the merge; the report says which was kept and how both did).
     """
-    started = time.monotonic()
+    watch = Stopwatch()
     phase = config.body
     mergeable = torch.nonzero(coupling_room(legs) > 3 * MIN_COUPLING).squeeze(1).tolist()
     if not mergeable:
@@ -253,8 +252,8 @@ def train_body(legs: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
     notes = {"kept": name, "coxa_coupling_row": float(coupling[kept].sum(-1)[0]),
              "merge_rmse_before_refit": float(before[kept]), "merge_rmse_after_refit": float(after[kept]),
              "time_scale": factor, **{f"{other}_rmse": candidates[other][2].rmse for other in candidates}}
-    report = PhaseReport("body", time.monotonic() - started, phase.iterations, body.batch, start_rmse, end_rmse,
-                         mergeable[kept], evaluation.to_dict(), notes)
+    report = PhaseReport("body", watch.seconds, phase.iterations, body.batch, start_rmse, end_rmse,
+                         mergeable[kept], evaluation.to_dict(), notes, cpu_seconds=watch.cpu_seconds)
     progress.done(f"body: free-run rmse {evaluation.rmse:.4f} ({name}), {report.seconds:.0f} s")
     return net.select(kept), report
 
@@ -264,7 +263,7 @@ def _window_rmse(net: CPGNetwork, target: PeriodicTarget, state: Tensor, step: i
                  window_periods: float = 2.0) -> Tensor:
     """RMSE (B,) of one window from state (at step), with each member's best common shift."""
     window = round(window_periods * STEPS_PER_PERIOD / STEPS_PER_SAMPLE)
-    y = net.output(net.trajectory(state, window, stride=STEPS_PER_SAMPLE))
+    y = net.output(trajectory(net, state, window, stride=STEPS_PER_SAMPLE))
     steps = step + STEPS_PER_SAMPLE * torch.arange(1, window + 1)
     return target.rmse(y, steps)[0]
 

@@ -3,7 +3,6 @@ if given one, and reports on them; `check_targets` holds the figures measured to
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict
 
 import torch
@@ -14,7 +13,7 @@ from hexbot.training.evaluation import LEGS, PeriodicTarget
 from hexbot.training.ik_dataset import IkDataset
 from hexbot.training.ik_grid import CommandGrid
 from hexbot.training.phases import joint_names, report_member, train_body, train_legs, train_unit
-from hexbot.training.reports import PhaseReport, Progress, TrainingReport
+from hexbot.training.reports import PhaseReport, Progress, Stopwatch, TrainingReport
 from hexbot.training.settings import TARGETS, TrainConfig
 from hexbot.training.steering import CommandPathway, train_steering
 
@@ -26,7 +25,7 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
     if tuple(dataset.joint_names) != joint_names():
         raise HexbotError(f"the dataset's joints {dataset.joint_names[:3]}... are not the canonical 18 "
                           f"(legs {', '.join(LEGS)}; coxa, femur, tibia)")
-    started = time.monotonic()
+    watch = Stopwatch()
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     display = Progress(progress)
@@ -43,9 +42,10 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
             shift = round(body_report.evaluation["windows"][0]["shift"] * STEPS_PER_PERIOD) % STEPS_PER_PERIOD
             pathway, command_report = train_steering(body, grid, shift, config.steering, display)
             phases.append(command_report)
-    seconds = time.monotonic() - started
+    seconds = watch.seconds
     evaluation = phases[-1].evaluation
-    report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds)
+    report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds,
+                            watch.cpu_seconds)
     return body, pathway, report
 
 

@@ -3,16 +3,34 @@ phase and of the whole run (the exported model carries its TrainingReport as met
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 
 
+class Stopwatch:
+    """Wall-clock and CPU seconds since it was made. On a shared machine a phase's wall time grows
+    with what else runs; its CPU time (this process's, all threads) far less."""
+
+    def __init__(self):
+        self._wall, self._cpu = time.monotonic(), time.process_time()
+
+    @property
+    def seconds(self) -> float:
+        return time.monotonic() - self._wall
+
+    @property
+    def cpu_seconds(self) -> float:
+        return time.process_time() - self._cpu
+
+
 @dataclass
 class PhaseReport:
-    """What one phase did: its time, the training-window error before and after (a phase fitted by
-    least squares alone, with no iterations, gives its fit's error as both), and the free-run
-    evaluation of the member it kept (its index in the batch as `kept`)."""
+    """What one phase did: its time (wall clock, and CPU as `cpu_seconds`), the training-window
+    error before and after (a phase fitted by least squares alone, with no iterations, gives its
+    fit's error as both), and the free-run evaluation of the member it kept (its index in the batch
+    as `kept`)."""
 
     name: str
     seconds: float
@@ -23,11 +41,13 @@ class PhaseReport:
     kept: int
     evaluation: dict
     notes: dict = field(default_factory=dict)
+    cpu_seconds: float = math.nan
 
 
 @dataclass
 class TrainingReport:
-    """The whole pipeline: per-phase reports, the final evaluation, and which targets are met."""
+    """The whole pipeline: per-phase reports, the final evaluation, which targets are met, and its
+    time (wall clock, and CPU)."""
 
     seed: int
     config: dict
@@ -35,6 +55,7 @@ class TrainingReport:
     evaluation: dict
     targets: dict
     seconds: float
+    cpu_seconds: float
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -18,7 +18,8 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, CPGNetwork, oscillation_period
-from hexbot.training.evaluation import Evaluation, PeriodicTarget, evaluate, free_run
+from hexbot.training.evaluation import Evaluation, PeriodicTarget, evaluate, free_run, scripted
+from hexbot.training.loop import trajectory
 from hexbot.training.settings import TrainConfig
 
 
@@ -30,7 +31,7 @@ def measured_period(net: CPGNetwork, first_period: float = 5.0, periods: float =
     settles slowly has its cycle's period only after its transient.
     """
     start = round(first_period * STEPS_PER_PERIOD)
-    states = net.trajectory(net.initial_state(), start + round(periods * STEPS_PER_PERIOD))[:, start:]
+    states = trajectory(net, net.initial_state(), start + round(periods * STEPS_PER_PERIOD))[:, start:]
     n, dt = net.n_units, PERIOD / STEPS_PER_PERIOD
     result = []
     for member in states:
@@ -57,7 +58,7 @@ def calibrate_frequency(net: CPGNetwork, rounds: int = 2) -> Tensor:
 def judge(net: CPGNetwork, target: PeriodicTarget, config: TrainConfig,
           joint_names: tuple[str, ...] | None = None) -> list[Evaluation]:
     """The Evaluation of every member, run freely from the initial state."""
-    run = free_run(net.freeze(), net.initial_state(), config.eval_periods)
+    run = free_run(scripted(net.freeze()), net.initial_state(), config.eval_periods, net.n_units)
     return evaluate(run, target, config.eval_windows, joint_names)
 
 

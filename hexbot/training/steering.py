@@ -13,9 +13,6 @@ fitting), the stop, and the transition walk, by free runs from the initial state
 
 from __future__ import annotations
 
-import time
-import warnings
-
 import numpy as np
 import torch
 from torch import Tensor
@@ -23,9 +20,9 @@ from torch import Tensor
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
 from hexbot.gaits.cpg_command import TONIC_INPUTS, SteerableStep, drive_rate, exponents, features, readout_weights
 from hexbot.gaits.ik import PATTERNS
-from hexbot.training.evaluation import FreeRun, PeriodicTarget, evaluate
+from hexbot.training.evaluation import PeriodicTarget, evaluate, free_run, scripted
 from hexbot.training.ik_grid import CommandGrid
-from hexbot.training.reports import PhaseReport, Progress
+from hexbot.training.reports import PhaseReport, Progress, Stopwatch
 from hexbot.training.settings import SteeringConfig
 
 
@@ -33,7 +30,7 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
                    progress: Progress) -> tuple[CommandPathway, PhaseReport]:
     """Phase (d) (module docstring): the fitted pathway and its report. shift: the body's phase
     shift at the default command, in Euler steps (its evaluation's first window)."""
-    started = time.monotonic()
+    watch = Stopwatch()
     trained = np.flatnonzero(grid.trained)
     targets = PeriodicTarget.from_signals_batch(grid.signals)
     drives = torch.as_tensor(grid.normalized, dtype=torch.float32)
@@ -50,7 +47,7 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
     evaluation["rmse"] = evaluation["held_out"]["worst"]["rmse"]
     notes = {"fit_rmse": fit_rmse, "shift_steps": shift, "commands_trained": len(trained),
              "commands_held_out": len(held_out)}
-    report = PhaseReport("command", time.monotonic() - started, 0, 1, fit_rmse, fit_rmse, 0, evaluation, notes)
+    report = PhaseReport("command", watch.seconds, 0, 1, fit_rmse, fit_rmse, 0, evaluation, notes, watch.cpu_seconds)
     progress.done(f"command: held-out free-run rmse up to {evaluation['rmse']:.4f}, {report.seconds:.0f} s")
     return pathway, report
 
@@ -85,13 +82,6 @@ class CommandPathway:
         no_gains = torch.zeros(TONIC_INPUTS, 2 * self.body.n_units)
         return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, no_gains,
                              self.w_out * self.mask, self.b_out, self.powers, self.stand, self.rate)
-
-
-def scripted(step: SteerableStep) -> torch.jit.ScriptModule:
-    """The step compiled as the exported file runs it (and several times faster than in Python)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return torch.jit.script(step)
 
 
 # --- free runs of the frozen step ---------------------------------------------------------------
@@ -156,17 +146,11 @@ def judge_commands(step: SteerableStep, drives: Tensor, targets: PeriodicTarget,
     each command's figures, and the worst of each over the commands."""
     from hexbot.training.phases import joint_names
 
-    periods = config.eval_windows[-1][1]
-    n4 = 4 * step.n_units
     commands = []
     for first in range(0, len(drives), config.chunk):
         chunk = torch.arange(first, min(first + config.chunk, len(drives)))
-        state, outputs, states = step.initial_state(len(chunk)), [], []
-        for _ in range(round(periods * STEPS_PER_PERIOD)):
-            state, y = step(state, drives[chunk], 1)
-            outputs.append(y)
-            states.append(state[:, :n4])
-        run = FreeRun(torch.stack(outputs, 1).double(), torch.stack(states, 1).double())
+        run = free_run(lambda state, drive=drives[chunk]: step(state, drive, 1), step.initial_state(len(chunk)),
+                       config.eval_windows[-1][1], step.n_units)
         for k, e in zip(chunk.tolist(), evaluate(run, targets.select(chunk), config.eval_windows, joint_names())):
             commands.append({"command": drives[k].tolist(), **e.to_dict()})
     worst = {name: max(abs(c[name]) for c in commands)
