@@ -140,11 +140,24 @@ def _backward(trace: Tensor, grad_states: Tensor, ta: Tensor, tr: Tensor, w_fe: 
               c: Tensor, dt: float, stride: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The adjoint of the Euler steps of trace (B, 1 + K, 4N) under the loss gradients grad_states
     (B, K / stride, 4N) of every stride-th state: the gradients of the start state, ta, tr, w_fe,
-    beta, w and c."""
+    beta, w and c.
+
+    What does not depend on the adjoint (each step's activity, its drive, ...) is computed for all
+    steps at once before the loop back through them: the same arithmetic, element by element, in
+    a third fewer operations a step."""
     batch, n = w.shape[0], w.shape[-1]
     x = trace.reshape(batch, trace.shape[1], 4, n)
     grad_states = grad_states.reshape(batch, -1, 4, n)
     a, b = dt / tr, dt / ta
+    # step k maps the state before it, x[:, k - 1], to x[:, k]: these are (B, K, 2, N), row k - 1
+    us, vs = x[:, :-1, :2], x[:, :-1, 2:]
+    actives = (us > 0).to(us.dtype)
+    gs = us * actives
+    flipped = torch.flip(gs, [2])
+    coupled = torch.matmul(gs, w.unsqueeze(1))
+    drives = c.unsqueeze(1) - us - w_fe.unsqueeze(1) * flipped - beta.unsqueeze(1) * vs - coupled
+    relaxing = gs - vs
+    gs_t, w_t = gs.transpose(2, 3), w.transpose(1, 2)
     lam_u = torch.zeros(batch, 2, n, dtype=trace.dtype)
     lam_v = torch.zeros_like(lam_u)
     grad_w_fe, grad_beta = torch.zeros_like(w_fe), torch.zeros_like(beta)
@@ -155,22 +168,17 @@ def _backward(trace: Tensor, grad_states: Tensor, ta: Tensor, tr: Tensor, w_fe: 
         if k % stride == 0:  # the loss reads the state after step k
             lam_u = lam_u + grad_states[:, k // stride - 1, :2]
             lam_v = lam_v + grad_states[:, k // stride - 1, 2:]
-        # step k maps the state before it, x[:, k - 1], to x[:, k]
-        u, v = x[:, k - 1, :2], x[:, k - 1, 2:]
-        active = (u > 0).to(u.dtype)
-        g = u * active
-        flipped = torch.flip(g, [1])
-        drive = c - u - w_fe * flipped - beta * v - torch.matmul(g, w)
-        sum_a += (lam_u * drive).sum(dim=(1, 2), keepdim=True)
-        sum_b += (lam_v * (g - v)).sum(dim=(1, 2), keepdim=True)
+        j = k - 1
+        sum_a += (lam_u * drives[:, j]).sum(dim=(1, 2), keepdim=True)
+        sum_b += (lam_v * relaxing[:, j]).sum(dim=(1, 2), keepdim=True)
         a_lam = a * lam_u
         grad_c += a_lam
-        grad_w_fe -= (a_lam * flipped).sum(dim=(1, 2), keepdim=True)
-        grad_beta -= (a_lam * v).sum(dim=(1, 2), keepdim=True)
-        grad_w -= torch.matmul(g.transpose(1, 2), a_lam)
+        grad_w_fe -= (a_lam * flipped[:, j]).sum(dim=(1, 2), keepdim=True)
+        grad_beta -= (a_lam * vs[:, j]).sum(dim=(1, 2), keepdim=True)
+        grad_w -= torch.matmul(gs_t[:, j], a_lam)
         # through g = relu(u): the other channel (w_fe), the coupled units (W), v's drive
-        through_g = -(w_fe * torch.flip(a_lam, [1]) + torch.matmul(a_lam, w.transpose(1, 2))) + b * lam_v
-        lam_u, lam_v = lam_u - a_lam + active * through_g, lam_v - b * lam_v - beta * a_lam
+        through_g = -(w_fe * torch.flip(a_lam, [1]) + torch.matmul(a_lam, w_t)) + b * lam_v
+        lam_u, lam_v = lam_u - a_lam + actives[:, j] * through_g, lam_v - b * lam_v - beta * a_lam
     grad_tr = -sum_a * dt / tr.pow(2)
     grad_ta = -sum_b * dt / ta.pow(2)
     grad_state = torch.cat([lam_u, lam_v], dim=1).reshape(batch, 4 * n)
