@@ -24,20 +24,29 @@ is and does instead:
 It prints both digests of both files, which archive entries differ in bytes (for information),
 each training phase's free-run RMSE and the targets missed by either model (so that a model that
 is not the same can still be seen to be as good), and exits 0 when parameters and outputs match,
-1 otherwise. About 7 minutes on two idle cores.
+1 otherwise. About 7 to 10 minutes on two cores shared with other jobs.
 
-The same commands give the same model only where the arithmetic is the same. torch's small
-matrix products go through MKL, whose kernels (and so their rounding) depend on the instruction
-set it picks for the CPU: on an AVX-512 machine the shipped model's outputs are not the ones its
-training process stored; with MKL_ENABLE_INSTRUCTIONS=SSE4_2 they are. So before training, the
-script looks for the MKL_ENABLE_INSTRUCTIONS setting (none, AVX512, AVX2, SSE4_2) under which
-this machine computes the stored output digest of the model it compares with, and trains and
-compares under it; --as-is skips that search. That settles the model's forward arithmetic, not
-necessarily the training's: on the machine this was written on, training under SSE4_2 still took
-another path from the first phase on, so the shipped model was not reproduced there (see
-docs/facts.md, "TorchScript").
+The same commands give the same model only where the arithmetic is the same, and two settings of
+the machine decide it:
+
+- the instruction set ATen's own kernels (sums, element-wise operations) are dispatched to,
+  which ATEN_CPU_CAPABILITY sets (default, avx2, avx512): under each the training's last bits
+  differ, and the runs part from the first phase on. The training report records the one it
+  ran with (`arithmetic`), and the script trains under the model's (--cpu-capability to choose
+  another). The shipped model's report predates that record; on an AVX-512 machine its training
+  is reproduced with --cpu-capability avx2: the same phases (a) to (c) to the bit and the same
+  output digest, its readout differing only in coefficients below 2e-12 (numerically zero), and
+  its file (exported by an older step) holding no `start` buffer, so the parameter digests
+  differ all the same;
+- the kernels MKL picks for small matrix products, which MKL_ENABLE_INSTRUCTIONS sets: on the
+  AVX-512 machine this script was first run on, the shipped model's outputs were the ones its
+  training process stored only with SSE4_2 (on the one of the figures above, with MKL's own
+  choice). So before training, the script looks for the setting (none, AVX512, AVX2, SSE4_2)
+  under which this machine computes the stored output digest of the model it compares with, and
+  trains and compares under it; --as-is skips that search.
 
     python tools/regenerate_cpg_model.py [--keep DIR] [--model hexbot/gaits/cpg_default.pt] [--as-is]
+                                         [--cpu-capability default|avx2|avx512]
 
 Run by hand; not a test.
 """
@@ -70,6 +79,16 @@ stored = json.loads(model.training_report).get("output_digest", {})
 print(json.dumps({"stored": stored.get("sha256") if stored.get("steps") == DIGEST_STEPS else None,
                   "here": output_digest(model, DIGEST_STEPS)}))
 """
+
+
+def trained_capability(model: Path) -> str | None:
+    """The ATen CPU capability the model's training report says it ran with, or None."""
+    code = ("import json, sys, torch; report = json.loads(torch.jit.load(sys.argv[1]).training_report); "
+            "print((report.get('arithmetic') or {}).get('cpu_capability') or '')")
+    result = subprocess.run([sys.executable, "-c", code, str(model)], env=child_env(None), capture_output=True,
+                            text=True)
+    found = result.stdout.strip().splitlines()[-1:] if result.returncode == 0 else []
+    return found[0].lower() if found and found[0] else None
 
 
 def child_env(mkl: str | None) -> dict:
@@ -198,10 +217,16 @@ def main() -> int:
                         help="the model to compare with (default: the shipped hexbot/gaits/cpg_default.pt)")
     parser.add_argument("--as-is", action="store_true",
                         help="train with MKL_ENABLE_INSTRUCTIONS as it is, without looking for the model's arithmetic")
+    parser.add_argument("--cpu-capability", choices=("default", "avx2", "avx512"),
+                        help="the instruction set ATen's kernels use in training (ATEN_CPU_CAPABILITY); "
+                        "default: the one the model's training report names, else ATen's own choice")
     args = parser.parse_args()
     if not args.model.is_file():
         sys.exit(f"--model {args.model}: no such file")
     sys.path.insert(0, str(ROOT))  # this checkout's hexbot, as the commands run it
+    capability = args.cpu_capability or trained_capability(args.model.resolve())
+    if capability is not None:  # before torch is imported here, which reads it as it loads
+        os.environ["ATEN_CPU_CAPABILITY"] = capability
     if not args.as_is:
         # Before torch is imported here: MKL reads the setting when it loads.
         mkl = find_arithmetic(args.model.resolve())
@@ -216,9 +241,9 @@ def main() -> int:
 
 
 def run(folder: Path, model: Path) -> int:
-    mkl = os.environ.get("MKL_ENABLE_INSTRUCTIONS")
-    print(f"regenerating in {folder}, with {f'MKL_ENABLE_INSTRUCTIONS={mkl}' if mkl else 'MKL_ENABLE_INSTRUCTIONS unset'}",
-          flush=True)
+    mkl, capability = os.environ.get("MKL_ENABLE_INSTRUCTIONS"), os.environ.get("ATEN_CPU_CAPABILITY")
+    print(f"regenerating in {folder}, with {f'MKL_ENABLE_INSTRUCTIONS={mkl}' if mkl else 'MKL_ENABLE_INSTRUCTIONS unset'}"
+          f" and {f'ATEN_CPU_CAPABILITY={capability}' if capability else 'ATEN_CPU_CAPABILITY unset'}", flush=True)
     hexbot(["record-ik", "--out", "ik.npz"], folder)
     hexbot(["record-ik", "--grid", "--out", "grid.npz"], folder)
     hexbot(["train", "--dataset", "ik.npz", "--grid", "grid.npz", "--out", "cpg.pt", "--seed", str(SEED)], folder)

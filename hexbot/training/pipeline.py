@@ -3,6 +3,7 @@ if given one, and reports on them; `check_targets` holds the figures measured to
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict
 
 import torch
@@ -45,8 +46,17 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
     seconds = watch.seconds
     evaluation = phases[-1].evaluation
     report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds,
-                            watch.cpu_seconds)
+                            watch.cpu_seconds, arithmetic())
     return body, pathway, report
+
+
+def arithmetic() -> dict:
+    """What a training's float arithmetic depends on besides its code and data: torch, the
+    instruction set ATen's kernels were dispatched to (ATEN_CPU_CAPABILITY sets it) and MKL's
+    setting. The same code and data give the same model bit for bit only under the same ones
+    (tools/regenerate_cpg_model.py trains again under them)."""
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "mkl_enable_instructions": os.environ.get("MKL_ENABLE_INSTRUCTIONS")}
 
 
 def _check_grid(grid: CommandGrid, dataset: IkDataset) -> None:

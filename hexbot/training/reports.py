@@ -46,8 +46,8 @@ class PhaseReport:
 
 @dataclass
 class TrainingReport:
-    """The whole pipeline: per-phase reports, the final evaluation, which targets are met, and its
-    time (wall clock, and CPU)."""
+    """The whole pipeline: per-phase reports, the final evaluation, which targets are met, its
+    time (wall clock, and CPU) and the arithmetic it ran with (pipeline.arithmetic)."""
 
     seed: int
     config: dict
@@ -56,6 +56,7 @@ class TrainingReport:
     targets: dict
     seconds: float
     cpu_seconds: float
+    arithmetic: dict
 
     def to_dict(self) -> dict:
         return asdict(self)
