@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -15,7 +16,7 @@ from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
 from hexbot.gaits.cpg_command import SteerableStep
-from hexbot.gaits.cpg_model import CpgPolicy, CpgGait, Version2, export_cpg, load_cpg
+from hexbot.gaits.cpg_model import DEFAULT_MODEL, CpgGait, CpgPolicy, Version2, command_limits, export_cpg, load_cpg
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 from hexbot.training.steering import CommandPathway
@@ -27,6 +28,7 @@ UPPER = LOWER + 0.5
 LIMITS = IkGait(ROBOT).limits.nominal()
 SCALE = LIMITS.twist_scale
 VERSION_2 = Path(__file__).with_name("data") / "cpg_v2.pt"  # the model hexbot shipped before steering
+VERSION_3 = Path(__file__).with_name("data") / "cpg_v3.pt"  # the one it shipped before version 4 (gains at zero)
 WALK = torch.tensor([[0.1, -0.05, 0.2]])
 
 
@@ -37,7 +39,6 @@ def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
         pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
         pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
         step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
-        step.tonic_gain.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))  # a file may carry gains
     else:
         step, command = SteerableStep.fixed(net), {}
     return CpgPolicy(step, list(joint_names), LOWER[:len(joint_names)], UPPER[:len(joint_names)],
@@ -53,7 +54,7 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 3
+    assert model.format == "hexbot-cpg" and model.version == 4
     assert list(model.joint_names) == list(ROBOT.joint_names)
     assert list(model.command_axes) == ["vx", "vy", "wz"]
     assert CommandLimits.from_json(model.command_limits) == LIMITS
@@ -136,10 +137,11 @@ def test_a_missing_file_is_refused(tmp_path):
 
 def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_limits(model_file):
     model = load_cpg(model_file, ROBOT)
-    gait = CpgGait(model, ROBOT, Command(vx=0.17))
+    gait = CpgGait(model, ROBOT, Command(vx=0.15))
     assert gait.limits == LIMITS
-    assert gait.default_command == LIMITS.clip(Command(vx=0.17))[0]  # beyond the range: clipped
-    default = torch.tensor([[gait.default_command.vx, 0.0, 0.0]])
+    assert gait.default_command == Command(vx=0.15) and gait.cadence == 1.0  # within the stride limit
+    assert CpgGait(model, ROBOT, Command(vx=1.0)).default_command == LIMITS.clip(Command(vx=1.0))[0]
+    default = torch.tensor([[0.15, 0.0, 0.0]])
     # Reference: the warm-up at the default command, then one Euler step per 2 ms of gait time.
     state = model.initial_state()
     with torch.no_grad():
@@ -151,12 +153,50 @@ def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_
         for _ in range(10):  # one 50 Hz tick
             state, angles = model(state, torch.tensor([[0.05, 0.0, 0.3]]))
         np.testing.assert_array_equal(gait.step(0.02, turn), angles[0].double().numpy())
-        far = Command(vx=-1.0)  # beyond the limits: scaled down to them
+        # Beyond the limits: scaled down to them, then, beyond the stride limit, given to the
+        # network on the stride limit, at a cadence that rises toward the one the twist needs.
+        far = Command(vx=-1.0)
         clipped = LIMITS.clip(far)[0]
-        for _ in range(10):
-            state, angles = model(state, torch.tensor([[clipped.vx, 0.0, 0.0]]))
+        k = LIMITS.cadence(clipped)
+        assert k > 1.2 and LIMITS.one_cadence().load(Command(vx=clipped.vx / k)) == pytest.approx(1.0)
+        for _ in range(10):  # the cadence is 1.04 after one tick: still 10 steps
+            state, angles = model(state, torch.tensor([[clipped.vx / k, 0.0, 0.0]]))
         np.testing.assert_array_equal(gait.step(0.02, far), angles[0].double().numpy())
-    assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94)
+        assert gait.cadence == pytest.approx(1.0 + 0.02 / 0.47)
+    assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94 / gait.cadence)
+
+
+def test_beyond_the_stride_limit_the_network_runs_faster_on_the_stride_limit(model_file):
+    """At cadence k the network is the stride limit's, k times as fast: the same angles as a walk
+    on the stride limit at ticks k times as long, and as many Euler steps a second more."""
+    model = load_cpg(model_file, ROBOT)
+    fast, slow = CpgGait(model, ROBOT, Command(vx=0.1)), CpgGait(model, ROBOT, Command(vx=0.1))
+    top = LIMITS.clip(Command(vx=1.0))[0]
+    k = LIMITS.cadence(top)
+    stride = Command(vx=top.vx / k)
+    for _ in range(50):  # the cadence reaches k within a stance; then both walk the stride limit
+        fast.step(0.02, top)
+        slow.step(0.02, stride)
+    assert fast.cadence == k and slow.cadence == 1.0 and fast.period == pytest.approx(0.94 / k)
+    fast._state, fast._time, fast._steps_done = slow._state.clone(), 0.0, 0
+    slow._time, slow._steps_done = 0.0, 0
+    # k is not a whole number of steps per tick: the two run the same steps, counted from here.
+    for _ in range(40):
+        a, b = fast.step(0.01, top), slow.step(0.01 * k, stride)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    assert fast._steps_done == slow._steps_done == round(0.4 * k * fast.steps_per_second)
+
+
+def test_a_robot_with_other_legs_is_refused_and_another_stride_gain_followed(model_file):
+    model = load_cpg(model_file, ROBOT)
+    slipping = dataclasses.replace(ROBOT, stride_gain=ROBOT.stride_gain * 1.1)
+    gait = CpgGait(model, slipping, Command(vx=0.1))
+    # Its stances are the same for a command 1.1 times slower: the network is given 1.1 times the twist.
+    assert gait.limits.max_speed == pytest.approx(LIMITS.max_speed / 1.1, rel=1e-9)
+    assert gait._stride_command(Command(vx=0.1), 1.0)[0, 0] == pytest.approx(0.11)
+    shorter = dataclasses.replace(ROBOT, geometry=dataclasses.replace(ROBOT.geometry, tibia=ROBOT.geometry.tibia * 0.8))
+    with pytest.raises(HexbotError, match="trained on legs that walk .* train a model for this robot"):
+        CpgGait(model, shorter, Command(vx=0.1))
 
 
 def test_a_stop_command_settles_the_robot_on_the_standing_pose_with_the_network_running(model_file):
@@ -183,6 +223,40 @@ def test_a_version_2_file_still_loads_and_walks_the_gait_it_learned():
         np.testing.assert_array_equal(gait.start(Command(vy=0.1)), angles[0].double().numpy())
         state, angles = raw(state, 10)
     np.testing.assert_array_equal(gait.step(0.02, Command(vx=-0.1, wz=0.3)), angles[0].double().numpy())
+
+
+def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with():
+    model = load_cpg(VERSION_3, ROBOT)
+    assert model.version == 3 and model.step.tonic_gain.shape == (4, 36)  # its tonic pathway, in its own code
+    raw = torch.jit.load(str(VERSION_3))
+    gait = CpgGait(model, ROBOT, Command(vx=0.1))
+    assert gait.limits.one_cadence() == command_limits(raw)  # the robot's tripod's, stepping faster beyond
+    state = raw.initial_state()
+    with torch.no_grad():
+        state, angles = raw(state, torch.tensor([[0.1, 0.0, 0.0]]), int(raw.warmup_steps))
+        np.testing.assert_array_equal(gait.start(Command(vx=0.1)), angles[0].double().numpy())
+        state, angles = raw(state, torch.tensor([[0.05, 0.0, 0.3]]), 10)
+    np.testing.assert_array_equal(gait.step(0.02, Command(vx=0.05, wz=0.3)), angles[0].double().numpy())
+
+
+def test_the_shipped_model_walks_as_the_version_3_file_it_was_exported_from():
+    """The shipped file is the trained network of tests/data/cpg_v3.pt written as version 4
+    (tools/cpg_upgrade.py): the same joints but for rounding, under a command on the drive's grid
+    (the fastest forward walk, five periods), and both on the standing pose after a stop."""
+    old, new = torch.jit.load(str(VERSION_3)), torch.jit.load(str(DEFAULT_MODEL))
+    assert new.version == 4 and torch.equal(new.lower, old.lower) and torch.equal(new.span, old.span)
+    walk = torch.tensor([[float(old.command_scale[0, 0]), 0.0, 0.0]])
+    states = [old.initial_state(), new.initial_state()]
+    worst = 0.0
+    with torch.no_grad():
+        for _ in range(235):  # 50 Hz ticks
+            (s_old, a_old), (s_new, a_new) = old(states[0], walk, 10), new(states[1], walk, 10)
+            states, worst = [s_old, s_new], max(worst, float((a_old - a_new).abs().max()))
+        (_, a_old), (_, a_new) = old(states[0], torch.zeros(1, 3), 1000), new(states[1], torch.zeros(1, 3), 1000)
+    assert worst < 1e-4  # rad: the rounding of another order of sums, over 2350 Euler steps
+    standing = new.lower + new.step.stand * new.span
+    torch.testing.assert_close(a_new, standing, rtol=0, atol=1e-6)
+    torch.testing.assert_close(a_old, standing, rtol=0, atol=1e-6)
 
 
 def test_a_model_that_takes_no_command_walks_its_gait_whatever_it_is_given(tmp_path):
@@ -227,15 +301,15 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
     assert gait.period == pytest.approx(0.94)
 
 
-def test_the_shipped_model_follows_the_command_through_its_readout_alone_as_the_readme_says():
-    # The README and docs/cpg.md say the tonic pathway is unused by the shipped model (its training
-    # kept the least-squares readout, the gains at zero): retrain, and this says what to update.
+def test_the_shipped_model_follows_the_command_through_its_readout_and_gate_alone_as_the_readme_says():
+    # The README and docs/cpg.md say the command never reaches the shipped model's units, and that
+    # the version 4 file lost nothing of the version 3 one: its training kept the gains at zero.
     import json
 
-    model = torch.jit.load(str(Path(__file__).parents[1] / "hexbot" / "gaits" / "cpg_default.pt"))
-    assert not model.step.tonic_gain.any()
+    model = torch.jit.load(str(DEFAULT_MODEL))
+    assert model.version == 4 and not hasattr(model.step, "tonic_gain")
     command = next(p for p in json.loads(model.training_report)["phases"] if p["name"] == "command")
-    assert command["notes"]["kept"] == "least_squares"
+    assert command["notes"]["kept"] == "least_squares" and command["notes"]["tonic_gain_largest"] == 0.0
     assert model.step.w_out.shape[0] > 1  # a readout polynomial in the command (degree 2), not one matrix
 
 

@@ -1,21 +1,24 @@
 """The exported CPG: a TorchScript file with a documented step contract, and the gait that runs it.
 
-The step contract of a hexbot CPG file (format "hexbot-cpg", version 3), loadable with
+The step contract of a hexbot CPG file (format "hexbot-cpg", version 4), loadable with
 `torch.jit.load` alone:
 
     initial_state() -> state            the restart state, (1, 4N + 4) float32: the units
                                         (u_e = 0.1, u_f = -0.1, v = 0), then the drive (3) and
-                                        the gate (1) the command moves (hexbot.gaits.cpg_command)
+                                        the gate (1) the command moves (hexbot.gaits.cpg_command),
+                                        each a multiple of 1/R (R = step.stance_steps)
     forward(state, command, steps=1)    `steps` Euler steps of the network under `command`, (1, 3)
         -> (state, angles)              float32: vx, vy, wz in m/s, m/s, rad/s (a 50 Hz tick of
-                                        the 0.94 s gait is 10 steps): the state after the last
-                                        step, and its 18 joint angles in radians, canonical joint
-                                        order, (1, 18). Ten calls of one step and one call of ten
-                                        give bit-identical results.
+                                        the 0.94 s gait is 10 steps; any number of steps is one
+                                        call): the state after the last step, and its 18 joint
+                                        angles in radians, canonical joint order, (1, 18). Ten
+                                        calls of one step and one call of ten give bit-identical
+                                        results.
 
-and its metadata, attributes of the module:
+The command reaches the readout and the gate, not the units: their rhythm is the same under every
+command. Its metadata, attributes of the module:
 
-    format, version      "hexbot-cpg", 3
+    format, version      "hexbot-cpg", 4
     joint_names          the canonical joint order the angles follow
     dt                   the Euler step in model time units
     steps_per_second     Euler steps per second of wall time (the real-time scaling: the model's
@@ -25,13 +28,17 @@ and its metadata, attributes of the module:
     lower, upper         per-joint ranges (rad) that undo the [0, 1] normalization of training
     command_axes         ["vx", "vy", "wz"], the order of the command's values
     command_scale        (1, 3): the command is divided by it, then clamped to [-1, 1] on each axis
+                         and rounded to the nearest multiple of 1/R
     command_limits       the walking limits the model was trained within, as JSON
                          (hexbot.command.CommandLimits.to_json); "" for a model that takes no
                          command (it walks the one gait it learned whatever it is given)
     training_report      a JSON string: how the model was trained and how well it fits
 
-Version 2 files (forward(state, steps), no command: the models before steering) still load: they
-walk the gait they learned, and take no command (`CpgGait.limits` is None).
+Older files still load, each running the step it was saved with. Version 3 files have the same
+contract, with a drive that lands on the command unrounded and a tonic pathway (tonic inputs that
+follow the drive and the gate through learned gains); version 2 files (forward(state, steps), no
+command: the models before steering) walk the gait they learned, and take no command
+(`CpgGait.limits` is None).
 
 `load_cpg` checks all of it and refuses a file that does not keep the contract with a one-line
 reason, before any motor moves. `CpgGait` steps the model at whatever rate the runtime asks.
@@ -39,6 +46,7 @@ reason, before any motor moves. `CpgGait` steps the model at whatever rate the r
 
 # No "from __future__ import annotations" here: TorchScript reads the class annotations below.
 import json
+import math
 import warnings
 from pathlib import Path
 from typing import List, Optional
@@ -54,10 +62,14 @@ from hexbot.gaits.cpg_command import COMMAND_AXES, SteerableStep
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
-FORMAT_VERSION = 3
-"""Version 3: forward takes the command (version 2 ran the one gait learned; version 1 one step a call)."""
-READABLE_VERSIONS = (2, 3)
+FORMAT_VERSION = 4
+"""Version 4: the command reaches the readout and the gate only, the drive on a grid of 1/R (version
+3 also fed it to the tonic inputs; version 2 ran the one gait learned; version 1 one step a call)."""
+READABLE_VERSIONS = (2, 3, 4)
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
+SAME_STANCES = 0.02
+"""How far a robot's stride limits may be from a model's, direction by direction, beyond a common
+ratio (a stride gain of its own), for the model to walk it (`stride_limits`)."""
 
 
 class CpgPolicy(nn.Module):
@@ -101,7 +113,7 @@ class CpgPolicy(nn.Module):
 
     def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
         state, y = self.step(state, command / self.command_scale, steps)
-        return state, self.lower + y * self.span
+        return state, torch.addcmul(self.lower, y, self.span)
 
     @torch.jit.export
     def initial_state(self) -> Tensor:
@@ -119,7 +131,7 @@ def export_cpg(policy: CpgPolicy, path: str | Path) -> None:
 
 
 class Version2:
-    """A version 2 file seen through the version 3 contract: it takes a command and ignores it."""
+    """A version 2 file seen through the contract of the later versions: it takes a command and ignores it."""
 
     def __init__(self, model):
         self.model = model
@@ -138,7 +150,7 @@ class Version2:
 def load_cpg(path: str | Path, robot: Robot):
     """Load a CPG file and check its contract against the robot; HexbotError with the reason.
 
-    A version 2 file comes back wrapped in `Version2`, so every caller steps it as version 3."""
+    A version 2 file comes back wrapped in `Version2`, so every caller steps it as the later versions."""
     model = _load_script(Path(path))
     where = f"{path}: not a hexbot CPG model"
     try:
@@ -150,7 +162,7 @@ def load_cpg(path: str | Path, robot: Robot):
     if format_ != FORMAT or version not in READABLE_VERSIONS:
         raise HexbotError(f"{where} (format {format_!r} version {version}, expected {FORMAT!r} "
                           f"{' or '.join(map(str, READABLE_VERSIONS))})")
-    model = as_version_3(model)
+    model = with_command(model)
     if names != list(robot.joint_names):
         raise HexbotError(f"{path}: the model drives {len(names)} joints {_first_difference(names, robot)}; "
                           f"robot {robot.name!r} has {len(robot.joint_names)}")
@@ -164,8 +176,9 @@ def load_cpg(path: str | Path, robot: Robot):
     return model
 
 
-def as_version_3(model):
-    """A loaded file as version 3 steps it: a version 2 file wrapped in `Version2`, others as they are."""
+def with_command(model):
+    """A loaded file stepped as forward(state, command, steps): a version 2 file wrapped in
+    `Version2`, the later ones as they are."""
     return Version2(model) if int(model.version) == 2 else model
 
 
@@ -212,28 +225,44 @@ class CpgGait:
 
     The network is run from its restart state through `warmup_steps` at construction, under the
     default command, so the start pose is already on the limit cycle and the runtime's start ramp
-    leads smoothly into it. A model trained on commands follows the runtime's command within the
-    limits it was trained in (`limits`: clipped there, the pose held at the nominal one); one
-    that takes no command (`limits` None, e.g. a version 2 file) walks the gait it learned and
-    a run refuses a command source for it. Its default command is the IK gait's, clipped.
+    leads smoothly into it. A model that takes a command (`limits`) follows the runtime's
+    command within the robot's own tripod limits at the nominal pose (`stride_limits` below; the
+    pose held at the nominal one); one that takes no command (`limits` None, e.g. a version 2
+    file) walks the gait it learned and a run refuses a command source for it. Its default
+    command is the IK gait's, clipped.
+
+    Tempo: as the IK gait does, the network steps faster beyond the stride limit. At `cadence` k
+    (the limits' cadence of the command, approached at the IK gait's rate of one own cadence per
+    stance) it runs k times its Euler steps per second, which scales its time constants Ta and Tr
+    by 1 / k in wall time: its whole motion, k times as fast. It is given the command divided by
+    k, which lies on the stride limit it was trained on, so its output is the stride limit's walk
+    at k times the time, as the IK gait's is. Nothing in the network changes with the tempo, so
+    its guarantee (no stable fixed point, hexbot.gaits.cpg) is the trained network's.
     """
 
     def __init__(self, model, robot: Robot, default_command: Command):
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
-        self.limits = command_limits(model)
+        self.limits, self._stride_scale = stride_limits(model, robot)
         self.default_command = default_command if self.limits is None else self.limits.clip(default_command)[0]
-        self.period = float(model.period)
+        self.own_period = float(model.period)
         self.steps_per_second = float(model.steps_per_second)
+        self._rate = 1.0 / (0.5 * self.own_period)  # cadence per second: one own cadence a tripod stance
         self._state = model.initial_state()
         self._given = self.default_command
-        self._command = _twist(self.default_command)
+        self._aim = self.cadence = self._cadence_of(self.default_command)
+        self._command = self._stride_command(self.default_command, self.cadence)
         self._step(max(1, int(model.warmup_steps)))
-        self._time = 0.0  # s of walking since the start
+        self._time = 0.0  # s of network time since the start: wall time times the cadence
         self._steps_done = 0
         # torch brings ~160k long-lived Python objects, whose full collection takes ~75 ms: the
         # runtime moves them out of the collector's reach before its loop starts (Runtime.run).
+
+    @property
+    def period(self) -> float:
+        """s, one cycle at the cadence the network steps at now."""
+        return self.own_period / self.cadence
 
     def start(self, command: Command) -> np.ndarray:
         """The pose the network is in: a walk goes on from where the last one left the network."""
@@ -244,9 +273,10 @@ class CpgGait:
     def step(self, dt: float, command: Command) -> np.ndarray:
         """Joint angles (18,) in radians after `dt` more seconds under `command`."""
         self._follow(command)
-        self._time += dt
+        self.cadence = _toward(self.cadence, self._aim, self._rate * dt)
+        self._time += dt * self.cadence
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
-        # wall time exactly whatever the rate: its Euler step need not divide the tick.
+        # its time exactly whatever the rate: its Euler step need not divide the tick.
         target = int(round(self._time * self.steps_per_second))
         if target > self._steps_done:
             self._step(target - self._steps_done)  # one call for the whole tick
@@ -256,7 +286,18 @@ class CpgGait:
     def _follow(self, command: Command) -> None:
         if self.limits is not None and command != self._given:  # a source repeats its command: clip it once
             self._given = command
-            self._command = _twist(self.limits.clip(command)[0])
+            clipped = self.limits.clip(command)[0]
+            self._aim = self._cadence_of(clipped)
+            self._command = self._stride_command(clipped, self._aim)
+
+    def _cadence_of(self, command: Command) -> float:
+        return 1.0 if self.limits is None else self.limits.cadence(command)
+
+    def _stride_command(self, command: Command, cadence: float) -> Tensor:
+        """What the network is given for `command` at `cadence`: its twist at the own cadence, in
+        the model's terms."""
+        k = cadence * self._stride_scale
+        return torch.tensor([[command.vx / k, command.vy / k, command.wz / k]], dtype=torch.float32)
 
     def _step(self, steps: int) -> None:
         with torch.no_grad():
@@ -264,8 +305,38 @@ class CpgGait:
         self._angles = angles[0].double().numpy()
 
 
-def _twist(command: Command) -> Tensor:
-    return torch.tensor([[command.vx, command.vy, command.wz]], dtype=torch.float32)
+def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
+    """What a loaded model follows on `robot`, and by what the robot's twist is divided for it.
+
+    The model's limits are those of the IK tripod it learned, at its own cadence; the robot's
+    tripod makes the same stances if its legs are the same, whatever its stride gain (which only
+    says how far the body travels on them). So the limits are the robot's (at the nominal pose,
+    stepping faster beyond the stride limit as its tripod does), and a twist is given to the
+    model scaled by the ratio of the two stride gains: the stance the robot's tripod would make
+    for it. A robot whose legs make other stances (its stride limit in some direction more than
+    SAME_STANCES off that ratio) is refused: the model would walk them wrong.
+    None and 1 for a model that takes no command."""
+    trained = command_limits(model)
+    if trained is None:
+        return None, 1.0
+    from hexbot.gaits.ik import IkParams, derive_limits
+
+    mine = derive_limits(robot, IkParams()).nominal()
+    ratios = np.array(_flat(mine.one_cadence().foot_speeds)) / np.array(_flat(trained.foot_speeds))
+    same_feet = np.allclose(np.array(mine.feet), np.array(trained.feet), atol=1e-6)
+    if not same_feet or np.ptp(ratios) > SAME_STANCES * ratios.mean():
+        raise HexbotError(f"the CPG model was trained on legs that walk {trained.max_speed:.3f} m/s forward at its "
+                          f"own cadence; the legs of {robot.source} walk {mine.one_cadence().max_speed:.3f} (other "
+                          "stances): train a model for this robot ('hexbot record-ik', 'hexbot train')")
+    return mine, float(ratios.mean())
+
+
+def _flat(table) -> list[float]:
+    return [x for item in table for x in _flat(item)] if isinstance(table, tuple) else [table]
+
+
+def _toward(value: float, target: float, step: float) -> float:
+    return target if abs(target - value) <= step else value + math.copysign(step, target - value)
 
 
 def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
-from hexbot.gaits.cpg_command import TONIC_INPUTS, SteerableStep, drive_rate, exponents, features, readout_weights
+from hexbot.gaits.cpg_command import SteerableStep, exponents, features, readout_weights, stance_steps
 from hexbot.gaits.ik import PATTERNS
 from hexbot.training.evaluation import PeriodicTarget, evaluate, free_run, scripted
 from hexbot.training.ik_grid import CommandGrid
@@ -63,7 +63,7 @@ class CommandPathway:
         self.body = body
         self.powers = exponents(degree)
         self.stand = torch.as_tensor(stand, dtype=torch.float32).reshape(-1)
-        self.rate = drive_rate(duty)
+        self.stance_steps = stance_steps(duty)
         n2, n_out, p = 2 * body.n_units, body.n_out, len(self.powers)
         self.w_out = torch.zeros(p, n2, n_out)
         self.b_out = torch.zeros(p, n_out)
@@ -78,10 +78,9 @@ class CommandPathway:
 
     def freeze(self) -> SteerableStep:
         """The steerable step of the body and this readout, the one place a trained model's step is
-        built. Its tonic gains are zero: the command does not reach the units."""
-        no_gains = torch.zeros(TONIC_INPUTS, 2 * self.body.n_units)
-        return SteerableStep(self.body.params(), self.body.config, self.body.c_hat, no_gains,
-                             self.w_out * self.mask, self.b_out, self.powers, self.stand, self.rate)
+        built: the command reaches the readout and the gate, never the units."""
+        return SteerableStep(self.body.params(), self.body.config, self.w_out * self.mask, self.b_out, self.powers,
+                             self.stand, self.stance_steps)
 
 
 # --- free runs of the frozen step ---------------------------------------------------------------
