@@ -15,9 +15,8 @@ from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_po
 from hexbot.gaits.cpg_command import TONIC_INPUTS, SteerableStep, exponents, features, stance_steps, tonic_inputs
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
-from hexbot.training.evaluation import PeriodicTarget
+from hexbot.training.evaluation import PeriodicTarget, scripted
 from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
-from hexbot.training.evaluation import scripted
 from hexbot.training.steering import CommandPathway, _samples, fit_readout, run_at
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
