@@ -24,7 +24,7 @@ is and does instead:
 It prints both digests of both files, which archive entries differ in bytes (for information),
 each training phase's free-run RMSE and the targets missed by either model (so that a model that
 is not the same can still be seen to be as good), and exits 0 when parameters and outputs match,
-1 otherwise. About 7 to 10 minutes on two cores shared with other jobs.
+1 otherwise. About 6 to 11 minutes on two cores shared with other jobs (the training 5 to 10).
 
 The same commands give the same model only where the arithmetic is the same, and two settings of
 the machine decide it:
@@ -34,10 +34,11 @@ the machine decide it:
   differ, and the runs part from the first phase on. The training report records the one it
   ran with (`arithmetic`), and the script trains under the model's (--cpu-capability to choose
   another). The shipped model's report predates that record; on an AVX-512 machine its training
-  is reproduced with --cpu-capability avx2: the same phases (a) to (c) to the bit and the same
-  output digest, its readout differing only in coefficients below 2e-12 (numerically zero), and
-  its file (exported by an older step) holding no `start` buffer, so the parameter digests
-  differ all the same;
+  is reproduced with --cpu-capability avx2 but for the readout: its units to the bit, every
+  figure of its report to the digits shown, its readout within 3.7e-3 in a coefficient (the
+  shipped one was fitted on free runs of the format 3 step, which rounds otherwise than the
+  format 4 step a training fits on now), so both digests differ all the same. With the format
+  3 step, the training reproduced the format 3 file's outputs to the bit;
 - the kernels MKL picks for small matrix products, which MKL_ENABLE_INSTRUCTIONS sets: on the
   AVX-512 machine this script was first run on, the shipped model's outputs were the ones its
   training process stored only with SSE4_2 (on the one of the figures above, with MKL's own
