@@ -1,8 +1,9 @@
 """The training loop: RMSprop on short windows of a run, through a hand-written backward pass.
 
 `fit` trains a batch of networks on a periodic target; `window_states` runs a window's Euler
-steps with `_Window`, whose backward pass is the adjoint of those steps written out; `restart`
-gives the state a run restarts from.
+steps with `_Window`, whose backward pass is the adjoint of those steps written out;
+`trajectory` runs them without gradient; `restart` gives the state a run restarts from. The
+steps and the backward pass run compiled (TorchScript), bit for bit the network's own arithmetic.
 
 How a training window is made, and why
 --------------------------------------
