@@ -15,10 +15,11 @@ from hexbot.command import STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import TARGET_OMEGA, random_init
-from hexbot.gaits.cpg_command import CommandPathway, SteerableStep
+from hexbot.gaits.cpg_command import SteerableStep
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, CpgGait, CpgPolicy, Version2, command_limits, export_cpg, load_cpg
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
+from hexbot.training.steering import CommandPathway
 from process_helpers import after_robot_line
 
 ROBOT = load_robot()
@@ -36,8 +37,7 @@ def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
                       target_omega=TARGET_OMEGA)
     if steerable:
         pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
-        with torch.no_grad():
-            pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
+        pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
         step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
     else:
         step, command = SteerableStep.fixed(net), {}

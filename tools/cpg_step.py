@@ -18,7 +18,7 @@ steering, tests/data/cpg_v2.pt, and the one shipped before version 4, tests/data
 turn in the same run, and printed beside them; the targets are judged on --model.
 Then, for each file, a fresh Python process loads it and runs DIGEST_STEPS steps from
 initial_state() (under the same walking command for a file that takes one:
-cpg_training.export.output_digest); the SHA-256 of its angles must equal the one the exporting
+hexbot.training.export.output_digest); the SHA-256 of its angles must equal the one the exporting
 process computed (kept in the file's training metadata, "output_digest") and this process's. The
 stored digest holds only where MKL computes as the exporting process did: for the model shipped
 in version 3 on an AVX-512 machine, run with MKL_ENABLE_INSTRUCTIONS=SSE4_2 (docs/facts.md,
@@ -78,7 +78,7 @@ def load(model_path: str):
 
 def trace_digest(model_path: str, steps: int) -> str:
     """SHA-256 of the angles of `steps` steps from initial_state() of the file, loaded here."""
-    from hexbot.gaits.cpg_training.export import output_digest
+    from hexbot.training.export import output_digest
 
     torch.set_num_threads(1)
     return output_digest(load(model_path), steps)
@@ -103,7 +103,7 @@ def time_calls(model, calls: int, steps_per_call: int, commands: list[torch.Tens
 def timings(model_path: str, calls: int) -> list[Timing]:
     """One Euler step a call and one 50 Hz tick a call under the walking command; for a model
     that takes a command, also ticks under a command that changes every tick."""
-    from hexbot.gaits.cpg_training.export import digest_command
+    from hexbot.training.export import digest_command
 
     torch.set_num_threads(1)
     model = load(model_path)

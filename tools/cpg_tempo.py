@@ -13,7 +13,7 @@ on the robot file given (default: the shipped one), and judges two things:
    must keep the period the IK gait walks that command at (its own period over
    CommandLimits.cadence), within PERIOD_TOLERANCE (hexbot.gaits.cpg.oscillation_period, mean
    over the cycles judged). Under stop the units keep the own period.
-2. Fit. The command grid's held-out commands (hexbot.gaits.ik_grid: within the stride limit,
+2. Fit. The command grid's held-out commands (hexbot.training.ik_grid: within the stride limit,
    never trained on), each also scaled up to the limits (the top cadence of its direction): the
    CPG's joint angles against the IK gait's under the same command, both stepped every FIT_DT s
    from their start, over JUDGED_CYCLES cycles after SETTLE_CYCLES; RMSE in the model's [0, 1]
@@ -38,8 +38,8 @@ from hexbot.command import STAND, Command
 from hexbot.gaits import make_gait
 from hexbot.gaits.cpg import oscillation_period
 from hexbot.gaits.ik import IkGait, IkParams
-from hexbot.gaits.ik_grid import grid_commands
 from hexbot.robot import load_robot
+from hexbot.training.ik_grid import grid_commands
 
 SETTLE_S = 1.5  # s from the command to the first cycle judged: the cadence and the drive settle
 JUDGED_CYCLES = 8

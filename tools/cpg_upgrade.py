@@ -8,7 +8,7 @@ in version 3) runs the same network in both: this script reads the file's buffer
 polynomial; the standing pose; the drive's rate) and its metadata, builds the version 4 step and
 policy from them, and writes it with the training report the file had (its figures measured on
 the version 3 step, as its "upgraded" entry says), the output digest taken again here
-(cpg_training.export.output_digest) as the training process takes it. A file with a nonzero gain
+(hexbot.training.export.output_digest) as the training process takes it. A file with a nonzero gain
 is refused: only its own step walks it, and it loads as it is.
 
 Then both files, loaded with torch.jit.load, are run side by side from initial_state() in 50 Hz
@@ -38,9 +38,9 @@ import torch
 from hexbot.gaits.cpg import CPGConfig, CPGParams
 from hexbot.gaits.cpg_command import SteerableStep
 from hexbot.gaits.cpg_model import CpgPolicy, command_limits, export_cpg
-from hexbot.gaits.cpg_training.export import DIGEST_STEPS, digest_command, output_digest
 from hexbot.gaits.ik import IkParams
 from hexbot.robot import load_robot
+from hexbot.training.export import DIGEST_STEPS, digest_command, output_digest
 
 from cpg_commands import draw_commands  # tools/ is the script's directory, first on sys.path
 

@@ -26,7 +26,7 @@ def register(commands) -> None:
     train = commands.add_parser("train", help="learn a CPG from an IK dataset and export it (TorchScript)",
                                 description="Train the CPG in three inductive phases (one unit, six legs, "
                                 "the whole robot) to imitate the IK gait, and with --grid a fourth (the command, "
-                                "through the tonic inputs and the readout), write the model and its training "
+                                "through the readout), write the model and its training "
                                 "report (.json next to it), and, if asked, figures.")
     train.add_argument("--dataset", type=Path, required=True, help="IK dataset from 'hexbot record-ik' (.npz)")
     train.add_argument("--grid", type=Path, help="command grid from 'hexbot record-ik --grid' (.npz): also learn "
@@ -41,13 +41,13 @@ def register(commands) -> None:
 
 def cmd_record_ik(args) -> int:
     from hexbot.config import load_config
-    from hexbot.gaits.ik_dataset import record_ik
+    from hexbot.training.ik_dataset import record_ik
     from hexbot.robot import load_robot
 
     robot = load_robot(robot_file(args.robot, load_config()))
     check_parent("--out", args.out)
     if args.grid:
-        from hexbot.gaits.ik_grid import record_grid
+        from hexbot.training.ik_grid import record_grid
 
         grid = record_grid(robot)
         grid.save(args.out)
@@ -66,11 +66,11 @@ def cmd_train(args) -> int:
     """`hexbot train`: train phases (a)-(c) (and (d) with --grid), write the model, its report and,
     if asked, the figures (of the body at the dataset's command)."""
     from hexbot.errors import HexbotError
-    from hexbot.gaits.cpg_eval import PeriodicTarget, free_run, write_figures
-    from hexbot.gaits.cpg_training.export import export_model
-    from hexbot.gaits.cpg_training.pipeline import train
-    from hexbot.gaits.cpg_training.settings import TrainConfig
-    from hexbot.gaits.ik_dataset import IkDataset
+    from hexbot.training.evaluation import PeriodicTarget, free_run, write_figures
+    from hexbot.training.export import export_model
+    from hexbot.training.pipeline import train
+    from hexbot.training.settings import TrainConfig
+    from hexbot.training.ik_dataset import IkDataset
 
     out = Path(args.out)
     check_parent("--out", out)
@@ -79,7 +79,7 @@ def cmd_train(args) -> int:
     dataset = IkDataset.load(args.dataset)
     grid = None
     if args.grid is not None:
-        from hexbot.gaits.ik_grid import CommandGrid
+        from hexbot.training.ik_grid import CommandGrid
 
         grid = CommandGrid.load(args.grid)
     config = TrainConfig()
@@ -87,7 +87,7 @@ def cmd_train(args) -> int:
     export_model(body, dataset, report, out, config, pathway, grid)
     out.with_suffix(".json").write_text(json.dumps(report.to_dict(), indent=1) + "\n")
     if args.figures is not None:
-        run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1])
+        run = free_run(body.freeze(), body.initial_state(), config.eval_windows[0][1], body.n_units)
         write_figures(run, PeriodicTarget.from_signals(dataset.signals), dataset.joint_names, args.figures,
                       window=(config.warmup_periods, config.warmup_periods + 2))
     print(_summary(report, out))
@@ -96,10 +96,11 @@ def cmd_train(args) -> int:
 
 def _summary(report, out: Path) -> str:
     """A few lines: per-phase figures, and every target missed."""
-    lines = [f"{out}: trained in {report.seconds:.0f} s (seed {report.seed})"]
+    lines = [f"{out}: trained in {report.seconds:.0f} s, {report.cpu_seconds:.0f} s of CPU (seed {report.seed})"]
     for phase in report.phases:
-        lines.append(f"  {phase.name:<5} {phase.seconds:6.1f} s  window rmse {phase.window_rmse_start:.4f} -> "
-                     f"{phase.window_rmse_end:.4f}  free-run rmse {phase.evaluation['rmse']:.4f}")
+        lines.append(f"  {phase.name:<7} {phase.seconds:6.1f} s (cpu {phase.cpu_seconds:6.1f} s)  window rmse "
+                     f"{phase.window_rmse_start:.4f} -> {phase.window_rmse_end:.4f}  free-run rmse "
+                     f"{phase.evaluation['rmse']:.4f}")
     missed = [name for name, t in report.targets.items() if not t["met"]]
     lines.append("  all targets met" if not missed else "  targets missed: " + ", ".join(
         f"{name} {report.targets[name]['value']:.4g} > {report.targets[name]['limit']:g}" for name in missed))

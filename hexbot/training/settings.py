@@ -46,24 +46,16 @@ class PhaseConfig:
 
 @dataclass(frozen=True)
 class SteeringConfig:
-    """How phase (d) learns.
+    """How phase (d) fits and judges.
 
     degree: of the readout's polynomial in the command; fit_windows: the periods of the free runs
-    the readout is fitted on by least squares (the early cycle and the settled one); iterations,
-    lr, commands_per_iteration, window_periods, skip_periods: the back-propagation (each iteration
-    one window of a free run at that many trained commands drawn at random, after skip_periods);
-    eval_windows: the periods the free runs are judged on; chunk: commands run at once in a
-    judgement (its memory grows with it).
+    the readout is fitted on by least squares (the early cycle and the settled one); eval_windows:
+    the periods the free runs are judged on; chunk: commands run at once in a judgement (its
+    memory grows with it).
     """
 
     degree: int = 2
     fit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
-    iterations: int = 100
-    lr: float = 0.0003
-    commands_per_iteration: int = 8
-    window_periods: float = 2.0
-    skip_periods: float = 5.0
-    grad_clip: float = 1.0
     eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
     chunk: int = 16
 
@@ -107,7 +99,7 @@ TARGETS = {
     "pipeline_seconds": 15 * 60,
 }
 """The limits a trained model is held to, the shipped one included: per phase, figures of its free
-run from the initial state (hexbot.gaits.cpg_eval.Evaluation), so that a model is judged on what
+run from the initial state (hexbot.training.evaluation.Evaluation), so that a model is judged on what
 the robot will get, and the pipeline's time, so that retraining stays a matter of minutes.
 tripod_phase_error (periods): "antiphase kept" means the second tripod lags the first by the
 target's half period within 5 % of a period.

@@ -3,21 +3,20 @@ if given one, and reports on them; `check_targets` holds the figures measured to
 
 from __future__ import annotations
 
-import time
+import os
 from dataclasses import asdict
 
 import torch
 
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGNetwork
-from hexbot.gaits.cpg_command import CommandPathway
-from hexbot.gaits.cpg_eval import LEGS, PeriodicTarget
-from hexbot.gaits.cpg_training.phases import joint_names, report_member, train_body, train_legs, train_unit
-from hexbot.gaits.cpg_training.reports import PhaseReport, Progress, TrainingReport
-from hexbot.gaits.cpg_training.settings import TARGETS, TrainConfig
-from hexbot.gaits.cpg_training.steering import train_steering
-from hexbot.gaits.ik_dataset import IkDataset
-from hexbot.gaits.ik_grid import CommandGrid
+from hexbot.training.evaluation import LEGS, PeriodicTarget
+from hexbot.training.ik_dataset import IkDataset
+from hexbot.training.ik_grid import CommandGrid
+from hexbot.training.phases import joint_names, report_member, train_body, train_legs, train_unit
+from hexbot.training.reports import PhaseReport, Progress, Stopwatch, TrainingReport
+from hexbot.training.settings import TARGETS, TrainConfig
+from hexbot.training.steering import CommandPathway, train_steering
 
 
 def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig(), progress: bool = True,
@@ -27,7 +26,7 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
     if tuple(dataset.joint_names) != joint_names():
         raise HexbotError(f"the dataset's joints {dataset.joint_names[:3]}... are not the canonical 18 "
                           f"(legs {', '.join(LEGS)}; coxa, femur, tibia)")
-    started = time.monotonic()
+    watch = Stopwatch()
     torch.manual_seed(seed)
     generator = torch.Generator().manual_seed(seed)
     display = Progress(progress)
@@ -42,12 +41,22 @@ def train(dataset: IkDataset, seed: int = 0, config: TrainConfig = TrainConfig()
         if grid is not None:
             _check_grid(grid, dataset)
             shift = round(body_report.evaluation["windows"][0]["shift"] * STEPS_PER_PERIOD) % STEPS_PER_PERIOD
-            pathway, command_report = train_steering(body, grid, shift, config.steering, display, generator)
+            pathway, command_report = train_steering(body, grid, shift, config.steering, display)
             phases.append(command_report)
-    seconds = time.monotonic() - started
+    seconds = watch.seconds
     evaluation = phases[-1].evaluation
-    report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds)
+    report = TrainingReport(seed, asdict(config), phases, evaluation, check_targets(phases, seconds), seconds,
+                            watch.cpu_seconds, arithmetic())
     return body, pathway, report
+
+
+def arithmetic() -> dict:
+    """What a training's float arithmetic depends on besides its code and data: torch, the
+    instruction set ATen's kernels were dispatched to (ATEN_CPU_CAPABILITY sets it) and MKL's
+    setting. The same code and data give the same model bit for bit only under the same ones
+    (tools/regenerate_cpg_model.py trains again under them)."""
+    return {"torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "mkl_enable_instructions": os.environ.get("MKL_ENABLE_INSTRUCTIONS")}
 
 
 def _check_grid(grid: CommandGrid, dataset: IkDataset) -> None:
