@@ -24,7 +24,8 @@ is and does instead:
 It prints both digests of both files, which archive entries differ in bytes (for information),
 each training phase's free-run RMSE and the targets missed by either model (so that a model that
 is not the same can still be seen to be as good), and exits 0 when parameters and outputs match,
-1 otherwise. About 6 to 11 minutes on two cores shared with other jobs (the training 5 to 10).
+1 otherwise. 6.6 minutes on two cores at a load average of 1.4 (the training takes 5 to 10 with
+other jobs beside it).
 
 The same commands give the same model only where the arithmetic is the same, and two settings of
 the machine decide it:
