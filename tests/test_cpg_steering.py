@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, fixed_point_margins, oscillation_period, random_init
-from hexbot.gaits.cpg_command import TONIC_INPUTS, SteerableStep, exponents, features, stance_steps, tonic_inputs
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, oscillation_period, random_init
+from hexbot.gaits.cpg_command import SteerableStep, exponents, features, stance_steps
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import PeriodicTarget, scripted
@@ -146,18 +146,6 @@ def test_the_step_is_the_matsuoka_euler_step_read_out_by_the_gated_polynomial():
     walking = walking + features(drive, path.powers.double()) @ path.b_out.double()
     stand = path.stand.double()
     torch.testing.assert_close(y.double(), stand + gate * (walking - stand), rtol=0, atol=1e-6)
-
-
-def test_tonic_inputs_stay_in_range_for_any_drive_so_the_guarantee_holds_for_every_command():
-    path = pathway()
-    config = path.body.config
-    gains = 50.0 * torch.randn(TONIC_INPUTS, 2 * path.body.n_units, generator=generator(1))  # far beyond any learned
-    drives = torch.rand(500, 3, generator=generator(4)) * 2 - 1
-    c = tonic_inputs(path.body.c_hat.reshape(1, -1), gains, torch.tensor(config.c_min),
-                     torch.tensor(config.c_max - config.c_min), drives, torch.ones(500, 1))
-    assert c.min() >= config.c_min and c.max() <= config.c_max
-    margins = fixed_point_margins(path.body.params(), config)  # the proof reads c's range alone
-    assert (margins.oscillation > 0).all() and (margins.stationary > 0).all()
 
 
 def test_scaling_both_tonic_inputs_of_a_unit_keeps_its_period_and_scales_its_swing():

@@ -38,8 +38,6 @@ from torch import Tensor, nn
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGConfig, CPGNetwork, CPGParams, initial_state
 
 COMMAND_AXES = ("vx", "vy", "wz")
-TONIC_INPUTS = 4
-"""What the tonic inputs read: the drive's three axes and the gate."""
 
 
 def exponents(degree: int) -> Tensor:
@@ -55,11 +53,6 @@ def _of_total(total: int) -> list[tuple[int, int, int]]:
 def features(drive: Tensor, powers: Tensor) -> Tensor:
     """phi(d) (B, P) for drives (B, 3): the product of each axis to its power (0 ** 0 = 1)."""
     return torch.prod(drive.unsqueeze(1) ** powers, dim=2)
-
-
-def tonic_inputs(c_hat: Tensor, gains: Tensor, c_min: Tensor, c_span: Tensor, drive: Tensor, gate: Tensor) -> Tensor:
-    """c (B, 2N) = c_min + c_span sigmoid(c_hat + (drive, gate) K) for drives (B, 3), gates (B, 1)."""
-    return c_min + c_span * torch.sigmoid(c_hat + torch.cat([drive, gate], 1) @ gains)
 
 
 def readout_weights(phi: Tensor, w_out: Tensor) -> Tensor:
