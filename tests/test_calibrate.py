@@ -25,7 +25,7 @@ from hexbot.calibrate.robot_file import changes, write_calibration
 from hexbot.calibrate.session import CalibrationAborted, CalibrationSession, Place, Plan, Recheck, calibrate
 from hexbot.calibrate.slips import find_slips, mirror_twins
 from hexbot.config import config_path, load_config
-from hexbot.drivers import ax12
+from hexbot.drivers import ax12, dynamixel
 from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.errors import HexbotError, RobotFileError, ServoTimeout
 from hexbot.fakes.mounting import Mounting, parse_mounting
@@ -117,8 +117,18 @@ class Hands:
         self.asked.append(message)
 
 
+class PatientBus(Ax12Bus):
+    """The bus a command run in this process opens on a rig: as patient as the rig's own. The
+    emulator's thread is this process's, and a loaded machine stalls it beyond the 4 ms a servo
+    takes to answer; what a test checks of a command does not hang on how busy the machine is."""
+
+    def __init__(self, *args, timeout: float = PATIENT, **options):
+        super().__init__(*args, timeout=timeout, **options)
+
+
 @pytest.fixture
-def rig_of():
+def rig_of(monkeypatch):
+    monkeypatch.setattr(dynamixel, "Ax12Bus", PatientBus)  # where hexbot.cli.options opens the bus from
     rigs = []
 
     def make(mounting=None, **options) -> Rig:
