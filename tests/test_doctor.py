@@ -32,6 +32,7 @@ from hexbot.drivers.dynamixel import Ax12Bus
 from hexbot.drivers.serial_port import open_exclusive
 from hexbot.errors import ServoTimeout
 from hexbot.doctor import imu as doctor_imu
+from hexbot.doctor import servos as doctor_servos
 from hexbot.fakes.imu_emulator import Faults, ImuEmulator
 from hexbot.imu.mount import ImuMount
 from hexbot.imu.sample import DAY_TICKS, STANDARD_GRAVITY, ImuSample
@@ -274,9 +275,22 @@ def _write(fd: int, data: bytes) -> None:
         pass  # nobody reads: lost, as on a wire
 
 
-def test_an_adapter_that_holds_replies_16_ms_is_slow_not_missing_servos(servos, capsys):
+HELD = 0.016  # s: an FTDI adapter's factory latency timer
+
+
+@pytest.fixture
+def patient_doctor(monkeypatch):
+    """The doctor's bus waiting longer than its own 40 ms behind the test's held replies. That wait
+    has room for a real adapter's 16 ms; here a held reply comes through two threads of this process
+    (the emulator's, the adapter's), which a loaded machine stalls for longer than that room, and
+    what a test checks is how the doctor tells held replies, not how busy the machine is."""
+    assert doctor_servos.REPLY_TIMEOUT >= 2 * HELD  # a reply held 16 ms comes in time, with room
+    monkeypatch.setattr(doctor_servos, "REPLY_TIMEOUT", 0.25)
+
+
+def test_an_adapter_that_holds_replies_16_ms_is_slow_not_missing_servos(servos, patient_doctor, capsys):
     before = copy.deepcopy(servos.counts)
-    with HoldingAdapter(servos.device, hold=0.016) as adapter:
+    with HoldingAdapter(servos.device, hold=HELD) as adapter:
         code, verdicts = doctor(capsys, "--port", adapter.device, "--no-strangers")
     assert code == 0, fails(verdicts)  # every servo found, every setting read right
     cycle = verdicts["bus cycle"]
@@ -285,9 +299,9 @@ def test_an_adapter_that_holds_replies_16_ms_is_slow_not_missing_servos(servos, 
     assert_nothing_written(servos, before)
 
 
-def test_reads_held_16_ms_are_put_down_to_the_adapter_even_with_the_factory_return_delay(capsys):
+def test_reads_held_16_ms_are_put_down_to_the_adapter_even_with_the_factory_return_delay(patient_doctor, capsys):
     # 500 us of return delay cannot make a read take 16 ms: the fix is the adapter's timer.
-    with ServoEmulator(ROBOT.servo_ids, adapter_latency=0.016) as factory_fresh:
+    with ServoEmulator(ROBOT.servo_ids, adapter_latency=HELD) as factory_fresh:
         code, verdicts = doctor(capsys, "--port", factory_fresh.device, "--no-strangers")
     assert code == 1 and fails(verdicts) == ["return delay"]
     cycle = verdicts["bus cycle"]
