@@ -372,7 +372,10 @@ def ping_outcomes(bus: Bus, count: int) -> list[int]:
     return [bus.ping(1)[0] for _ in range(count)]
 
 
-def test_dropped_answers_time_out_reproducibly_with_a_seed(make_bus):
+def test_dropped_answers_time_out_reproducibly_with_a_seed(make_bus, monkeypatch):
+    # 100 ms for an answer: an answer later than the 52 ms above (seen on a loaded machine) would
+    # pass for a drop in one run and not in the other, though both emulators dropped the same.
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 49)
     first, second = make_bus(seed=7), make_bus(seed=7)
     first.emulator.faults.drop_rate = second.emulator.faults.drop_rate = 0.5
     outcomes = ping_outcomes(first, 24)
