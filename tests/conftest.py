@@ -1,4 +1,5 @@
-"""What every test gets: a machine of its own, whatever the developer's.
+"""What every test gets: a machine of its own, whatever the developer's, and the machine to itself
+when it needs that.
 
 No test reads the developer's configuration (~/.config/hexbot/config.toml): HEXBOT_CONFIG points
 at a file that does not exist, in the test's own folder, and the hexbot subprocesses a test starts
@@ -6,9 +7,18 @@ inherit it. In the test's own process no USB serial adapter is plugged in and ne
 /dev/hexbot-servos nor /dev/hexbot-imu is there (hexbot.drivers.adapters finds nothing); a
 subprocess would see the machine's, so a test that lets hexbot look for a port runs it in process.
 A test that wants a configuration, an adapter or a udev name sets it up itself.
+
+The suite runs on two pytest-xdist workers (addopts in pyproject.toml), so two tests run at once.
+A test marked `alone` changes or checks what belongs to the whole system, not to its processes
+(the kernel's own threads, say): it runs while no other test of the run does. It waits at the door
+for the test running on the other worker to end, and no test enters after it until it is done.
 """
 
 from __future__ import annotations
+
+import fcntl
+from contextlib import contextmanager
+from pathlib import Path
 
 import pytest
 
@@ -21,3 +31,30 @@ def own_machine(tmp_path, monkeypatch):
     monkeypatch.setattr("serial.tools.list_ports.comports", lambda include_links=False: [])
     monkeypatch.setattr(adapters, "STABLE_SERVO_PORT", str(tmp_path / "no-hexbot-servos"))
     monkeypatch.setattr(adapters, "STABLE_IMU_PORT", str(tmp_path / "no-hexbot-imu"))
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    # Around the whole test, its setup and teardown included: a module's fixtures are set up and
+    # torn down in the turn of the test that needs them first or last.
+    with turn(item.config, alone=item.get_closest_marker("alone") is not None):
+        yield
+
+
+@contextmanager
+def turn(config, alone: bool):
+    """A test's turn: beside the other worker's test, or, `alone`, with the run to itself. Two
+    file locks in the run's temporary folder, which the workers share: the room, which every test
+    holds while it runs (shared, or exclusive if alone), and the door, which a test passes to
+    enter and an alone test holds while it waits for the room and runs, so a test that keeps
+    coming cannot keep it waiting."""
+    if not hasattr(config, "workerinput"):  # one process: no test runs beside another
+        yield
+        return
+    folder = Path(config.option.basetemp).parent  # each worker's is a folder of the run's
+    with open(folder / "door.lock", "a") as door, open(folder / "room.lock", "a") as room:
+        fcntl.flock(door, fcntl.LOCK_EX)
+        fcntl.flock(room, fcntl.LOCK_EX if alone else fcntl.LOCK_SH)
+        if not alone:
+            fcntl.flock(door, fcntl.LOCK_UN)
+        yield  # both locks go with the files

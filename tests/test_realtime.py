@@ -172,6 +172,9 @@ def kworker_nices() -> dict[int, int]:
             if name.startswith("kworker/u")}
 
 
+# Alone: the system's unbound kworkers are every process's, and every real-time run lifts and gives
+# them back (a fake run beside this test would give them back under it); this test sets them too.
+@pytest.mark.alone
 @needs_fifo
 def test_a_pseudo_terminals_workers_run_at_nice_minus_20_for_the_run_then_as_before():
     controller, terminal = os.openpty()
