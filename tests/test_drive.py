@@ -126,10 +126,13 @@ def test_a_terminal_that_stops_answering_stands_the_robot_then_ends_the_walk(ter
 
 def test_a_terminal_that_goes_away_stands_the_robot_then_ends_the_walk(terminal):
     clock = Clock()
-    keys, _ = keyboard(fd=terminal.terminal, clock=clock)
+    keys, said = keyboard(fd=terminal.terminal, clock=clock)
     with keys:
+        terminal.type(b"w")  # walking, so that standing is told from the command before any key
+        wait_until(lambda: keys.command(0.0).vx > 0, "the key read from the terminal")
         terminal.hang_up()  # the other end gone: reads fail
         wait_until(lambda: keys.command(0.0) == STAND, "the robot told to stand")
+        assert said[-1] == "the terminal went away: standing still, then sitting down"
         clock.t += STAND_TIME
         with pytest.raises(EndOfCommands, match="^the terminal went away"):
             keys.command(0.0)
