@@ -137,12 +137,19 @@ def report_tag_height(video: Path) -> float:
     return float(np.median([row["height"] for row in read_truth(f"{video}.truth.csv")]))
 
 
-def test_a_fast_runs_log_puts_the_imu_and_the_ticks_on_one_simulated_timeline(tmp_path):
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory) -> tuple[dict, Path]:
+    """A fast 2 s walk of the nominal world (seed 0) with its log: its report and the log's path."""
+    folder = tmp_path_factory.mktemp("logged")
+    log = folder / "run.mcap"
+    return run_sim(folder, "logged", "--fast", "--duration", "2", "--log", str(log)), log
+
+
+def test_a_fast_runs_log_puts_the_imu_and_the_ticks_on_one_simulated_timeline(logged):
     from hexbot.telemetry.reader import read_log
     from hexbot.telemetry.summary import walk_imu_samples
 
-    log = tmp_path / "run.mcap"
-    report = run_sim(tmp_path, "logged", "--fast", "--duration", "2", "--log", str(log))
+    report, log = logged
     walk = walk_imu_samples(read_log(log))
     # The ticks are stamped on the world's clock and so are the MTi's samples: the walk's 2 s hold
     # its 100 Hz samples, as the run's own recorder counted them.
@@ -161,9 +168,10 @@ def test_a_servo_fault_stops_a_sim_run_safely_and_names_the_servo(tmp_path):
     assert "TORQUE NOT CONFIRMED OFF on servos [7]" in result.stdout
 
 
-def test_a_sim_robot_mounted_off_its_description_is_driven_through_that_mounting(tmp_path):
+def test_a_sim_robot_mounted_off_its_description_is_driven_through_that_mounting(tmp_path, logged):
     # Servo 15 (middle_left.femur) 40 ticks off and servo 5 mirrored: the runtime, believing the
-    # file, drives those joints wrongly, and the simulated robot walks (or not) accordingly.
-    straight = run_sim(tmp_path, "straight", "--fast", "--duration", "2")
+    # file, drives those joints wrongly, and the simulated robot walks (or not) accordingly. Against
+    # the walk mounted as the file says: the logged one, the same command but for its log.
+    straight, _ = logged
     mounted = run_sim(tmp_path, "mounted", "--fast", "--duration", "2", "--mounting", "15:+40,5:mirrored")
     assert mounted["sim"]["truth"] != straight["sim"]["truth"]
