@@ -529,19 +529,23 @@ def test_the_reply_timeout_waits_out_the_latency_timer_linux_shows(tmp_path, mon
                 except ServoTimeout:
                     lost += 1
             assert lost
+        # The same bus, with Linux showing a 64 ms timer (one the chip allows): it waits that much
+        # longer. More than the emulated adapter holds: at 16 ms the 4 ms left would be all a reply
+        # had beyond the timer, and on a loaded machine the emulator's thread and the pty's kernel
+        # worker were seen to take longer than that to pass a reply on.
         adapter = tmp_path / os.path.basename(os.path.realpath(emulator.device))
         adapter.mkdir()
-        (adapter / "latency_timer").write_text("16\n")
+        (adapter / "latency_timer").write_text("64\n")
         monkeypatch.setattr(dynamixel, "USB_SERIAL_DEVICES", tmp_path)
         with Ax12Bus(emulator.device, echo=False) as bus:
-            assert bus.reply_timeout == pytest.approx(dynamixel.REPLY_TIMEOUT + 0.016)
+            assert bus.reply_timeout == pytest.approx(dynamixel.REPLY_TIMEOUT + 0.064)
             for _ in range(5):
                 assert bus.read_feedback(SERVO, retries=0).servo_id == SERVO
 
 
 def test_a_feedback_read_split_in_two_answers_as_one_behind_a_holding_adapter():
     with ServoEmulator(IDS, adapter_latency=0.016) as emulator:
-        with Ax12Bus(emulator.device, timeout=0.020, echo=False) as bus:
+        with Ax12Bus(emulator.device, timeout=PATIENT, echo=False) as bus:  # not 20 ms: 4 ms beyond the timer
             whole = bus.read_feedback(SERVO)
             bus.request_feedback(SERVO)
             assert bus.requested == SERVO
