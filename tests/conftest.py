@@ -33,6 +33,16 @@ def own_machine(tmp_path, monkeypatch):
     monkeypatch.setattr(adapters, "STABLE_IMU_PORT", str(tmp_path / "no-hexbot-imu"))
 
 
+@pytest.fixture(scope="session")
+def dataset():
+    """The CPG's training set recorded from the IK gait on the shipped robot (record_ik), once for
+    every test file that reads it; no test changes it."""
+    from hexbot.gaits.ik_dataset import record_ik
+    from hexbot.robot import load_robot
+
+    return record_ik(load_robot())
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
     # Around the whole test, its setup and teardown included: a module's fixtures are set up and

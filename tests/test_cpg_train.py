@@ -25,7 +25,6 @@ from hexbot.gaits.cpg_training.phases import (_share_unit, _window_rmse, fit_rea
 from hexbot.gaits.cpg_training.reports import Progress
 from hexbot.gaits.cpg_training.selection import calibrate_frequency, measured_period
 from hexbot.gaits.cpg_training.settings import PhaseConfig, TrainConfig
-from hexbot.gaits.ik_dataset import record_ik
 from hexbot.gaits.ik_grid import record_at
 from hexbot.robot import load_robot
 
@@ -34,11 +33,6 @@ from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autous
 ROBOT = load_robot()
 QUIET = Progress(enabled=False)
 SHORT = ((2.0, 3.0), (4.0, 5.0))  # evaluation windows of the tiny runs, periods
-
-
-@pytest.fixture(scope="module")
-def dataset():
-    return record_ik(ROBOT)
 
 
 @pytest.fixture(scope="module")

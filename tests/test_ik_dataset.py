@@ -17,11 +17,6 @@ from hexbot.robot import load_robot
 ROBOT = load_robot()
 
 
-@pytest.fixture(scope="module")
-def dataset():
-    return record_ik(ROBOT)
-
-
 def test_five_cycles_at_2350_points_downsampled_by_three(dataset):
     assert dataset.signals.shape == (784, 18)  # samples 0, 3, ..., 2349
     assert dataset.sample_dt == pytest.approx(3 * 4.7 / 2350)
@@ -47,9 +42,8 @@ def test_undoing_the_normalization_gives_the_gait_angles(dataset):
     np.testing.assert_allclose(dataset.lower, expected.min(axis=0), atol=1e-9)
 
 
-def test_smoothing_wraps_around_because_the_recording_is_periodic():
-    raw = record_ik(ROBOT, recording=Recording(sigma=0.0))
-    smooth = record_ik(ROBOT)
+def test_smoothing_wraps_around_because_the_recording_is_periodic(dataset):
+    raw, smooth = record_ik(ROBOT, recording=Recording(sigma=0.0)), dataset
     # Wrap-around smoothing treats the first sample like any other: no edge artefact there.
     start_error = np.abs(smooth.signals[0] - raw.signals[0]).max()
     middle_error = np.abs(smooth.signals[392] - raw.signals[392]).max()
