@@ -1,5 +1,5 @@
 """What every test gets: a machine of its own, whatever the developer's, and the machine to itself
-when it needs that.
+when it needs that; and what several test files read, made once.
 
 No test reads the developer's configuration (~/.config/hexbot/config.toml): HEXBOT_CONFIG points
 at a file that does not exist, in the test's own folder, and the hexbot subprocesses a test starts
