@@ -29,6 +29,8 @@ from hexbot.sim.world import BodyTruth
 from hexbot.sim.serve import Recorder, SimulatedRobot
 
 DT = 0.002
+PATIENT = 0.05  # s a read waits: the simulated robot serves its ports from threads of this process,
+# which a loaded machine stalls beyond the 4 ms a servo takes (the world waits for the loop all the same)
 
 
 class KinematicWorld:
@@ -92,7 +94,7 @@ def stepped_run(tmp_path, duration=1.0, mounting=None, hardware=Ax12Joints):
     phases = {}
     with simulated:
         clock = SteppedClock(ours)
-        with Ax12Bus(simulated.devices[0], robot.baudrate, names=robot.servo_names) as bus, \
+        with Ax12Bus(simulated.devices[0], robot.baudrate, timeout=PATIENT, names=robot.servo_names) as bus, \
                 XsensMTi(simulated.devices[1], 115_200, queue_size=None) as imu:
             imu.connect(rate_hz=100)
             stability = StabilityOverWalk(imu, device_time=clock.now)
