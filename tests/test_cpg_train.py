@@ -22,7 +22,6 @@ from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step, scripted
-from hexbot.training.ik_dataset import record_ik
 from hexbot.training.ik_grid import record_at
 from hexbot.training.loop import fit, restart, trajectory, window_states
 from hexbot.training.phases import (_share_unit, _window_rmse, fit_readout, initial_coupling, leg_copies,
@@ -36,11 +35,6 @@ from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autous
 ROBOT = load_robot()
 QUIET = Progress(enabled=False)
 SHORT = ((2.0, 3.0), (4.0, 5.0))  # evaluation windows of the tiny runs, periods
-
-
-@pytest.fixture(scope="module")
-def dataset():
-    return record_ik(ROBOT)
 
 
 @pytest.fixture(scope="module")
