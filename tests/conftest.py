@@ -37,7 +37,7 @@ def own_machine(tmp_path, monkeypatch):
 def dataset():
     """The CPG's training set recorded from the IK gait on the shipped robot (record_ik), once for
     every test file that reads it; no test changes it."""
-    from hexbot.gaits.ik_dataset import record_ik
+    from hexbot.training.ik_dataset import record_ik
     from hexbot.robot import load_robot
 
     return record_ik(load_robot())
