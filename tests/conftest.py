@@ -8,6 +8,11 @@ inherit it. In the test's own process no USB serial adapter is plugged in and ne
 subprocess would see the machine's, so a test that lets hexbot look for a port runs it in process.
 A test that wants a configuration, an adapter or a udev name sets it up itself.
 
+The tests start hundreds of hexbot processes (runs, emulators, simulators, commands refused in
+one line). Where the environment says not to write bytecode (PYTHONDONTWRITEBYTECODE), each of
+them would compile the hexbot modules it imports from source; they are compiled once, before the
+first test, and every process reads them.
+
 The suite runs on two pytest-xdist workers (addopts in pyproject.toml), so two tests run at once.
 A test marked `alone` changes or checks what belongs to the whole system, not to its processes
 (the kernel's own threads, say): it runs while no other test of the run does. It waits at the door
@@ -16,11 +21,20 @@ for the test running on the other worker to end, and no test enters after it unt
 
 from __future__ import annotations
 
+import compileall
 import fcntl
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # a worker: the process that started it has done it
+        return
+    import hexbot
+
+    compileall.compile_dir(Path(hexbot.__file__).parent, quiet=2)  # what is up to date is left as it is
 
 
 @pytest.fixture(autouse=True)
