@@ -48,7 +48,7 @@ import numpy as np
 from hexbot.command import Command
 from hexbot.contact import ContactSense, in_a_row, judged, pushed
 from hexbot.errors import HexbotError, UnreachableError
-from hexbot.gaits.ik import IkGait, IkParams, _in_body, _toward
+from hexbot.gaits.ik import IkGait, IkParams, _in_body, toward
 from hexbot.hardware import JointRead
 from hexbot.kinematics import body_ik, leg_ik_many, standing_feet
 from hexbot.robot import Robot, UnloadedLoad
@@ -243,7 +243,7 @@ class AdaptiveIkGait(IkGait):
             own = abs(h - self._triangle(i, self._lifted(i, s0)))
         # The triangle's own motion is followed as it goes (a rough swing's is twice the plain one's);
         # a top or a plan raised mid-swing on top of it at the pace of a swing, not in a jump.
-        self._set_height(i, _toward(self._height[i], h, own + 2.0 * self._climb_speed() * self._dt))
+        self._set_height(i, toward(self._height[i], h, own + 2.0 * self._climb_speed() * self._dt))
 
     def _triangle(self, i: int, u: float) -> float:
         """Leg i's height at share u of its swing: up from where it lifted to its top, down to its plan."""
@@ -375,8 +375,8 @@ class AdaptiveIkGait(IkGait):
         return np.array([a + taller, roll, pitch])
 
     def _approach_body(self, now: np.ndarray, target: np.ndarray, dt: float) -> np.ndarray:
-        return np.array([_toward(now[0], target[0], BODY_RATE[0] * dt), _toward(now[1], target[1], BODY_RATE[1] * dt),
-                         _toward(now[2], target[2], BODY_RATE[1] * dt)])
+        return np.array([toward(now[0], target[0], BODY_RATE[0] * dt), toward(now[1], target[1], BODY_RATE[1] * dt),
+                         toward(now[2], target[2], BODY_RATE[1] * dt)])
 
 
 BAND_GRID = np.linspace(-0.1, 0.1, 21)  # m, offsets of a foot from its neutral point the band is worked out at

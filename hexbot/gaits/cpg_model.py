@@ -46,7 +46,6 @@ reason, before any motor moves. `CpgGait` steps the model at whatever rate the r
 
 # No "from __future__ import annotations" here: TorchScript reads the class annotations below.
 import json
-import math
 import warnings
 from pathlib import Path
 from typing import List, Optional
@@ -59,6 +58,7 @@ from hexbot.command import Command, CommandLimits
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD
 from hexbot.gaits.cpg_command import COMMAND_AXES, SteerableStep
+from hexbot.gaits.ik import toward
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
@@ -273,7 +273,7 @@ class CpgGait:
     def step(self, dt: float, command: Command) -> np.ndarray:
         """Joint angles (18,) in radians after `dt` more seconds under `command`."""
         self._follow(command)
-        self.cadence = _toward(self.cadence, self._aim, self._rate * dt)
+        self.cadence = toward(self.cadence, self._aim, self._rate * dt)
         self._time += dt * self.cadence
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
         # its time exactly whatever the rate: its Euler step need not divide the tick.
@@ -333,10 +333,6 @@ def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
 
 def _flat(table) -> list[float]:
     return [x for item in table for x in _flat(item)] if isinstance(table, tuple) else [table]
-
-
-def _toward(value: float, target: float, step: float) -> float:
-    return target if abs(target - value) <= step else value + math.copysign(step, target - value)
 
 
 def make_cpg_gait(robot: Robot, model: str | Path | None = None) -> CpgGait:

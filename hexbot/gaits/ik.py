@@ -242,8 +242,9 @@ class IkGait:
         """Advance `dt` s under `command` (clipped to the limits); the joint angles then."""
         if command != self._given:  # a source repeats its command tick after tick: clip it once
             self._given, (self._target, _) = command, self.limits.clip(command)
-        self._now = self._approach(self._now, self._target, dt)
-        self.cadence = self.limits.cadence(self._now)
+        following = self._approach(self._now, self._target, dt)
+        if following != self._now:  # the cadence is the twist's (and pose's): worked out when they move
+            self._now, self.cadence = following, self.limits.cadence(following)
         if self._standing:
             if not (self._now.walking or self._target.walking):
                 return self._angles()  # standing still; only the pose may move
@@ -396,9 +397,9 @@ class IkGait:
         change = self.limits.stride_load(Command(dvx, dvy, dwz, now.height, now.roll, now.pitch))
         scale = min(1.0, dt / (self.duty * self.own_period) / change) if change > 0 else 1.0
         return Command(now.vx + scale * dvx, now.vy + scale * dvy, now.wz + scale * dwz,
-                       _toward(now.height, target.height, POSE_RATE[0] * dt),
-                       _toward(now.roll, target.roll, POSE_RATE[1] * dt),
-                       _toward(now.pitch, target.pitch, POSE_RATE[1] * dt))
+                       toward(now.height, target.height, POSE_RATE[0] * dt),
+                       toward(now.roll, target.roll, POSE_RATE[1] * dt),
+                       toward(now.pitch, target.pitch, POSE_RATE[1] * dt))
 
     def _angles(self) -> np.ndarray:
         """Joint angles for the feet, seen from the body at the pose it follows.
@@ -565,7 +566,8 @@ def _posed(command: Command, share: float) -> Command:
     return replace(command, height=share * command.height, roll=share * command.roll, pitch=share * command.pitch)
 
 
-def _toward(value: float, target: float, step: float) -> float:
+def toward(value: float, target: float, step: float) -> float:
+    """value moved toward target by at most step, landing on it when within reach."""
     return target if abs(target - value) <= step else value + math.copysign(step, target - value)
 
 

@@ -42,7 +42,7 @@ from hexbot.errors import HexbotError, UnreachableError
 from hexbot.gaits.adaptive import (BODY_RATE, DEPTH, HELD_READS, IGNORE_AT_LIFT, LAND_FROM, LAND_READS,
                                    MAX_EXTRA_LIFTS, NEAR_PLAN, OBSTACLE_READS, OBSTACLE_UNTIL, ROUGH_LIFT, ROUGH_MEMORY,
                                    SEEK_DELAY, SURPRISE, TALLER)
-from hexbot.gaits.ik import PATTERNS, IkParams, _toward
+from hexbot.gaits.ik import PATTERNS, IkParams, toward
 from hexbot.hardware import JointRead
 from hexbot.kinematics import body_fk, leg_ik
 from hexbot.robot import Robot, UnloadedLoad
@@ -134,11 +134,11 @@ class ReflexCpgGait:
                         self._land(i, felt=False)
                 else:  # it waits where it is, up to LIFTED above its plan, for the push of its landing
                     target[i] = self._height[i]
-            self._height[i] = _toward(self._height[i], target[i], own[i] + 2.0 * self._pace * dt)
+            self._height[i] = toward(self._height[i], target[i], own[i] + 2.0 * self._pace * dt)
         # The body keeps its height over its footholds (their mean ground): the network's stance
         # height above the ground it walks on, rather than a drift of every foot's small misreads.
         taller = TALLER if self._rough > 0.0 else 0.0
-        self._body = _toward(self._body, float(np.mean(self._ground)) + taller, BODY_RATE[0] * dt)
+        self._body = toward(self._body, float(np.mean(self._ground)) + taller, BODY_RATE[0] * dt)
         return self._angles(network, readout, self._height - self._body)
 
     def wanted_reads(self) -> tuple[int, ...]:
