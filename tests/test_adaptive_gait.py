@@ -80,6 +80,12 @@ def test_it_is_a_feeling_gait_made_by_the_ik_setting():
     gait = make_gait("ik", ROBOT, adaptive=True)
     assert isinstance(gait, AdaptiveIkGait) and isinstance(gait, FeelingGait)
     assert not isinstance(make_gait("ik", ROBOT), FeelingGait)
+    # It keeps its own cadence, where the swings lift their whole height: the stride limit.
+    assert gait.limits == IkGait(ROBOT).limits.one_cadence()
+    gait.start(gait.default_command)
+    for _ in range(50):
+        gait.step(0.02, Command(vx=1.0))
+    assert gait.cadence == 1.0 and gait.following.vx == pytest.approx(gait.limits.max_speed)
 
 
 def test_without_a_contact_section_it_says_how_to_get_one():

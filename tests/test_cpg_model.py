@@ -36,7 +36,7 @@ def policy(joint_names=ROBOT.joint_names, units=18, warmup=470, steerable=True):
     net = random_init(1, units, torch.Generator().manual_seed(3), n_out=len(joint_names),
                       target_omega=TARGET_OMEGA)
     if steerable:
-        pathway = CommandPathway(net, 2, torch.full((len(joint_names),), 0.5))
+        pathway = CommandPathway.of_body(net, 2, torch.full((len(joint_names),), 0.5), lift_degree=1)
         pathway.w_out.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(5))
         step, command = pathway.freeze(), {"command_scale": SCALE, "command_limits": LIMITS}
     else:
@@ -54,7 +54,7 @@ def model_file(tmp_path_factory):
 
 def test_exported_file_keeps_the_step_contract(model_file):
     model = torch.jit.load(str(model_file))  # torch alone, no hexbot code needed
-    assert model.format == "hexbot-cpg" and model.version == 4
+    assert model.format == "hexbot-cpg" and model.version == 5 and model.lifts
     assert list(model.joint_names) == list(ROBOT.joint_names)
     assert list(model.command_axes) == ["vx", "vy", "wz"]
     assert CommandLimits.from_json(model.command_limits) == LIMITS
@@ -159,32 +159,40 @@ def test_the_gait_steps_the_model_in_real_time_under_the_command_clipped_to_its_
         clipped = LIMITS.clip(far)[0]
         k = LIMITS.cadence(clipped)
         assert k > 1.2 and LIMITS.one_cadence().load(Command(vx=clipped.vx / k)) == pytest.approx(1.0)
-        for _ in range(10):  # the cadence is 1.04 after one tick: still 10 steps
-            state, angles = model(state, torch.tensor([[clipped.vx / k, 0.0, 0.0]]))
+        cadence = 1.0 + 0.02 / 0.47  # after one tick: still 10 steps, the swings lifted 1 / cadence
+        for _ in range(10):
+            state, angles = model(state, torch.tensor([[clipped.vx / k, 0.0, 0.0, 1.0 / cadence]]))
         np.testing.assert_array_equal(gait.step(0.02, far), angles[0].double().numpy())
-        assert gait.cadence == pytest.approx(1.0 + 0.02 / 0.47)
+        assert gait.cadence == pytest.approx(cadence)
     assert gait.joint_names == ROBOT.joint_names and gait.period == pytest.approx(0.94 / gait.cadence)
 
 
 def test_beyond_the_stride_limit_the_network_runs_faster_on_the_stride_limit(model_file):
-    """At cadence k the network is the stride limit's, k times as fast: the same angles as a walk
-    on the stride limit at ticks k times as long, and as many Euler steps a second more."""
+    """At cadence k the network walks the stride limit with its swings lifted 1/k as high, k times
+    as fast: the angles of the network under that command, k times as many Euler steps a second."""
     model = load_cpg(model_file, ROBOT)
-    fast, slow = CpgGait(model, ROBOT, Command(vx=0.1)), CpgGait(model, ROBOT, Command(vx=0.1))
+    fast = CpgGait(model, ROBOT, Command(vx=0.1))
     top = LIMITS.clip(Command(vx=1.0))[0]
     k = LIMITS.cadence(top)
-    stride = Command(vx=top.vx / k)
-    for _ in range(50):  # the cadence reaches k within a stance; then both walk the stride limit
+    assert k > 1.5
+    for _ in range(50):  # the cadence reaches k within a stance
         fast.step(0.02, top)
-        slow.step(0.02, stride)
-    assert fast.cadence == k and slow.cadence == 1.0 and fast.period == pytest.approx(0.94 / k)
-    fast._state, fast._time, fast._steps_done = slow._state.clone(), 0.0, 0
-    slow._time, slow._steps_done = 0.0, 0
-    # k is not a whole number of steps per tick: the two run the same steps, counted from here.
-    for _ in range(40):
-        a, b = fast.step(0.01, top), slow.step(0.01 * k, stride)
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
-    assert fast._steps_done == slow._steps_done == round(0.4 * k * fast.steps_per_second)
+    assert fast.cadence == k and fast.period == pytest.approx(0.94 / k)
+    state, fast._time, fast._steps_done = fast._state.clone(), 0.0, 0
+    on_the_stride_limit = torch.tensor([[top.vx / k, 0.0, 0.0, 1.0 / k]])
+    # k is not a whole number of steps per tick: the network runs the steps k times the time holds.
+    done, seconds = 0, 0.0
+    with torch.no_grad():
+        for _ in range(40):
+            seconds += 0.01 * k
+            steps = int(round(seconds * fast.steps_per_second)) - done
+            state, angles = model(state, on_the_stride_limit, steps)
+            done += steps
+            np.testing.assert_array_equal(fast.step(0.01, top), angles[0].double().numpy())
+    assert fast._steps_done == done == round(0.4 * k * fast.steps_per_second)
+    # The lift share is what moves the swings: at the own one the network walks otherwise.
+    _, own_lift = model(fast._state, on_the_stride_limit[:, :3], 0)
+    assert float((own_lift[0].double() - torch.as_tensor(fast._angles)).abs().max()) > 1e-3
 
 
 def test_a_robot_with_other_legs_is_refused_and_another_stride_gain_followed(model_file):
@@ -230,7 +238,7 @@ def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with(
     assert model.version == 3 and model.step.tonic_gain.shape == (4, 36)  # its tonic pathway, in its own code
     raw = torch.jit.load(str(VERSION_3))
     gait = CpgGait(model, ROBOT, Command(vx=0.1))
-    assert gait.limits.one_cadence() == command_limits(raw)  # the robot's tripod's, stepping faster beyond
+    assert gait.limits == command_limits(raw)  # the robot's tripod's stride limit: it cannot lower its swings
     state = raw.initial_state()
     with torch.no_grad():
         state, angles = raw(state, torch.tensor([[0.1, 0.0, 0.0]]), int(raw.warmup_steps))
@@ -240,11 +248,12 @@ def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with(
 
 
 def test_the_shipped_model_walks_as_the_version_3_file_it_was_exported_from():
-    """The shipped file is the trained network of tests/data/cpg_v3.pt written as version 4
-    (tools/cpg_upgrade.py): the same joints but for rounding, under a command on the drive's grid
-    (the fastest forward walk, five periods), and both on the standing pose after a stop."""
+    """The shipped file is the trained network of tests/data/cpg_v3.pt written as version 4, then
+    as version 5 with its lift terms (tools/cpg_upgrade.py): at its own lift the same joints but
+    for rounding, under a command on the drive's grid (the fastest forward walk at the own
+    cadence, five periods), and both on the standing pose after a stop."""
     old, new = torch.jit.load(str(VERSION_3)), torch.jit.load(str(DEFAULT_MODEL))
-    assert new.version == 4 and torch.equal(new.lower, old.lower) and torch.equal(new.span, old.span)
+    assert new.version == 5 and new.lifts and torch.equal(new.lower, old.lower) and torch.equal(new.span, old.span)
     walk = torch.tensor([[float(old.command_scale[0, 0]), 0.0, 0.0]])
     states = [old.initial_state(), new.initial_state()]
     worst = 0.0
@@ -302,15 +311,18 @@ def test_the_cpg_gait_runs_the_shipped_model_without_model():
 
 
 def test_the_shipped_model_follows_the_command_through_its_readout_and_gate_alone_as_the_readme_says():
-    # The README and docs/cpg.md say the command never reaches the shipped model's units, and that
-    # the version 4 file lost nothing of the version 3 one: its training kept the gains at zero.
+    # The README and docs/cpg.md say the command never reaches the shipped model's units, that the
+    # version 4 file lost nothing of the version 3 one (its training kept the gains at zero), and
+    # that the version 5 file lowers its swings through terms of its readout in the lift deficit.
     import json
 
     model = torch.jit.load(str(DEFAULT_MODEL))
-    assert model.version == 4 and not hasattr(model.step, "tonic_gain")
+    assert model.version == 5 and not hasattr(model.step, "tonic_gain")
     command = next(p for p in json.loads(model.training_report)["phases"] if p["name"] == "command")
     assert command["notes"]["kept"] == "least_squares" and command["notes"]["tonic_gain_largest"] == 0.0
-    assert model.step.w_out.shape[0] > 1  # a readout polynomial in the command (degree 2), not one matrix
+    powers = model.step.powers
+    assert model.lifts and powers.shape == (30, 4) and powers[:, 3].max() == 2  # degree 2 in the drive and the deficit
+    assert model.step.w_out[powers[:, 3] > 0].abs().max() > 0.01  # the lift terms are used
 
 
 def test_hexbot_run_steers_a_cpg_model_by_a_script_and_says_what_of_it_the_model_cannot_follow(model_file, tmp_path):

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits import FeelingGait, make_gait
 from hexbot.gaits.adaptive import DEPTH
@@ -72,7 +73,13 @@ def walk(gait, ticks: int):
 def test_it_is_a_feeling_gait_made_by_the_cpg_adaptive_setting():
     gait = make_gait("cpg", ROBOT, adaptive=True)
     assert isinstance(gait, ReflexCpgGait) and isinstance(gait, FeelingGait)
-    assert gait.limits is gait.cpg.limits and gait.period == gait.cpg.period
+    assert gait.period == gait.cpg.period
+    # It keeps the network's own cadence, whose swings its reflexes are timed to: the stride limit.
+    assert gait.limits == gait.cpg.limits.one_cadence() and gait.cpg.limits.max_speed > 1.5 * gait.limits.max_speed
+    gait.start(gait.default_command)
+    for _ in range(50):
+        gait.step(0.02, Command(vx=1.0))
+    assert gait.cpg.cadence == 1.0
 
 
 def test_without_a_contact_section_it_says_how_to_get_one():

@@ -13,6 +13,7 @@ import torch
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, TARGET_OMEGA, CPGConfig, oscillation_period, random_init
 from hexbot.gaits.cpg_command import SteerableStep, exponents, features, stance_steps
+from hexbot.command import Command
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import PeriodicTarget, scripted
@@ -30,8 +31,8 @@ def body(units: int = 6, seed: int = 0):
     return random_init(1, units, generator(seed), n_out=units, target_omega=TARGET_OMEGA)
 
 
-def pathway(units: int = 6, degree: int = 2, seed: int = 0) -> CommandPathway:
-    path = CommandPathway(body(units, seed), degree, torch.linspace(0.2, 0.8, units))
+def pathway(units: int = 6, degree: int = 2, seed: int = 0, lift_degree: int = 0) -> CommandPathway:
+    path = CommandPathway.of_body(body(units, seed), degree, torch.linspace(0.2, 0.8, units), lift_degree=lift_degree)
     path.w_out.copy_(0.3 * torch.randn(path.w_out.shape, generator=generator(seed + 2)))
     path.b_out.copy_(0.1 * torch.randn(path.b_out.shape, generator=generator(seed + 3)))
     return path
@@ -49,11 +50,15 @@ def unit_swings(states: torch.Tensor, n: int) -> torch.Tensor:
 def test_the_polynomial_has_every_monomial_up_to_its_degree_once():
     powers = exponents(3)
     assert len(powers) == 20 and len({tuple(p.tolist()) for p in powers}) == 20
-    assert powers.sum(1).max() == 3 and powers[0].tolist() == [0, 0, 0]
-    d = torch.tensor([[0.5, -2.0, 3.0]])
-    phi = features(d, exponents(1))
-    assert phi.tolist() == [[1.0, 0.5, -2.0, 3.0]]  # the constant, then vx, vy, wz
-    assert features(torch.zeros(1, 3), exponents(2))[0].tolist() == [1.0] + [0.0] * 9
+    assert powers.sum(1).max() == 3 and powers[0].tolist() == [0, 0, 0, 0] and not powers[:, 3].any()
+    # In the lift deficit: every monomial of the drive, then each times lambda, then lambda^2.
+    lifted = exponents(2, lift_degree=2)
+    assert torch.equal(lifted[:10], exponents(2)) and lifted[:, 3].tolist() == [0.0] * 10 + [1.0] * 10 + [2.0] * 10
+    assert torch.equal(lifted[10:20, :3], lifted[:10, :3]) and torch.equal(lifted[20:, :3], lifted[:10, :3])
+    d = torch.tensor([[0.5, -2.0, 3.0, 0.25]])
+    phi = features(d, exponents(1, lift_degree=1))
+    assert phi.tolist() == [[1.0, 0.5, -2.0, 3.0, 0.25, 0.125, -0.5, 0.75]]  # the constant, vx, vy, wz; times lambda
+    assert features(torch.zeros(1, 4), exponents(2, lift_degree=1))[0].tolist() == [1.0] + [0.0] * 19
 
 
 def test_the_drive_approaches_the_command_at_its_rate_and_the_gate_follows_walking():
@@ -129,21 +134,23 @@ def test_the_step_is_the_matsuoka_euler_step_read_out_by_the_gated_polynomial():
     (hexbot.gaits.cpg.euler_step, and the readout polynomial blended by the gate)."""
     from hexbot.gaits.cpg import euler_step
 
-    path = pathway()
+    path = pathway(lift_degree=2)
     step = path.freeze()
-    p = path.body.params()
+    p = path.units
     gen = generator(7)
     n = step.n_units
     units = torch.cat([torch.rand(5, 2 * n, generator=gen) - 0.5, 0.5 * torch.rand(5, 2 * n, generator=gen)], 1)
     held = torch.cat([torch.randint(-R, R + 1, (5, 3), generator=gen), torch.randint(0, R + 1, (5, 1), generator=gen)], 1)
     state = torch.cat([units, held / R], 1)
-    after, y = step(state, state[:, -4:-1], 1)  # the command the drive is on: the drive stays
+    lift = torch.tensor([[1.0], [0.5], [0.8], [2.0], [-1.0]])  # the last two clamped to 1 and 0
+    after, y = step(state, torch.cat([state[:, -4:-1], lift], 1), 1)  # the command the drive is on: the drive stays
     expected = euler_step(units, *(x.reshape(-1, 1, 1) for x in (p.ta, p.tr, p.w_fe, p.beta)), p.w, p.c, step.dt)
     torch.testing.assert_close(after[:, :4 * n], expected, rtol=0, atol=1e-6)
     drive, gate = after[:, -4:-1].double(), after[:, -1:].double()
+    variables = torch.cat([drive, 1.0 - lift.clamp(0.0, 1.0).double()], 1)
     u = after[:, :2 * n].double()
-    walking = torch.einsum("bp,bi,pio->bo", features(drive, path.powers.double()), u, (path.w_out * path.mask).double())
-    walking = walking + features(drive, path.powers.double()) @ path.b_out.double()
+    walking = torch.einsum("bp,bi,pio->bo", features(variables, path.powers.double()), u, (path.w_out * path.mask).double())
+    walking = walking + features(variables, path.powers.double()) @ path.b_out.double()
     stand = path.stand.double()
     torch.testing.assert_close(y.double(), stand + gate * (walking - stand), rtol=0, atol=1e-6)
 
@@ -187,10 +194,9 @@ def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its
     """Against any periodic target, the fitted readout errs less than the one it replaced or any
     nudge of it, reports the error it leaves, and keeps the structural zeros of the body's mask."""
     path = pathway(units=6, degree=2)
-    path.body.output_mask[:, :] = False
+    path.mask[:, :] = 0.0
     for j in range(6):  # output j reads unit j alone (both channels), as a leg reads its own
-        path.body.output_mask[j, j] = path.body.output_mask[j, 6 + j] = True
-    path.mask.copy_(path.body.output_mask.T.float())
+        path.mask[j, j] = path.mask[6 + j, j] = 1.0
     phase = torch.arange(STEPS_PER_PERIOD) * 2 * np.pi / STEPS_PER_PERIOD
     table = torch.stack([0.5 + 0.3 * torch.sin(phase * (1 + j % 2) + j) for j in range(6)], dim=1)
     drives = torch.tensor([[x, y, 0.5] for x in (-1, 0, 1) for y in (-1, 1)], dtype=torch.float32)
@@ -214,6 +220,34 @@ def test_least_squares_readout_is_the_best_in_its_span_and_keeps_each_leg_to_its
     assert (fitted * (1 - path.mask) == 0).all()
 
 
+def test_the_lift_terms_are_fitted_on_what_the_drive_terms_leave_and_leave_those_as_they_are():
+    """Fitted on targets with lower swings (here: the target scaled with the lift share), the terms
+    in the lift deficit take the readout's error there down, and the walk at the own lift (the
+    deficit 0) is the first fit's, bit for bit."""
+    path = pathway(units=6, degree=1, lift_degree=2)
+    phase = torch.arange(STEPS_PER_PERIOD) * 2 * np.pi / STEPS_PER_PERIOD
+    table = torch.stack([0.5 + 0.3 * torch.sin(phase * (1 + j % 2) + j) for j in range(6)], dim=1).double()
+    drives = torch.tensor([[x, y, 0.5] for x in (-1, 0, 1) for y in (-1, 1)], dtype=torch.float32)
+    windows = ((2.0, 4.0),)
+    fit_readout(path, drives, PeriodicTarget(table.expand(len(drives), -1, -1)), 0, windows)
+    own = path.freeze()(path.freeze().initial_state(len(drives)), drives, 500)
+    shares = torch.tensor([0.5, 0.75]).repeat_interleave(len(drives))[:, None]
+    lifted = torch.cat([drives.repeat(2, 1), shares], 1)
+    target = PeriodicTarget(0.5 + (table - 0.5) * shares[:, :, None].double())
+    samples = _samples(windows)
+    states = run_at(path.freeze(), lifted[:, :3], samples)
+    y = target.at(3 * torch.tensor(samples), torch.zeros(len(lifted)))
+    before = float((path.readout(states, lifted).double() - y).pow(2).mean().sqrt())
+    rmse = fit_readout(path, lifted, target, 0, windows)
+    assert rmse < 0.2 * before
+    assert rmse == pytest.approx(float((path.readout(states, lifted).double() - y).pow(2).mean().sqrt()), rel=1e-4)
+    step = path.freeze()
+    again = step(step.initial_state(len(drives)), drives, 500)
+    assert torch.equal(own[1], again[1])
+    with_share_one = step(step.initial_state(len(drives)), torch.cat([drives, torch.ones(len(drives), 1)], 1), 500)
+    assert torch.equal(own[1], with_share_one[1])
+
+
 # --- the grid ----------------------------------------------------------------------------------------
 
 
@@ -223,10 +257,11 @@ SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(0.0, 0.5), tr
 def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
     gait = IkGait(ROBOT)
     commands, held_out = grid_commands(gait)
-    scale = np.array(gait.limits.twist_scale)
+    stride_limit = gait.limits.one_cadence()  # the grid's: beyond it the CPG's tempo takes over
+    scale = np.array(stride_limit.twist_scale)
     points = np.array([[c.vx, c.vy, c.wz] for c in commands]) / scale
     held = np.array(held_out)
-    assert all(gait.limits.load(c) <= 1 + 1e-9 for c in commands)
+    assert all(stride_limit.load(c) <= 1 + 1e-9 for c in commands)
     assert not any(not c.walking for c in commands)  # the stop is its own case
     gaps = np.abs(points[held][:, None] - points[~held][None]).max(-1).min(1)
     assert (gaps > GridSpec().held_out_gap).all()
@@ -251,6 +286,15 @@ def test_a_recorded_grid_is_one_normalized_set_with_the_command_beside_every_sam
     loaded = CommandGrid.load(path)
     np.testing.assert_array_equal(loaded.signals, grid.signals)
     assert loaded.limits == grid.limits and loaded.spec == grid.spec and loaded.gait == grid.gait
+    # The lifts: on the stride limit, at the trained shares and the held-out one, normalized as the grid.
+    lifts = grid.lifts
+    stride_limit = IkGait(ROBOT).limits.one_cadence()
+    assert all(stride_limit.stride_load(Command(*c)) == pytest.approx(1.0) for c in lifts.commands)
+    assert set(lifts.shares[~lifts.held_out]) == set(SMALL.lift_shares) and lifts.held_out.any()
+    assert set(lifts.shares[lifts.held_out]) == {SMALL.held_out_lift_share}
+    assert lifts.signals.shape[1:] == grid.signals.shape[1:] and 0 <= lifts.signals.min() and lifts.signals.max() <= 1
+    for name in ("commands", "shares", "held_out", "signals"):
+        np.testing.assert_array_equal(getattr(loaded.lifts, name), getattr(lifts, name))
 
 
 def test_a_grid_file_that_is_not_one_is_refused(tmp_path):
@@ -296,7 +340,9 @@ def test_phase_d_fits_the_readout_to_the_grid_keeps_the_rhythm_and_judges_what_i
     assert len(held_out) == notes["commands_held_out"] == int(small_grid.held_out.sum())
     expected = small_grid.normalized[small_grid.held_out]
     np.testing.assert_allclose([c["command"] for c in held_out], expected, rtol=0, atol=1e-6)
-    assert evaluation["rmse"] == max(c["rmse"] for c in held_out) and np.isfinite(evaluation["rmse"])
+    lifted = evaluation["lifts"]["commands"]
+    assert notes["lifts_trained"] == int((~small_grid.lifts.held_out).sum()) and len(lifted) == notes["lifts_held_out"] > 0
+    assert evaluation["rmse"] == max(c["rmse"] for c in held_out + lifted) and np.isfinite(evaluation["rmse"])
     assert evaluation["stop"]["steps_to_standing"] is not None and evaluation["stop"]["unit_swing_after"] > 0.01
     assert np.isfinite(evaluation["transitions"]["rmse"])
     # The command reaches the readout only: under every command the units run the body's own cycle.

@@ -20,6 +20,7 @@ from hexbot.command import Command
 from hexbot.errors import HexbotError
 from hexbot.gaits.cpg import PERIOD, STEPS_PER_PERIOD, TARGET_OMEGA, fixed_point_margins, merge_legs, random_init
 from hexbot.gaits.cpg_model import DEFAULT_MODEL, load_cpg
+from hexbot.gaits.ik import IkParams
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import LEGS, FreeRun, PeriodicTarget, evaluate, free_run, policy_step, scripted
 from hexbot.training.ik_grid import record_at
@@ -242,20 +243,28 @@ def test_cmd_train_refuses_a_missing_dataset_or_grid_and_a_bad_out_directory(tmp
 
 def test_the_shipped_model_does_what_its_training_report_claims():
     """Loaded as the robot loads it, at three held-out commands of its report (the first, a middle
-    one and the worst), run 10 periods: the early-window RMSE the report claims, within target."""
+    one and the worst) and its worst held-out lift (the IK gait's swings lower, on the stride
+    limit), run 10 periods: the early-window RMSE the report claims, within target."""
     model = load_cpg(DEFAULT_MODEL, ROBOT)
     report = json.loads(model.training_report)
     (command,) = [phase for phase in report["phases"] if phase["name"] == "command"]
     held_out = command["evaluation"]["held_out"]["commands"]
     picked = [held_out[0], held_out[len(held_out) // 2], max(held_out, key=lambda c: c["rmse"])]
+    lift = max(command["evaluation"]["lifts"]["commands"], key=lambda c: c["rmse"])
     scale = model.command_scale[0].double().numpy()
     twists = [np.array(c["command"]) * scale for c in picked]
     lower = model.lower[0].double().numpy()
-    signals = record_at(ROBOT, [Command(*twist) for twist in twists], lower, lower + model.span[0].double().numpy())
+    upper = lower + model.span[0].double().numpy()
+    signals = list(record_at(ROBOT, [Command(*twist) for twist in twists], lower, upper))
+    share = lift["command"][3]
+    picked.append(lift)
+    twists.append(np.array(lift["command"][:3]) * scale)
+    signals.append(record_at(ROBOT, [Command(*twists[-1])], lower, upper, IkParams(step_height=IkParams().step_height * share))[0])
     limit = report["targets"]["command.rmse"]["limit"]
-    assert report["targets"]["command.rmse"]["met"] and limit <= 0.05
+    assert report["targets"]["command.rmse"]["met"] and limit <= 0.05 and share < 0.7
     for claimed, twist, signal in zip(picked, twists, signals):
-        step, state = policy_step(model, torch.tensor([twist], dtype=torch.float32))
+        given = list(twist) + ([share] if claimed is lift else [])
+        step, state = policy_step(model, torch.tensor([given], dtype=torch.float32))
         (e,) = evaluate(free_run(step, state, 10, model.step.n_units), PeriodicTarget.from_signals(signal), ((5.0, 10.0),),
                         ROBOT.joint_names)
         assert e.windows[0].rmse == pytest.approx(claimed["windows"][0]["rmse"], abs=1e-3)

@@ -259,9 +259,10 @@ def test_within_the_stride_limit_the_gait_keeps_its_own_cadence(pattern):
 @pytest.mark.parametrize("direction", [(1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.6, 0.0, 0.9)],
                          ids=["forward", "right", "turn", "arc"])
 def test_beyond_the_stride_limit_it_steps_the_same_stances_faster(pattern, direction):
-    """A twist k times the stride limit walks the stride limit's stances k times as fast: its joint
-    angles are those of the stride limit's walk at k times the time, which the CPG's tempo relies
-    on; up to the top cadence, where the fastest joint turns at about the swing's share of the cap."""
+    """A twist k times the stride limit walks the stride limit's stances k times as fast, its swings
+    lifted 1/k as high: its joint angles are those of the stride limit's walk with that lift at k
+    times the time, which the CPG's tempo relies on; up to the top cadence, where the fastest joint
+    turns at about the swing's share of the cap."""
     gait = IkGait(ROBOT, IkParams(pattern=pattern))
     fastest, _ = gait.limits.clip(Command(*(100.0 * np.array(direction))))
     k = gait.limits.cadence(fastest)
@@ -272,12 +273,15 @@ def test_beyond_the_stride_limit_it_steps_the_same_stances_faster(pattern, direc
     ticks = int(3 * gait.own_period / dt)
     fast = play(gait, fastest, dt, ticks)
     assert gait.period == pytest.approx(gait.own_period / k)
-    slow = play(IkGait(ROBOT, IkParams(pattern=pattern)), stride, dt * k, ticks)
+    lower = IkParams(pattern=pattern, step_height=IkParams().step_height / k)
+    slow = play(IkGait(ROBOT, lower), stride, dt * k, ticks)
     np.testing.assert_allclose(fast, slow, atol=1e-9)
-    # The top cadence is worked out on straight stances at an even pace: the walk comes near the
-    # swing's share of the cap, and within the cap itself (a turning foot's stance is an arc).
+    # The top cadence is worked out on straight stances at an even pace, at five shares of the
+    # stride between which it is interpolated: the walk comes near the swing's share of the cap
+    # (the turn on the spot least, 87 %: its feet's stances are arcs, its middle feet's between
+    # shares), and within the cap itself.
     speed = np.abs(np.diff(fast, axis=0)).max() / dt
-    assert 0.9 * SWING_SPEED_SHARE * ROBOT.max_joint_speed < speed <= ROBOT.max_joint_speed
+    assert 0.85 * SWING_SPEED_SHARE * ROBOT.max_joint_speed < speed <= ROBOT.max_joint_speed
 
 
 def test_the_cadence_changes_smoothly_with_the_command():

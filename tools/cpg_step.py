@@ -3,12 +3,13 @@
 Loads the model file with torch.jit.load alone (as the robot does), on one thread, runs a warm-up,
 then times 10000 calls of forward -> (state, angles), each on its own with time.perf_counter_ns:
 one Euler step a call, and one 50 Hz tick a call (the model's steps per tick, 10 for the 0.94 s
-gait, fused into one call as CpgGait runs it). A file that takes a command (version 3 or 4) runs
+gait, fused into one call as CpgGait runs it). A file that takes a command (version 3 to 5) runs
 forward(state, command, steps) under the fastest forward walk it was trained on (command_scale's
-vx, the command its digest is taken under); a version 2 file forward(state, steps), as it takes
+vx, the command its digest is taken under; for a file that lifts, with the lift share 1, as
+CpgGait gives it at the own cadence); a version 2 file forward(state, steps), as it takes
 no command. For a model that takes a command, ticks are also timed under a command that changes
-every tick (full and half speed in turn), so that the drive and the gate never settle: a version
-4 file then moves them in closed form once a call, where a steady command leaves them as they
+every tick (full and half speed in turn, and a lift share of 1 and 0.5), so that the drive and the
+gate never settle: a version 4 or 5 file then moves them in closed form once a call, where a steady command leaves them as they
 are after one comparison; a version 3 file moves them, and recomputes its tonic inputs, at every
 Euler step. Median and p99 per call, and per Euler step, against targets of median <= 30 us and
 p99 <= 150 us a step: a 50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99)
@@ -109,6 +110,8 @@ def timings(model_path: str, calls: int) -> list[Timing]:
     model = load(model_path)
     tick = round(model.steps_per_second / 50.0)
     walk = digest_command(model)  # the fastest forward walk it was trained on (zero: takes none)
+    if getattr(model, "lifts", False):
+        walk = torch.cat([walk, torch.ones(1, 1)], 1)
     found = [Timing("one Euler step a call", 1, time_calls(model, calls, 1, [walk])),
              Timing(f"one 50 Hz tick ({tick} steps) a call", tick, time_calls(model, calls, tick, [walk]))]
     if model.command_limits:

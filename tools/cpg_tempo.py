@@ -1,8 +1,9 @@
 """The CPG's tempo checked: under commands beyond the stride limit, does it step at the IK gait's cadence, and walk its walk?
 
 Beyond the stride limit both gaits step faster (docs/driving.md, "Cadence"): the IK gait shortens
-its cycle by the cadence the twist needs, the CPG runs that many times its Euler steps a second
-and is given the twist over the cadence (docs/cpg.md, "Tempo"). This script runs both through
+its cycle by the cadence the twist needs and lifts its swings as much less, the CPG runs that many
+times its Euler steps a second and is given the twist over the cadence and the lift share
+(docs/cpg.md, "Tempo"). This script runs both through
 the gaits as the runtime steps them (hexbot.gaits.make_gait, the shipped model unless --model),
 on the robot file given (default: the shipped one), and judges two things:
 
@@ -19,7 +20,9 @@ on the robot file given (default: the shipped one), and judges two things:
    from their start, over JUDGED_CYCLES cycles after SETTLE_CYCLES; RMSE in the model's [0, 1]
    joint scale (its lower and span, as training judges it), at the one time shift common to all
    joints that fits best (the two gaits start at other points of the cycle). The two columns
-   should agree: at k times the cadence each gait walks its stride-limit walk k times as fast.
+   should agree: at k times the cadence each gait walks its stride-limit walk, its swings 1/k as
+   high, k times as fast (the CPG's lower swings are its readout's lift terms, fitted on the IK
+   gait's at 0.75 and 0.5 of the lift and judged at 0.6).
 
     python tools/cpg_tempo.py [--model FILE.pt] [--robot FILE.toml] [--commands 1000] [--seed 0]
 

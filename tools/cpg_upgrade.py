@@ -1,29 +1,29 @@
-"""Rewrite a version 3 hexbot CPG file as version 4 from its own trained parameters, and compare the two.
+"""Rewrite a version 4 hexbot CPG file as version 5: its network and readout as they are, and the
+readout's terms in the swings' lift deficit fitted as phase (d) fits them; then compare the two.
 
-A version 3 file's step feeds its drive and gate to the units' tonic inputs through learned gains
-K; version 4 has no such pathway (hexbot.gaits.cpg_command). A file whose gains are all zero (as
-phase (d) leaves them when it keeps the least-squares readout, as for the model hexbot shipped
-in version 3) runs the same network in both: this script reads the file's buffers (the units' a
-= dt/Tr, b = dt/Ta, beta, inhibition and tonic inputs c_min + c_span sigmoid(c_hat); the readout
-polynomial; the standing pose; the drive's rate) and its metadata, builds the version 4 step and
-policy from them, and writes it with the training report the file had (its figures measured on
-the version 3 step, as its "upgraded" entry says), the output digest taken again here
-(hexbot.training.export.output_digest) as the training process takes it. A file with a nonzero gain
-is refused: only its own step walks it, and it loads as it is.
+Beyond the stride limit the IK gait steps faster and lifts its swings 1/k as high at k times its
+cadence (hexbot.gaits.ik); a version 5 file follows it there through terms of its readout in the
+lift deficit (hexbot.gaits.cpg_command), which a version 4 file lacks, so it steps at its own
+cadence only. This script reads the file's buffers (the units' a = dt/Tr, b = dt/Ta, beta,
+inhibition and tonic inputs c; the readout polynomial; the standing pose), rebuilds them in a
+command pathway (hexbot.training.steering's CommandPathway.of_step, which checks they come through
+bit for bit), records the IK gait's lifts on the default robot as `hexbot record-ik --grid` does
+(hexbot.training.ik_grid's lift_commands, with the file's joint range and command scale), fits
+the lift terms on the trained ones at the phase shift of the file's training report
+(hexbot.training.steering's fit_lifts), judges the held-out ones (judge_lifts), and writes the
+version 5 policy with the file's training report, the lift fit and judgement added to its phase
+(d) (marked "upgraded": the rest was measured on the file as it was) and the output digest taken
+again here as the training process takes it.
 
-Then both files, loaded with torch.jit.load, are run side by side from initial_state() in 50 Hz
-ticks, through the warm-up under the walking command the digest is taken under (command_scale's
-vx), then under the stop, the default command and --commands random commands within the limits
-(tools/cpg_commands.py's draw), each held for --seconds: the largest joint difference over each.
-The two differ where version 4 rounds differently (its Euler step and its readout are matrix
-products), where it rounds the command to its grid of 1/R (a drive up to half of 1/R off), and
-where version 3's drive and gate, added up in floats, reach their ends a step or two later (after
-a stop from the fastest forward walk, its drive is zero 236 Euler steps on and its gate 471;
-version 4's 235 and 469).
+Then both files are run side by side from initial_state() in 50 Hz ticks (hexbot.gaits.cpg_model's
+contract), through the warm-up under the walking command the digest is taken under, then under
+the stop, the default command and --commands random commands within the limits, each held for
+--seconds: the largest joint difference over each, which the terms in the lift deficit leave at
+zero (they are zero at the own lift).
 
     python tools/cpg_upgrade.py OLD.pt NEW.pt [--commands 20] [--seconds 2] [--seed 0]
 
-Run by hand, not a test.
+Run by hand, not a test. About two minutes, most of it recording the lifts.
 """
 
 from __future__ import annotations
@@ -31,59 +31,65 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from hexbot.gaits.cpg import CPGConfig, CPGParams
-from hexbot.gaits.cpg_command import SteerableStep
 from hexbot.gaits.cpg_model import CpgPolicy, command_limits, export_cpg
-from hexbot.gaits.ik import IkParams
+from hexbot.gaits.ik import IkGait, IkParams
 from hexbot.robot import load_robot
+from hexbot.training.evaluation import scripted
 from hexbot.training.export import DIGEST_STEPS, digest_command, output_digest
+from hexbot.training.ik_grid import GridSpec, Lifts, grid_commands, lift_commands, record_at
+from hexbot.training.settings import SteeringConfig
+from hexbot.training.steering import CommandPathway, fit_lifts, judge_lifts
 
 from cpg_commands import draw_commands  # tools/ is the script's directory, first on sys.path
 
 TICK_STEPS = 10  # Euler steps of a 50 Hz tick of the 0.94 s gait
 
 
-def upgraded(old) -> CpgPolicy:
-    """The version 4 policy of a loaded version 3 file whose tonic gains are zero."""
-    if int(old.version) != 3:
-        raise ValueError(f"a version {int(old.version)} file, not version 3")
-    step = old.step
-    if bool(step.tonic_gain.any()):
-        raise ValueError("its tonic gains are not zero: only its own version 3 step walks it")
-    n, dt = int(step.n_units), float(step.dt)
-    inhibition = step.inhibition
-    params = CPGParams(ta=(dt / step.b)[None], tr=(dt / step.a)[None], w_fe=inhibition[0, n].reshape(1, 1),
-                       beta=step.beta[None], w=inhibition[:n, :n][None],
-                       c=(step.c_min + step.c_span * torch.sigmoid(step.c_hat)).reshape(1, 2, n),
-                       w_out=step.w_out[None], b_out=step.b_out[None])
-    config = CPGConfig(parametrization="raw", dt=dt, c_min=float(step.c_min),
-                       c_max=float(step.c_min + step.c_span))
-    new_step = SteerableStep(params, config, step.w_out, step.b_out, step.powers, step.stand,
-                             round(1.0 / float(step.rate)), takes_command=bool(step.takes_command))
-    for name in ("a", "b", "beta", "inhibition", "c_min", "c_span"):
-        if not torch.equal(getattr(new_step, name), getattr(step, name)):
-            raise ValueError(f"its {name} did not come through bit for bit")
+def recorded_lifts(old, spec: GridSpec = GridSpec()) -> Lifts:
+    """The IK gait's lifts on the default robot (ik_grid's lift_commands), normalized with the file's range."""
+    robot, params = load_robot(), IkParams()
+    gait = IkGait(robot, params)
+    lifted = lift_commands(gait, *grid_commands(gait, spec), spec)
     lower = old.lower[0].double().numpy()  # float32 values, whose sum and difference float64 keeps exact
+    upper = lower + old.span[0].double().numpy()
+    signals = [record_at(robot, [command], lower, upper, replace(params, step_height=share * params.step_height))[0]
+               for command, share, _ in lifted]
+    return Lifts(commands=np.array([[c.vx, c.vy, c.wz] for c, _, _ in lifted]),
+                 shares=np.array([share for _, share, _ in lifted]),
+                 held_out=np.array([held for _, _, held in lifted]), signals=np.stack(signals))
+
+
+def upgraded(old, config: SteeringConfig = SteeringConfig()) -> CpgPolicy:
+    """The version 5 policy of a loaded version 4 file (module docstring), its report amended."""
+    if int(old.version) != 4:
+        raise ValueError(f"a version {int(old.version)} file, not version 4")
     limits = command_limits(old)
-    command = {} if limits is None else {"command_scale": tuple(float(x) for x in old.command_scale[0]),
-                                         "command_limits": limits}
-    return CpgPolicy(new_step, list(old.joint_names), lower, lower + old.span[0].double().numpy(),
-                     period=float(old.period), warmup_steps=int(old.warmup_steps),
-                     training_report=json.loads(old.training_report), **command)
-
-
-def write(old_path: Path, new_path: Path) -> None:
-    old = torch.jit.load(str(old_path), map_location="cpu")
-    policy = upgraded(old)
+    if limits is None:
+        raise ValueError("it takes no command: there is no stride limit to step faster beyond")
     report = json.loads(old.training_report)
+    (phase,) = [p for p in report["phases"] if p["name"] == "command"]
+    pathway = CommandPathway.of_step(old.step, config.lift_degree)
+    lifts = recorded_lifts(old)
+    scale = old.command_scale[0].double().numpy()
+    phase["notes"].update(fit_lifts(pathway, lifts, scale, int(phase["notes"]["shift_steps"]), config))
+    step = pathway.freeze()
+    phase["evaluation"]["lifts"] = judge_lifts(scripted(step), lifts, scale, config)
+    report["upgraded"] = {"from_version": 4, "to_version": 5, "figures_measured_on_version": 4,
+                          "measured_on_version_5": "the command phase's lift fit and its evaluation's lifts",
+                          "before": report.get("upgraded")}
+    lower = old.lower[0].double().numpy()
+    policy = CpgPolicy(step, list(old.joint_names), lower, lower + old.span[0].double().numpy(),
+                       period=float(old.period), warmup_steps=int(old.warmup_steps), training_report=report,
+                       command_scale=tuple(float(x) for x in old.command_scale[0]), command_limits=limits)
     report["output_digest"] = {"steps": DIGEST_STEPS, "sha256": output_digest(policy, DIGEST_STEPS)}
-    report["upgraded"] = {"from_version": 3, "to_version": 4, "figures_measured_on_version": 3}
     policy.training_report = json.dumps(report)
-    export_cpg(policy, new_path)
+    return policy
 
 
 @torch.no_grad()
@@ -103,20 +109,28 @@ def differences(old, new, schedule: list[tuple[torch.Tensor, int]]) -> list[floa
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("old", type=Path, help="a version 3 hexbot CPG file")
-    parser.add_argument("new", type=Path, help="where to write it as version 4")
+    parser.add_argument("old", type=Path, help="a version 4 hexbot CPG file")
+    parser.add_argument("new", type=Path, help="where to write it as version 5")
     parser.add_argument("--commands", type=int, default=20, help="random commands within the limits")
     parser.add_argument("--seconds", type=float, default=2.0, help="how long each command is held")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    old = torch.jit.load(str(args.old), map_location="cpu")
     try:
-        write(args.old, args.new)
+        policy = upgraded(old)
     except ValueError as e:
         print(f"{args.old}: not upgraded: {e}", file=sys.stderr)
         return 1
-    old, new = (torch.jit.load(str(path), map_location="cpu") for path in (args.old, args.new))
-    stored = json.loads(new.training_report)["output_digest"]
+    export_cpg(policy, args.new)
+    new = torch.jit.load(str(args.new), map_location="cpu")
+    report = json.loads(new.training_report)
+    (phase,) = [p for p in report["phases"] if p["name"] == "command"]
+    worst = phase["evaluation"]["lifts"]["worst"]
+    print(f"lifts: fitted on {phase['notes']['lifts_trained']} (rmse {phase['notes']['lift_fit_rmse']:.4f}), "
+          f"{phase['notes']['lifts_held_out']} held out: free-run rmse up to {worst['rmse']:.4f}, "
+          f"frequency error up to {worst['frequency_error']:.2e}")
+    stored = report["output_digest"]
     reloaded = output_digest(new, DIGEST_STEPS)
     print(f"{args.new}: version {new.version}, output digest {stored['sha256'][:16]}... "
           f"({'reproduced' if reloaded == stored['sha256'] else 'NOT reproduced'} by the file as loaded)")
@@ -124,17 +138,14 @@ def main() -> int:
     warmup_ticks = round(int(old.warmup_steps) / TICK_STEPS)
     ticks_each = round(args.seconds * 50)
     limits = command_limits(old)
-    held = []
-    if limits is not None:
-        default = limits.clip(IkParams().default_command(load_robot()))[0]
-        held = [torch.zeros(1, 3), torch.tensor([[default.vx, default.vy, default.wz]])]
-        held += [torch.tensor(c[None], dtype=torch.float32) for c in draw_commands(limits, args.commands, args.seed)]
+    default = limits.clip(IkParams().default_command(load_robot()))[0]
+    held = [torch.zeros(1, 3), torch.tensor([[default.vx, default.vy, default.wz]])]
+    held += [torch.tensor(c[None], dtype=torch.float32) for c in draw_commands(limits, args.commands, args.seed)]
     worst = differences(old, new, [(walk, warmup_ticks)] + [(command, ticks_each) for command in held])
-    print(f"largest joint difference, version 3 against version 4, run side by side in 50 Hz ticks: "
+    print(f"largest joint difference, version 4 against version 5, run side by side in 50 Hz ticks: "
           f"{worst[0]:.2e} rad over the warm-up ({warmup_ticks} ticks under {walk.tolist()[0]})")
-    if held:
-        print(f"  then {ticks_each} ticks each: the stop {worst[1]:.2e} rad, the default {worst[2]:.2e} rad, "
-              f"{len(held) - 2} random commands {max(worst[3:], default=0.0):.2e} rad at worst")
+    print(f"  then {ticks_each} ticks each: the stop {worst[1]:.2e} rad, the default {worst[2]:.2e} rad, "
+          f"{len(held) - 2} random commands {max(worst[3:], default=0.0):.2e} rad at worst")
     return 0 if reloaded == stored["sha256"] else 1
 
 

@@ -19,7 +19,7 @@ def register(commands) -> None:
     record.add_argument("--out", type=Path, required=True, help="dataset file to write (.npz)")
     record.add_argument("--grid", action="store_true",
                         help="record the gait at a grid of commands and the transitions between them instead, "
-                        "the steerable CPG's training set for 'hexbot train --grid' (about 2 minutes)")
+                        "the steerable CPG's training set for 'hexbot train --grid' (about 3 minutes)")
     add_robot(record)
     record.set_defaults(handler=cmd_record_ik)
 
@@ -51,9 +51,11 @@ def cmd_record_ik(args) -> int:
 
         grid = record_grid(robot)
         grid.save(args.out)
+        lifts = grid.lifts.held_out
         print(f"{args.out}: {int(grid.trained.sum())} commands to train on, {int(grid.held_out.sum())} held out, "
               f"{grid.signals.shape[1]} samples each, and a walk through them of {len(grid.transition_signals)} "
-              f"samples; {grid.limits.line()}")
+              f"samples; {int((~lifts).sum())} lower swings on the stride limit to train on, {int(lifts.sum())} held "
+              f"out; {grid.limits.line()}")
         return EXIT_OK
     dataset = record_ik(robot)
     dataset.save(args.out)

@@ -1,7 +1,7 @@
 """The adaptive IK gait: the IK gait of hexbot.gaits.ik, with feet that feel for the ground.
 
 It steps as the IK gait does (every pattern, steered by the same commands, the same stances and
-timing) and reads the femurs of the legs it listens to every tick (a FeelingGait: its swinging
+timing, up to the stride limit: it keeps its own cadence) and reads the femurs of the legs it listens to every tick (a FeelingGait: its swinging
 legs and those reaching for the ground, hexbot.contact), which changes four things:
 
 - the swing: the IK gait's triangle, from where the foot lifted to `step_height` above the higher
@@ -94,6 +94,9 @@ class AdaptiveIkGait(IkGait):
         self.sense = ContactSense(robot, unloaded)
         self._band = _vertical_band(robot, params)
         super().__init__(robot, params)
+        # It steps at its own cadence: beyond the stride limit the IK gait lowers its swings as it
+        # steps faster (hexbot.gaits.ik), and feeling for the ground wants the whole swing and its time.
+        self.limits = self.limits.one_cadence()
         # The footholds' plane is fitted at the neutral points, fixed: its least squares is one product.
         self._plane_fit = np.linalg.pinv(np.column_stack([np.ones(len(self.neutral)), self.neutral[:, :2]]))
 

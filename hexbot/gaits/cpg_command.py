@@ -11,11 +11,15 @@ rate.
 The units never see the command: their parameters, their coupling and their tonic inputs are
 those the body learned, the same under every command, so the rhythm is the same under every
 command and the normalization layer's proof (hexbot.gaits.cpg) that the network has no stable
-fixed point holds whatever the robot is told (the IK gait's cadence does not change with the
-command either). The command enters through what is read from the units: a polynomial in the
-drive,
-    y_walk = sum_p phi_p(d) (W_p u + b_p),   phi_p(d) = d_x^i d_y^j d_w^k  (i + j + k <= degree)
-blended by the gate with the standing pose: y = stand + gamma (y_walk - stand). A stop command
+fixed point holds whatever the robot is told. The command enters through what is read from the
+units: a polynomial in the drive and the swings' lift deficit lambda,
+    y_walk = sum_p phi_p(d, lambda) (W_p u + b_p),
+    phi_p(d, lambda) = d_x^i d_y^j d_w^k lambda^m   (i + j + k <= degree, m <= lift_degree)
+blended by the gate with the standing pose: y = stand + gamma (y_walk - stand). lambda is one
+less the command's fourth value, the lift share (1 when it has three): at k times its cadence
+the IK gait lifts its swings 1/k as high (hexbot.gaits.ik), so a gait stepping the network k
+times as fast gives it 1/k, lambda = 1 - 1/k, and the terms in lambda (m >= 1) lower its swings
+as the IK gait's; at the own cadence lambda is 0 and they are 0 exactly. A stop command
 thus settles the readout to the IK gait's standing pose, exactly, while the units keep running on
 their cycle: the next walking command finds the rhythm where it left it, with no restart.
 
@@ -38,12 +42,15 @@ from torch import Tensor, nn
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, CPGConfig, CPGNetwork, CPGParams, initial_state
 
 COMMAND_AXES = ("vx", "vy", "wz")
+"""The twist's axes, in the order of a command's first three values; a fourth, if given, is the
+swings' lift as a share of the trained one (1, the default: at the own cadence)."""
 
 
-def exponents(degree: int) -> Tensor:
-    """The monomials of the readout's polynomial, (P, 3) float: every (i, j, k) with i + j + k <= degree."""
+def exponents(degree: int, lift_degree: int = 0) -> Tensor:
+    """The monomials of the readout's polynomial, (P, 4) float, over (d_x, d_y, d_w, lambda): every
+    (i, j, k) with i + j + k <= degree, then each of them times lambda, ... lambda ** lift_degree."""
     rows = [e for total in range(degree + 1) for e in _of_total(total)]
-    return torch.tensor(rows, dtype=torch.float32)
+    return torch.tensor([row + (power,) for power in range(lift_degree + 1) for row in rows], dtype=torch.float32)
 
 
 def _of_total(total: int) -> list[tuple[int, int, int]]:
@@ -51,7 +58,8 @@ def _of_total(total: int) -> list[tuple[int, int, int]]:
 
 
 def features(drive: Tensor, powers: Tensor) -> Tensor:
-    """phi(d) (B, P) for drives (B, 3): the product of each axis to its power (0 ** 0 = 1)."""
+    """phi(d, lambda) (B, P) for drives and lift deficits (B, 4): the product of each to its power
+    (0 ** 0 = 1)."""
     return torch.prod(drive.unsqueeze(1) ** powers, dim=2)
 
 
@@ -103,9 +111,10 @@ def gated_readout(w_out: Tensor, b_out: Tensor, stand: Tensor) -> Tensor:
 class SteerableStep(nn.Module):
     """A frozen steerable CPG: forward(state, command, steps) -> (state, y), batched.
 
-    state (B, 4N + 4): [u_e, u_f, v_e, v_f (N each), drive (3), gate]; command (B, 3), the twist
-    already normalized (each axis in [-1, 1]; clamped there, then rounded to a multiple of 1/R);
-    y (B, n_out) in the [0, 1] units of training. A call runs `steps` Euler steps of the units
+    state (B, 4N + 4): [u_e, u_f, v_e, v_f (N each), drive (3), gate]; command (B, 3) or (B, 4),
+    the twist already normalized (each axis in [-1, 1]; clamped there, then rounded to a multiple
+    of 1/R), then the lift share (clamped to [0, 1]; 1 if not given); y (B, n_out) in the [0, 1]
+    units of training. A call runs `steps` Euler steps of the units
     (one matrix product each, `euler_map`), moves the drive and the gate as far as those steps
     take them (`_follow`), and reads the output once, at the end (`gated_readout`).
 
@@ -126,6 +135,7 @@ class SteerableStep(nn.Module):
         self.n_units = n
         self.n_out = int(w_out.shape[-1])
         self.n_features = int(powers.shape[0])
+        self.lift_degree = int(powers[:, 3].max())  # 0: the swings' lift is not a part of it
         self.dt = float(config.dt)
         self.stance_steps = int(stance_steps)
         self.takes_command = bool(takes_command)
@@ -147,7 +157,7 @@ class SteerableStep(nn.Module):
         self.register_buffer("euler", euler_map(self.a, self.b, self.beta, self.inhibition, self.c))
         self.register_buffer("readout", gated_readout(self.w_out, self.b_out, self.stand))
         self.register_buffer("gated_powers", torch.cat([torch.cat([self.powers, torch.ones(len(self.powers), 1)], 1),
-                                                        torch.zeros(1, 4)]))  # (P + 1, 4): of (d, gamma)
+                                                        torch.zeros(1, 5)]))  # (P + 1, 5): of (d, lambda, gamma)
         self.register_buffer("one", torch.ones(1, 1))
         self.register_buffer("r", torch.tensor([float(self.stance_steps)]))  # R as a tensor: cheaper in a product
         drive_and_gate = torch.tensor([[0.0, 0.0, 0.0, 0.0 if takes_command else 1.0]])
@@ -168,8 +178,12 @@ class SteerableStep(nn.Module):
         for _ in range(steps):
             x = torch.mm(torch.cat([torch.relu(x), x, one], 1), self.euler)
         if self.takes_command:
-            held = self._follow(held, command, steps)
-        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), held)
+            held = self._follow(held, command[:, :3], steps)
+        if command.shape[1] > 3:
+            deficit = 1.0 - command[:, 3:4].clamp(0.0, 1.0)
+        else:
+            deficit = torch.zeros_like(held[:, :1])
+        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held[:, :3], deficit, held[:, 3:]], 1))
 
     def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
         """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.
@@ -189,11 +203,11 @@ class SteerableStep(nn.Module):
         gate = ((gate + walked).clamp(max=r) + walked - s).clamp(min=0.0)
         return torch.cat([drive, gate], 1) / self.r
 
-    def _read(self, x_one: Tensor, held: Tensor) -> Tensor:
-        """y (B, n_out) of the units' state with a 1 appended, at the drive and the gate: every
-        term of `gated_readout` at once, weighed by its monomial of (d, gamma)."""
+    def _read(self, x_one: Tensor, variables: Tensor) -> Tensor:
+        """y (B, n_out) of the units' state with a 1 appended, at the drive, the lift deficit and
+        the gate (B, 5): every term of `gated_readout` at once, weighed by its monomial of them."""
         terms = torch.mm(x_one, self.readout).view(-1, self.n_features + 1, self.n_out)
-        monomials = torch.prod(held.reshape(-1, 1, 1, 4) ** self.gated_powers, dim=3)  # (B, 1, P + 1)
+        monomials = torch.prod(variables.reshape(-1, 1, 1, 5) ** self.gated_powers, dim=3)  # (B, 1, P + 1)
         return torch.bmm(monomials, terms).squeeze(1)
 
     @torch.jit.export

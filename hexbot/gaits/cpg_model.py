@@ -1,6 +1,6 @@
 """The exported CPG: a TorchScript file with a documented step contract, and the gait that runs it.
 
-The step contract of a hexbot CPG file (format "hexbot-cpg", version 4), loadable with
+The step contract of a hexbot CPG file (format "hexbot-cpg", version 5), loadable with
 `torch.jit.load` alone:
 
     initial_state() -> state            the restart state, (1, 4N + 4) float32: the units
@@ -8,9 +8,11 @@ The step contract of a hexbot CPG file (format "hexbot-cpg", version 4), loadabl
                                         the gate (1) the command moves (hexbot.gaits.cpg_command),
                                         each a multiple of 1/R (R = step.stance_steps)
     forward(state, command, steps=1)    `steps` Euler steps of the network under `command`, (1, 3)
-        -> (state, angles)              float32: vx, vy, wz in m/s, m/s, rad/s (a 50 Hz tick of
-                                        the 0.94 s gait is 10 steps; any number of steps is one
-                                        call): the state after the last step, and its 18 joint
+        -> (state, angles)              float32: vx, vy, wz in m/s, m/s, rad/s, or (1, 4): then
+                                        the swings' lift as a share of the trained one (1: as
+                                        at the own cadence, what (1, 3) means); a 50 Hz tick of
+                                        the 0.94 s gait is 10 steps, any number of steps is one
+                                        call: the state after the last step, and its 18 joint
                                         angles in radians, canonical joint order, (1, 18). Ten
                                         calls of one step and one call of ten give bit-identical
                                         results.
@@ -18,7 +20,7 @@ The step contract of a hexbot CPG file (format "hexbot-cpg", version 4), loadabl
 The command reaches the readout and the gate, not the units: their rhythm is the same under every
 command. Its metadata, attributes of the module:
 
-    format, version      "hexbot-cpg", 4
+    format, version      "hexbot-cpg", 5
     joint_names          the canonical joint order the angles follow
     dt                   the Euler step in model time units
     steps_per_second     Euler steps per second of wall time (the real-time scaling: the model's
@@ -32,11 +34,15 @@ command. Its metadata, attributes of the module:
     command_limits       the walking limits the model was trained within, as JSON
                          (hexbot.command.CommandLimits.to_json); "" for a model that takes no
                          command (it walks the one gait it learned whatever it is given)
+    lifts                whether the lift share moves its swings (its readout has terms in it):
+                         only such a model steps faster than its own cadence (CpgGait)
     training_report      a JSON string: how the model was trained and how well it fits
 
-Older files still load, each running the step it was saved with. Version 3 files have the same
-contract, with a drive that lands on the command unrounded and a tonic pathway (tonic inputs that
-follow the drive and the gate through learned gains); version 2 files (forward(state, steps), no
+Older files still load, each running the step it was saved with, and step at their own cadence
+only (they take a command of 3 values, and lift their swings as at it). Version 4 files are
+version 5's without the lift share; version 3 files have the same contract, with a drive that
+lands on the command unrounded and a tonic pathway (tonic inputs that follow the drive and the
+gate through learned gains); version 2 files (forward(state, steps), no
 command: the models before steering) walk the gait they learned, and take no command
 (`CpgGait.limits` is None).
 
@@ -62,10 +68,11 @@ from hexbot.gaits.ik import toward
 from hexbot.robot import Robot
 
 FORMAT = "hexbot-cpg"
-FORMAT_VERSION = 4
-"""Version 4: the command reaches the readout and the gate only, the drive on a grid of 1/R (version
-3 also fed it to the tonic inputs; version 2 ran the one gait learned; version 1 one step a call)."""
-READABLE_VERSIONS = (2, 3, 4)
+FORMAT_VERSION = 5
+"""Version 5: the command's lift share lowers the swings (version 4 had none, and the drive on a
+grid of 1/R that version 5 keeps; version 3 also fed the command to the tonic inputs; version 2
+ran the one gait learned; version 1 one step a call)."""
+READABLE_VERSIONS = (2, 3, 4, 5)
 DEFAULT_MODEL = Path(__file__).with_name("cpg_default.pt")
 SAME_STANCES = 0.02
 """How far a robot's stride limits may be from a model's, direction by direction, beyond a common
@@ -87,6 +94,7 @@ class CpgPolicy(nn.Module):
     warmup_steps: int
     command_axes: List[str]
     command_limits: str
+    lifts: bool
     training_report: str  # not `training`: nn.Module's train/eval flag has that name
 
     def __init__(self, step: SteerableStep, joint_names: list[str], lower: np.ndarray, upper: np.ndarray,
@@ -105,6 +113,7 @@ class CpgPolicy(nn.Module):
         self.warmup_steps = int(warmup_steps)
         self.command_axes = list(COMMAND_AXES)
         self.command_limits = "" if command_limits is None else command_limits.to_json()
+        self.lifts = step.lift_degree > 0
         self.training_report = json.dumps(training_report)
         self.register_buffer("start", step.initial_state())
         self.register_buffer("lower", torch.as_tensor(lower, dtype=torch.float32).reshape(1, -1))
@@ -112,7 +121,7 @@ class CpgPolicy(nn.Module):
         self.register_buffer("command_scale", torch.as_tensor(command_scale, dtype=torch.float32).reshape(1, 3))
 
     def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
-        state, y = self.step(state, command / self.command_scale, steps)
+        state, y = self.step(state, torch.cat([command[:, :3] / self.command_scale, command[:, 3:]], 1), steps)
         return state, torch.addcmul(self.lower, y, self.span)
 
     @torch.jit.export
@@ -231,19 +240,23 @@ class CpgGait:
     file) walks the gait it learned and a run refuses a command source for it. Its default
     command is the IK gait's, clipped.
 
-    Tempo: as the IK gait does, the network steps faster beyond the stride limit. At `cadence` k
-    (the limits' cadence of the command, approached at the IK gait's rate of one own cadence per
-    stance) it runs k times its Euler steps per second, which scales its time constants Ta and Tr
-    by 1 / k in wall time: its whole motion, k times as fast. It is given the command divided by
-    k, which lies on the stride limit it was trained on, so its output is the stride limit's walk
-    at k times the time, as the IK gait's is. Nothing in the network changes with the tempo, so
-    its guarantee (no stable fixed point, hexbot.gaits.cpg) is the trained network's.
+    Tempo: as the IK gait does, a model that `lifts` steps faster beyond the stride limit. At
+    `cadence` k (the limits' cadence of the command, approached at the IK gait's rate of one own
+    cadence per stance) it runs k times its Euler steps per second, which scales its time
+    constants Ta and Tr by 1 / k in wall time: its whole motion, k times as fast. It is given the
+    command divided by k, which lies on the stride limit it was trained on, and the lift share
+    1 / k, so its output is the stride limit's walk with swings 1/k as high at k times the time,
+    as the IK gait's is. Nothing in the network's units changes with the tempo, so its guarantee
+    (no stable fixed point, hexbot.gaits.cpg) is the trained network's. A model that does not
+    lift (a file before version 5) steps at its own cadence only: faster, its swings would turn
+    the joints faster than the robot's cap.
     """
 
     def __init__(self, model, robot: Robot, default_command: Command):
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
+        self.lifts = bool(getattr(model, "lifts", False))
         self.limits, self._stride_scale = stride_limits(model, robot)
         self.default_command = default_command if self.limits is None else self.limits.clip(default_command)[0]
         self.own_period = float(model.period)
@@ -274,6 +287,8 @@ class CpgGait:
         """Joint angles (18,) in radians after `dt` more seconds under `command`."""
         self._follow(command)
         self.cadence = toward(self.cadence, self._aim, self._rate * dt)
+        if self.lifts:
+            self._command[0, 3] = 1.0 / self.cadence
         self._time += dt * self.cadence
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
         # its time exactly whatever the rate: its Euler step need not divide the tick.
@@ -295,9 +310,10 @@ class CpgGait:
 
     def _stride_command(self, command: Command, cadence: float) -> Tensor:
         """What the network is given for `command` at `cadence`: its twist at the own cadence, in
-        the model's terms."""
+        the model's terms, and for a model that lifts, the lift share (of the cadence now)."""
         k = cadence * self._stride_scale
-        return torch.tensor([[command.vx / k, command.vy / k, command.wz / k]], dtype=torch.float32)
+        twist = [command.vx / k, command.vy / k, command.wz / k]
+        return torch.tensor([twist + [1.0 / self.cadence] if self.lifts else twist], dtype=torch.float32)
 
     def _step(self, steps: int) -> None:
         with torch.no_grad():
@@ -314,7 +330,8 @@ def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
     stepping faster beyond the stride limit as its tripod does), and a twist is given to the
     model scaled by the ratio of the two stride gains: the stance the robot's tripod would make
     for it. A robot whose legs make other stances (its stride limit in some direction more than
-    SAME_STANCES off that ratio) is refused: the model would walk them wrong.
+    SAME_STANCES off that ratio) is refused: the model would walk them wrong. A model that does
+    not lift its swings less (`lifts`) follows the stride limit alone.
     None and 1 for a model that takes no command."""
     trained = command_limits(model)
     if trained is None:
@@ -322,6 +339,8 @@ def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
     from hexbot.gaits.ik import IkParams, derive_limits
 
     mine = derive_limits(robot, IkParams()).nominal()
+    if not getattr(model, "lifts", False):
+        mine = mine.one_cadence()
     ratios = np.array(_flat(mine.one_cadence().foot_speeds)) / np.array(_flat(trained.foot_speeds))
     same_feet = np.allclose(np.array(mine.feet), np.array(trained.feet), atol=1e-6)
     if not same_feet or np.ptp(ratios) > SAME_STANCES * ratios.mean():

@@ -17,7 +17,7 @@ Every tick moves each foot, in the body frame at the nominal pose:
             that twist (half a stance's travel ahead of neutral). The foot covers the remaining
             distance in the remaining swing time, so a foothold that moves with the command is
             followed without a jump; it lifts on a triangle that peaks at `step_height` at
-            mid-swing.
+            mid-swing (at k times the own cadence, step_height / k: see Cadence).
 
 The twist and the pose the feet follow approach the command at a limited rate (the twist within
 a stance from rest to the stride limit, and on at that rate beyond it; the pose at POSE_RATE), so a command that jumps from full
@@ -46,16 +46,19 @@ direction, at every body pose within the pose limits, with the swing's joint spe
 robot's cap: the stride limit, at the pattern's own cadence.
 
 Cadence: a twist beyond the stride limit is walked by stepping faster. The stride stays at the
-limit and the cycle shortens by the factor the twist needs (`CommandLimits.cadence`, the `cadence`
-here), so the legs make the stride limit's stances, only faster: the walk at k times the cadence
-is the stride limit's walk with time running k times as fast, and its joint speeds are k times
-theirs. That sets the top cadence (`cadence_table`): where the steady walk's fastest joint turns
-at SWING_SPEED_SHARE of the robot's joint speed cap (the rest, as for a swing at the own cadence,
-is for a foothold that moves with the command), at most TOP_CADENCE. The swing's joint speeds
-are much of them the lift's, which a shorter cycle speeds up as much as the stride's, so the top
-cadence is where the joints run out, not the legs' reach (docs/driving.md has the figures). Within the stride limit nothing changes: the cadence is
-the own one, and the walk is the one it was before cadence, to the bit. A command over the
-whole envelope is scaled down (hexbot.command).
+limit and the cycle shortens by the factor k the twist needs (`CommandLimits.cadence`, the
+`cadence` here, approached at the twist's own rate), and the swings lift step_height / k: the
+foot rises and falls no faster than at the own cadence. So the legs make the stride limit's
+stances, only faster: the walk at k times the cadence is the stride limit's walk with swings 1/k
+as high, with time running k times as fast. Lifted as high, the swings' joint speeds would grow
+k times too, and at the 3 cm lift they run out at 1.43 times the cadence (0.222 m/s forward);
+lowered, they grow less, so the top cadence (`cadence_table`, where the steady walk's fastest
+joint turns at SWING_SPEED_SHARE of the robot's joint speed cap, the rest, as for a swing at
+the own cadence, for a foothold that moves with the command; at most TOP_CADENCE) is 1.74 times
+the cadence, 0.270 m/s, with swings of 1.7 cm (docs/driving.md has the figures). The price is
+the lower swing at speed: on rough ground, walk within the stride limit. Within the stride
+limit nothing changes: the cadence is the own one, and the walk is the one it was before
+cadence, to the bit. A command over the whole envelope is scaled down (hexbot.command).
 """
 
 from __future__ import annotations
@@ -131,7 +134,7 @@ in a twist at the stride limit only the busiest foot makes its longest stance.""
 
 TOP_CADENCE = 2.0
 """The fastest the gait steps, times its own cadence, whatever the joint speeds allow: the tripod's
-0.94 s cycle at 0.47 s, a swing of 12 ticks at 50 Hz."""
+0.94 s cycle at 0.47 s, a swing of 12 ticks at 50 Hz, lifted half as high."""
 
 _AT_NEUTRAL = 1e-4  # m: a foot this close to its neutral point needs no step to stand
 
@@ -142,7 +145,7 @@ class IkParams:
 
     pattern: str = "tripod"  # one of PATTERNS
     step_length: float | None = None  # how far a foot travels in one stance at the default command; None: the pattern's
-    step_height: float = 0.03  # peak lift of a swinging foot above the ground
+    step_height: float = 0.03  # peak lift of a swinging foot above the ground (at the own cadence; 1/k of it at k times it)
     period: float | None = None  # one full cycle of a leg; None: the pattern's (the tripod's 0.94 s)
     stance_height: float = 0.10  # height of the body origin above the feet at the nominal pose
     foot_reach: float = 0.13  # horizontal distance of a neutral foot from its coxa mount
@@ -219,7 +222,7 @@ class IkGait:
         self._given = command
         command, _ = self.limits.clip(command)
         self._target = self._now = command
-        self.cadence = self.limits.cadence(command)
+        self.cadence = self._aim = self.limits.cadence(command)
         self._cycle = 0.0  # where in the cycle the legs are, [0, 1)
         self._feet = self.neutral.copy()  # foot targets at the nominal body pose
         self._air = np.zeros(len(self.neutral), dtype=bool)
@@ -235,7 +238,7 @@ class IkGait:
                     lift_off = self._ground(self.neutral[i, :2], self.stance_time / 2)
                     self._feet[i, :2] = lift_off + s * (self._foothold(i) - lift_off)
                     self._air[i], self._lift[i] = True, self.params.step_height
-                    self._feet[i, 2] = self._ground_z(i) + self._lift[i] * _triangle(s)
+                    self._feet[i, 2] = self._ground_z(i) + self._lift[i] * _triangle(s) / self.cadence
         return self._angles()
 
     def step(self, dt: float, command: Command) -> np.ndarray:
@@ -244,7 +247,11 @@ class IkGait:
             self._given, (self._target, _) = command, self.limits.clip(command)
         following = self._approach(self._now, self._target, dt)
         if following != self._now:  # the cadence is the twist's (and pose's): worked out when they move
-            self._now, self.cadence = following, self.limits.cadence(following)
+            self._now, self._aim = following, self.limits.cadence(following)
+        # At the twist's own rate (_approach), which a twist alone never outruns; a pose change
+        # moves the stride limit and can (near the tilt limit, a tenth of a cadence a tick), and
+        # the swings' lift follows the cadence.
+        self.cadence = toward(self.cadence, self._aim, dt / (self.duty * self.own_period))
         if self._standing:
             if not (self._now.walking or self._target.walking):
                 return self._angles()  # standing still; only the pose may move
@@ -345,7 +352,8 @@ class IkGait:
             return
         xy += (target - xy) * ((s1 - s0) / (1.0 - s0))
         lifted = (s1 - self._lift_from[i]) / (1.0 - self._lift_from[i])
-        self._feet[i, 2] = self._ground_z(i) + self._lift[i] * _triangle(lifted)
+        # Stepping k times faster, a swing lifts 1/k as high (module docstring, Cadence).
+        self._feet[i, 2] = self._ground_z(i) + self._lift[i] * _triangle(lifted) / self.cadence
 
     def _with_ground(self, i: int, seconds: float) -> None:
         if seconds > 0.0:
@@ -516,38 +524,49 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
 def cadence_table(robot: Robot, params: IkParams, neutral: np.ndarray, strides: tuple) -> tuple:
     """Per leg and direction (as `strides`, the stride limit at the nominal pose), how many times
     its own cadence the gait may step a stance of the stride limit: the cadence at which the
-    fastest joint of the steady walk there, swing or stance, turns at the robot's joint speed
-    cap, at most TOP_CADENCE.
+    fastest joint of the steady walk there, swing or stance, turns at SWING_SPEED_SHARE of the
+    robot's joint speed cap, at most TOP_CADENCE.
 
-    At k times its cadence the gait walks k times the speed with the same stances (IkGait): its
-    joint paths are those of the stride limit, k times faster, so its joint speeds are k times
-    theirs. The steady walk's stance runs on the ground from the foothold, half a stance ahead
-    of the neutral point, to half a stance behind; its swing back over the same line, lifted on
-    the triangle, both at an even pace."""
+    At k times its cadence the gait walks k times the speed with the same stances (IkGait), its
+    swings lifted 1/k as high: its stances' joint paths are those of the stride limit, k times
+    faster; its swings' are those of a lower swing, k times faster. The steady walk's stance runs
+    on the ground from the foothold, half a stance ahead of the neutral point, to half a stance
+    behind; its swing back over the same line, lifted on the triangle, both at an even pace."""
     pattern = PATTERNS[params.pattern]
     directions = np.linspace(0.0, math.tau, DIRECTIONS, endpoint=False)
     along = np.stack([np.cos(directions), np.sin(directions)], axis=1)  # (k, 2)
     progress = np.linspace(0.0, 1.0, 65)
+    triangle = np.array([_triangle(s) for s in progress])
     stance_time, swing_time = pattern.duty * params.period, (1.0 - pattern.duty) * params.period
+    cap = SWING_SPEED_SHARE * robot.max_joint_speed
     table = []
     for i, leg in enumerate(robot.legs):
+
+        def fastest(path: np.ndarray, seconds: float) -> np.ndarray:
+            """Per direction, rad/s of the fastest joint along the path (k, p, 3) at an even pace."""
+            angles = leg_ik_many(robot.geometry, leg, path.reshape(-1, 3)).reshape(len(directions), len(progress), 3)
+            return np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) * (len(progress) - 1) / seconds
+
         shares = []
         for share in STRIDE_SHARES:
             stance = share * np.asarray(strides[i]) * stance_time * robot.stride_gain  # m, per direction
             ahead = neutral[i, :2] + 0.5 * stance[:, None] * along  # (k, 2): the foothold
             line = ahead[:, None, :] - progress[None, :, None] * stance[:, None, None] * along[:, None, :]  # (k, p, 2)
             ground = np.concatenate([line, np.full(line.shape[:2] + (1,), neutral[i, 2])], axis=2)
-            swing = ground[:, ::-1].copy()
-            swing[..., 2] += params.step_height * np.array([_triangle(s) for s in progress])
-            fastest = []
-            for path, seconds in ((ground, stance_time), (swing, swing_time)):
-                angles = leg_ik_many(robot.geometry, leg, path.reshape(-1, 3)).reshape(len(directions), len(progress), 3)
-                fastest.append(np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) * (len(progress) - 1) / seconds)
-            top = SWING_SPEED_SHARE * robot.max_joint_speed / np.maximum(*fastest)
-            shares.append(tuple(float(k) for k in np.clip(top, 1.0, TOP_CADENCE)))
+            with np.errstate(divide="ignore"):  # a stance of no length turns no joint
+                top = cap / fastest(ground, stance_time)
+            # The swing's joint speeds grow with k, if less than k times (its lift shrinks): the
+            # fastest k it allows, to 1e-5 by bisection.
+            fits, fails = np.ones(len(directions)), np.full(len(directions), TOP_CADENCE + 1e-6)
+            for _ in range(17):
+                k = 0.5 * (fits + fails)
+                swing = ground[:, ::-1].copy()
+                swing[..., 2] += (params.step_height / k)[:, None] * triangle
+                ok = k * fastest(swing, swing_time) <= cap
+                fits, fails = np.where(ok, k, fits), np.where(ok, fails, k)
+            shares.append(tuple(float(k) for k in np.clip(np.minimum(top, fits), 1.0, TOP_CADENCE)))
         table.append(tuple(shares))
     return tuple(table)
-
 
 
 def _in_body(feet: np.ndarray, pose: Command) -> np.ndarray:

@@ -176,8 +176,8 @@ def scripted(code):
 
 
 def policy_step(model, command: Tensor) -> tuple[StepFunction, Tensor]:
-    """A loaded CPG file (radians out) under a constant command (1, 3) (vx, vy, wz) as a [0, 1]
-    step function, and its initial state."""
+    """A loaded CPG file (radians out) under a constant command (1, 3) (vx, vy, wz), or (1, 4) with
+    the lift share, as a [0, 1] step function, and its initial state."""
     lower, span = model.lower.double(), model.span.double()
 
     def step(state: Tensor) -> tuple[Tensor, Tensor]:

@@ -12,6 +12,12 @@ that axis (`CommandLimits.max_speed`, `max_sideways`, `max_turn` at the nominal 
               it lands within 0.05 of a trained point (a corner and a point on its
               diagonal can clip to the same command); never trained on, only judged
     stop      the standing pose (STAND): the IK gait does not move, so it is one pose
+    lifts     every trained command on the stride limit (where the gait steps faster for a
+              faster twist, its swings lifted 1/k as high at k times its cadence) walked with
+              its swings lifted `lift_shares` of their height, at the own cadence: the stride
+              limit's walk as the gait steps it at cadence 1 / share, slowed to the own
+              cadence; held out, every held-out command scaled onto the stride limit (once for
+              each direction), at `held_out_lift_share`, a lift never trained
 
 Each command is recorded the way `hexbot record-ik` records the default one (hexbot.gaits.
 ik_dataset): 5 cycles at 470 points a cycle, after the safety filter, smoothed with the same
@@ -30,7 +36,7 @@ from __future__ import annotations
 
 import itertools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +53,9 @@ class GridSpec:
     """Where the grid's commands lie, in normalized twist (module docstring), and the walk.
 
     held_out_gap: the normalized distance within which a held-out command counts as a trained one
-    (and is dropped); transition_cycles: how long the walk holds each command; seed: its order.
+    (and is dropped); transition_cycles: how long the walk holds each command; seed: its order;
+    lift_shares, held_out_lift_share: the swings' lifts recorded on the stride limit, as shares
+    of the gait's step_height (0.5: as at the gait's top cadence, twice its own; none: no lifts).
     """
 
     trained_levels: tuple[float, ...] = (-1.0, -0.5, 0.0, 0.5, 1.0)
@@ -55,6 +63,20 @@ class GridSpec:
     held_out_gap: float = 0.05
     transition_cycles: int = 2
     seed: int = 0
+    lift_shares: tuple[float, ...] = (0.75, 0.5)
+    held_out_lift_share: float = 0.6
+
+
+@dataclass(frozen=True)
+class Lifts:
+    """The IK gait on the stride limit with lower swings: commands (L, 3), as a grid's; shares (L,)
+    of the step height the swings lift; held_out (L,) bool; signals (L, samples, 18), normalized
+    and timed as the grid's."""
+
+    commands: np.ndarray
+    shares: np.ndarray
+    held_out: np.ndarray
+    signals: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -85,6 +107,7 @@ class CommandGrid:
     recording: Recording
     limits: CommandLimits
     spec: GridSpec = GridSpec()
+    lifts: Lifts | None = None  # None: a grid recorded before lifts were (its model steps at its own cadence)
 
     @property
     def trained(self) -> np.ndarray:
@@ -98,11 +121,12 @@ class CommandGrid:
     def save(self, path: str | Path) -> None:
         meta = {"gait": _fields(self.gait), "recording": _fields(self.recording), "kind": "hexbot-ik-grid",
                 "limits": self.limits.to_json(), "spec": _fields(self.spec)}
+        lifts = {} if self.lifts is None else {f"lift_{name}": getattr(self.lifts, name) for name in _LIFT_ARRAYS}
         np.savez(path, commands=self.commands, held_out=self.held_out, signals=self.signals, stand=self.stand,
                  scale=self.scale, transition_signals=self.transition_signals,
                  transition_commands=self.transition_commands, joint_names=np.array(self.joint_names),
                  lower=self.lower, upper=self.upper, sample_dt=self.sample_dt, period=self.period,
-                 meta=json.dumps(meta))
+                 meta=json.dumps(meta), **lifts)
 
     @classmethod
     def load(cls, path: str | Path) -> CommandGrid:
@@ -114,15 +138,20 @@ class CommandGrid:
                     raise ValueError("it holds no command grid")
                 arrays = {name: data[name] for name in ("commands", "held_out", "signals", "stand", "scale",
                                                        "transition_signals", "transition_commands", "lower", "upper")}
+                lifts = Lifts(*(data[f"lift_{name}"] for name in _LIFT_ARRAYS)) if "lift_signals" in data else None
                 return cls(**arrays, joint_names=tuple(str(n) for n in data["joint_names"]),
                            sample_dt=float(data["sample_dt"]), period=float(data["period"]),
                            gait=IkParams(**meta["gait"]), recording=Recording(**meta["recording"]),
                            limits=CommandLimits.from_json(meta["limits"]),
-                           spec=GridSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["spec"].items()}))
+                           spec=GridSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["spec"].items()}),
+                           lifts=lifts)
         except FileNotFoundError:
             raise HexbotError(f"{path}: no such command grid file; make one with 'hexbot record-ik --grid'") from None
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise HexbotError(f"{path}: not a hexbot command grid ({e})") from None
+
+
+_LIFT_ARRAYS = ("commands", "shares", "held_out", "signals")
 
 
 def _fields(params) -> dict:
@@ -172,8 +201,12 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
     transition = _walk(robot, gait, walk, dt)
     transition_commands = np.concatenate([np.tile([c.vx, c.vy, c.wz], (ticks, 1)) for c, ticks in walk])
     stand = gait.start(STAND)
+    lifted = lift_commands(gait, commands, held_out, spec)
+    lower_swings = {share: IkGait(robot, replace(gait_params, step_height=share * gait_params.step_height))
+                    for share in {share for _, share, _ in lifted}}
+    lifted_raw = [_steady(robot, lower_swings[share], command, recording) for command, share, _ in lifted]
 
-    everything = np.concatenate(raw + [transition, stand[None]])
+    everything = np.concatenate(raw + lifted_raw + [transition, stand[None]])
     lower, upper = everything.min(axis=0), everything.max(axis=0)
     upper = np.where(upper > lower, upper, lower + 1.0)  # a joint that never moves stays at 0
     return CommandGrid(
@@ -193,7 +226,35 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
         recording=recording,
         limits=limits.nominal(),
         spec=spec,
+        lifts=None if not lifted else Lifts(
+            commands=np.array([[c.vx, c.vy, c.wz] for c, _, _ in lifted]),
+            shares=np.array([share for _, share, _ in lifted]),
+            held_out=np.array([held for _, _, held in lifted]),
+            signals=np.stack([_prepared(a, lower, upper, recording) for a in lifted_raw])),
     )
+
+
+def lift_commands(gait: IkGait, commands: list[Command], held_out: list[bool],
+                  spec: GridSpec = GridSpec()) -> list[tuple[Command, float, bool]]:
+    """(command, lift share, held out) of the grid's lifts (module docstring): each trained
+    command on the stride limit at every one of spec.lift_shares, each held-out one scaled onto
+    it at spec.held_out_lift_share."""
+    limits = gait.limits.one_cadence()
+    trained = [c for c, held in zip(commands, held_out) if not held and abs(limits.stride_load(c) - 1.0) < 1e-6]
+    scaled: list[Command] = []
+    for command in (c for c, held in zip(commands, held_out) if held):
+        load = limits.stride_load(command)
+        on_limit = Command(command.vx / load, command.vy / load, command.wz / load)
+        if all(max(abs(a - b) for a, b in zip(_twist(on_limit), _twist(other))) > 1e-9 for other in scaled):
+            scaled.append(on_limit)
+    if not spec.lift_shares:
+        return []
+    return ([(c, share, False) for share in spec.lift_shares for c in trained]
+            + [(c, spec.held_out_lift_share, True) for c in scaled])
+
+
+def _twist(command: Command) -> tuple[float, float, float]:
+    return (command.vx, command.vy, command.wz)
 
 
 def record_at(robot: Robot, commands: list[Command], lower: np.ndarray, upper: np.ndarray,

@@ -96,8 +96,8 @@ def check_targets(phases: list[PhaseReport], seconds: float) -> dict:
         "pipeline_seconds": seconds,
     }
     if len(phases) > 3:
-        worst = phases[3].evaluation["held_out"]["worst"]
-        values.update({f"command.{name}": worst[name] for name in TARGETS["command"]})
+        judged = [phases[3].evaluation[name]["worst"] for name in ("held_out", "lifts") if name in phases[3].evaluation]
+        values.update({f"command.{name}": max(worst[name] for worst in judged) for name in TARGETS["command"]})
     result = {}
     for name, value in values.items():
         group, _, key = name.partition(".")

@@ -48,13 +48,15 @@ class PhaseConfig:
 class SteeringConfig:
     """How phase (d) fits and judges.
 
-    degree: of the readout's polynomial in the command; fit_windows: the periods of the free runs
+    degree: of the readout's polynomial in the command; lift_degree: in the swings' lift deficit
+    (on a grid with lifts; hexbot.gaits.cpg_command); fit_windows: the periods of the free runs
     the readout is fitted on by least squares (the early cycle and the settled one); eval_windows:
     the periods the free runs are judged on; chunk: commands run at once in a judgement (its
     memory grows with it).
     """
 
     degree: int = 2
+    lift_degree: int = 2
     fit_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (100.0, 105.0))
     eval_windows: tuple[tuple[float, float], ...] = ((5.0, 10.0), (145.0, 150.0))
     chunk: int = 16

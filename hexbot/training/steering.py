@@ -1,5 +1,6 @@
 """Phase (d), the command: the body of phase (c) learns to follow the IK gait at every command of
-the grid (hexbot.training.ik_grid) through its readout (hexbot.gaits.cpg_command).
+the grid (hexbot.training.ik_grid) through its readout (hexbot.gaits.cpg_command), and on the
+stride limit with the lower swings the IK gait lifts when it steps faster.
 
 The body's rhythm (its unit parameters, its coupling, its tonic inputs) is kept as (c) left it:
 the IK gait walks every command at one cadence, and the no-fixed-point guarantee rests on those
@@ -7,8 +8,10 @@ parameters alone. What is learned is the readout's polynomial in the command (`C
 by least squares on free runs at every trained command (each leg's outputs from its own units, as
 in (c)), with the target at the phase shift the body settled on at the default command: one shift
 for every command, so that the phase of the legs does not jump when the command changes
-(`fit_readout`). The model is then judged on the held-out commands (never looked at while
-fitting), the stop, and the transition walk, by free runs from the initial state.
+(`fit_readout`). Then, the same way, its terms in the lift deficit on the grid's lifts, on what
+the first fit leaves (so the walk at the own lift is the first fit's, exactly). The model is then
+judged on the held-out commands and lifts (never looked at while fitting), the stop, and the
+transition walk, by free runs from the initial state.
 """
 
 from __future__ import annotations
@@ -17,11 +20,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGNetwork
+from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGConfig, CPGNetwork, CPGParams
 from hexbot.gaits.cpg_command import SteerableStep, exponents, features, readout_weights, stance_steps
 from hexbot.gaits.ik import PATTERNS
 from hexbot.training.evaluation import PeriodicTarget, evaluate, free_run, scripted
-from hexbot.training.ik_grid import CommandGrid
+from hexbot.training.ik_grid import CommandGrid, Lifts
 from hexbot.training.reports import PhaseReport, Progress, Stopwatch
 from hexbot.training.settings import SteeringConfig
 
@@ -35,51 +38,91 @@ def train_steering(body: CPGNetwork, grid: CommandGrid, shift: int, config: Stee
     targets = PeriodicTarget.from_signals_batch(grid.signals)
     drives = torch.as_tensor(grid.normalized, dtype=torch.float32)
 
-    pathway = CommandPathway(body, config.degree, torch.as_tensor(grid.stand), duty=PATTERNS[grid.gait.pattern].duty)
+    pathway = CommandPathway.of_body(body, config.degree, torch.as_tensor(grid.stand),
+                                     duty=PATTERNS[grid.gait.pattern].duty,
+                                     lift_degree=config.lift_degree if grid.lifts is not None else 0)
     fit_rmse = fit_readout(pathway, drives[trained], targets.select(trained), shift, config.fit_windows)
+    notes = {"fit_rmse": fit_rmse, "shift_steps": shift, "commands_trained": len(trained)}
+    if grid.lifts is not None:
+        notes.update(fit_lifts(pathway, grid.lifts, grid.scale, shift, config))
     step = scripted(pathway.freeze())
     held_out = np.flatnonzero(grid.held_out)
+    notes["commands_held_out"] = len(held_out)
     evaluation = {
         "held_out": judge_commands(step, drives[held_out], targets.select(held_out), config),
         "stop": judge_stop(step, grid),
         "transitions": judge_transitions(step, grid, shift),
     }
-    evaluation["rmse"] = evaluation["held_out"]["worst"]["rmse"]
-    notes = {"fit_rmse": fit_rmse, "shift_steps": shift, "commands_trained": len(trained),
-             "commands_held_out": len(held_out)}
+    if grid.lifts is not None:
+        evaluation["lifts"] = judge_lifts(step, grid.lifts, grid.scale, config)
+    evaluation["rmse"] = max(evaluation[name]["worst"]["rmse"] for name in ("held_out", "lifts") if name in evaluation)
     report = PhaseReport("command", watch.seconds, 0, 1, fit_rmse, fit_rmse, 0, evaluation, notes, watch.cpu_seconds)
     progress.done(f"command: held-out free-run rmse up to {evaluation['rmse']:.4f}, {report.seconds:.0f} s")
     return pathway, report
 
 
 class CommandPathway:
-    """The command's part of a steerable CPG around a trained body, whose parameters it leaves as
+    """The command's part of a steerable CPG around trained units, whose parameters it leaves as
     they are: the readout's W_p (P, 2N, n_out), b_p (P, n_out) (`fit_readout` fits them), W_p
-    masked to the body's readout structure (each leg reads its own units)."""
+    masked to the readout structure (output_mask (n_out, 2N): each leg reads its own units), its
+    monomials in the drive and, up to lift_degree, the lift deficit."""
 
-    def __init__(self, body: CPGNetwork, degree: int, stand: Tensor, duty: float = 0.5):
-        if body.batch != 1:
-            raise ValueError("a command pathway steers one body network")
-        self.body = body
-        self.powers = exponents(degree)
+    def __init__(self, units: CPGParams, config: CPGConfig, output_mask: Tensor, degree: int, stand: Tensor,
+                 duty: float = 0.5, lift_degree: int = 0):
+        self.units, self.config = units, config
+        self.n_units = int(units.w.shape[-1])
+        self.powers = exponents(degree, lift_degree)
         self.stand = torch.as_tensor(stand, dtype=torch.float32).reshape(-1)
         self.stance_steps = stance_steps(duty)
-        n2, n_out, p = 2 * body.n_units, body.n_out, len(self.powers)
+        n2, n_out, p = 2 * self.n_units, int(output_mask.shape[0]), len(self.powers)
         self.w_out = torch.zeros(p, n2, n_out)
         self.b_out = torch.zeros(p, n_out)
-        self.mask = body.output_mask.T.float()  # (2N, n_out): each leg reads its own units
+        self.mask = output_mask.T.float()  # (2N, n_out)
 
-    def readout(self, states: Tensor, drive: Tensor) -> Tensor:
-        """y_walk (B, T, n_out) of states (B, T, 4N...) at constant drives (B, 3) (gate 1)."""
-        phi = features(drive, self.powers)
+    @classmethod
+    def of_body(cls, body: CPGNetwork, degree: int, stand: Tensor, duty: float = 0.5,
+                lift_degree: int = 0) -> CommandPathway:
+        """The pathway of a trained body (one network), its readout to be fitted."""
+        if body.batch != 1:
+            raise ValueError("a command pathway steers one body network")
+        return cls(body.params(), body.config, body.output_mask, degree, stand, duty, lift_degree)
+
+    @classmethod
+    def of_step(cls, step, lift_degree: int) -> CommandPathway:
+        """The pathway of a frozen step (a loaded file's, version 4 or 5) with its units and its
+        readout's terms in the drive as they are, bit for bit, and room for terms in the lift
+        deficit up to lift_degree; each output reads the units its readout reads."""
+        n, dt = int(step.n_units), float(step.dt)
+        inhibition = step.inhibition
+        units = CPGParams(ta=(dt / step.b)[None], tr=(dt / step.a)[None], w_fe=inhibition[0, n].reshape(1, 1),
+                          beta=step.beta[None], w=inhibition[:n, :n][None], c=step.c.reshape(1, 2, n),
+                          w_out=step.w_out[None], b_out=step.b_out[None])
+        config = CPGConfig(parametrization="raw", dt=dt, c_min=float(step.c_min), c_max=float(step.c_min + step.c_span))
+        powers = step.powers[step.powers[:, 3] == 0] if step.powers.shape[1] > 3 else step.powers
+        degree = int(powers.sum(1).max())
+        path = cls(units, config, (step.w_out != 0).any(0).T, degree, step.stand, lift_degree=lift_degree)
+        own = path.powers[:, 3] == 0
+        if not torch.equal(path.powers[own, :3], powers[:, :3]):
+            raise ValueError("its readout's monomials are not those of a polynomial of its degree, in order")
+        path.w_out[own], path.b_out[own] = step.w_out[:len(powers)], step.b_out[:len(powers)]
+        frozen = path.freeze()
+        for name in ("a", "b", "beta", "inhibition", "c", "c_min", "c_span"):
+            if not torch.equal(getattr(frozen, name), getattr(step, name)):
+                raise ValueError(f"its {name} did not come through bit for bit")
+        return path
+
+    def readout(self, states: Tensor, command: Tensor) -> Tensor:
+        """y_walk (B, T, n_out) of states (B, T, 4N...) at constant commands (B, 3), drives (gate 1),
+        or (B, 4), drives and lift shares."""
+        phi = features(_variables(command), self.powers)
         weights = readout_weights(phi, self.w_out * self.mask)
-        u = states[..., :2 * self.body.n_units]
+        u = states[..., :2 * self.n_units]
         return torch.matmul(u, weights) + (phi @ self.b_out).unsqueeze(1)
 
     def freeze(self) -> SteerableStep:
         """The steerable step of the body and this readout, the one place a trained model's step is
         built: the command reaches the readout and the gate, never the units."""
-        return SteerableStep(self.body.params(), self.body.config, self.w_out * self.mask, self.b_out, self.powers,
+        return SteerableStep(self.units, self.config, self.w_out * self.mask, self.b_out, self.powers,
                              self.stand, self.stance_steps)
 
 
@@ -104,23 +147,34 @@ def _samples(windows: tuple[tuple[float, float], ...]) -> list[int]:
     return [k for first, last in windows for k in range(round(first * per_period) + 1, round(last * per_period) + 1)]
 
 
+def _variables(command: Tensor) -> Tensor:
+    """(d, lambda) (B, 4) of commands (B, 3) (lambda 0) or (B, 4) (drive and lift share)."""
+    deficit = 1.0 - command[:, 3:] if command.shape[1] > 3 else torch.zeros_like(command[:, :1])
+    return torch.cat([command[:, :3], deficit], 1)
+
+
 @torch.no_grad()
-def fit_readout(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget, shift: int,
+def fit_readout(pathway: CommandPathway, commands: Tensor, targets: PeriodicTarget, shift: int,
                 windows: tuple[tuple[float, float], ...]) -> float:
-    """Refit the readout's W_p, b_p by least squares on free runs at the drives (C, 3), target at
-    the common shift; returns the RMSE over those samples. Each leg's outputs read only the units
-    its mask allows (solved together, as they share it)."""
+    """Refit the readout by least squares on free runs at the commands, target at the common
+    shift; returns the RMSE over those samples. Commands (C, 3), drives at the own lift: its terms
+    without the lift deficit; (C, 4), drives and lift shares: its terms in the deficit, on what the
+    others leave. Each leg's outputs read only the units its mask allows (solved together, as they
+    share it)."""
     samples = _samples(windows)
-    states = run_at(scripted(pathway.freeze()), drives, samples)
+    drives = commands[:, :3]
+    states = run_at(scripted(pathway.freeze()), drives, samples)  # the units' run is the same at every command
     steps = STEPS_PER_SAMPLE * torch.tensor(samples)
-    y = targets.at(steps, torch.full((len(drives),), shift))  # (C, T, J)
-    n2 = 2 * pathway.body.n_units
+    rows = pathway.powers[:, 3] > 0 if commands.shape[1] > 3 else pathway.powers[:, 3] == 0
+    pathway.w_out[rows], pathway.b_out[rows] = 0.0, 0.0
+    y = targets.at(steps, torch.full((len(drives),), shift)) - pathway.readout(states, commands).double()  # (C, T, J)
+    n2 = 2 * pathway.n_units
     u = states[..., :n2].double()
-    phi = features(drives, pathway.powers).double()  # (C, P)
+    phi = features(_variables(commands), pathway.powers[rows]).double()  # (C, P of the rows)
     mask = pathway.mask.bool()  # (2N, J)
     patterns, group = torch.unique(mask.T, dim=0, return_inverse=True)
-    w_out = torch.zeros_like(pathway.w_out, dtype=torch.float64)
-    b_out = torch.zeros_like(pathway.b_out, dtype=torch.float64)
+    w_out = torch.zeros_like(pathway.w_out[rows], dtype=torch.float64)
+    b_out = torch.zeros_like(pathway.b_out[rows], dtype=torch.float64)
     for g, pattern in enumerate(patterns):
         joints = torch.nonzero(group == g).squeeze(1)
         cols = torch.nonzero(pattern).squeeze(1)
@@ -130,13 +184,33 @@ def fit_readout(pathway: CommandPathway, drives: Tensor, targets: PeriodicTarget
         solution = solution.reshape(phi.shape[1], basis.shape[-1], len(joints))
         w_out[:, cols[:, None], joints] = solution[:, :-1]
         b_out[:, joints] = solution[:, -1]
-    pathway.w_out.copy_(w_out.float())
-    pathway.b_out.copy_(b_out.float())
-    error = pathway.readout(states, drives).double() - y
+    pathway.w_out[rows], pathway.b_out[rows] = w_out.float(), b_out.float()
+    error = pathway.readout(states, commands).double() - targets.at(steps, torch.full((len(drives),), shift))
     return float(error.pow(2).mean().sqrt())
 
 
+def lift_commands(lifts: Lifts, scale: np.ndarray) -> Tensor:
+    """The lifts' commands as a step takes them (L, 4): the twist normalized by `scale`, the share."""
+    return torch.as_tensor(np.column_stack([lifts.commands / scale, lifts.shares]), dtype=torch.float32)
+
+
+def fit_lifts(pathway: CommandPathway, lifts: Lifts, scale: np.ndarray, shift: int, config: SteeringConfig) -> dict:
+    """Fit the readout's terms in the lift deficit on the trained lifts (`fit_readout`); notes."""
+    trained = np.flatnonzero(~lifts.held_out)
+    targets = PeriodicTarget.from_signals_batch(lifts.signals[trained])
+    rmse = fit_readout(pathway, lift_commands(lifts, scale)[trained], targets, shift, config.fit_windows)
+    return {"lift_fit_rmse": rmse, "lifts_trained": len(trained), "lifts_held_out": int(lifts.held_out.sum())}
+
+
 # --- judging ----------------------------------------------------------------------------------
+
+
+def judge_lifts(step: SteerableStep, lifts: Lifts, scale: np.ndarray, config: SteeringConfig) -> dict:
+    """The held-out lifts judged as the held-out commands are (`judge_commands`)."""
+    held = np.flatnonzero(lifts.held_out)
+    return judge_commands(step, lift_commands(lifts, scale)[held], PeriodicTarget.from_signals_batch(lifts.signals[held]),
+                          config)
+
 
 
 @torch.no_grad()
