@@ -287,7 +287,8 @@ def file_params(model, command: torch.Tensor | None = None) -> tuple[CPGParams, 
             drive = torch.round(drive * step.stance_steps) / step.stance_steps
         gate = (drive != 0).any(dim=1, keepdim=True).float()
         c = tonic_inputs(model, torch.cat([torch.zeros(1, 4 * n), drive, gate], 1)).reshape(1, 2, n)
-        phi = features(drive, step.powers)
+        at_own_lift = torch.zeros(1, step.powers.shape[1] - 3)  # a version 5 file's lift deficit: none
+        phi = features(torch.cat([drive, at_own_lift], 1), step.powers)
         w_out = readout_weights(phi, step.w_out).transpose(1, 2)  # (1, n_out, 2N)
         b_out = phi @ step.b_out
     return CPGParams(*unit, inhibition[:n, :n][None], c, w_out, b_out), config

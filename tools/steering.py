@@ -2,10 +2,10 @@
 
 Runs a gait (the IK gait, or with --gait cpg the steerable CPG) on the simulated robot (`hexbot run
 --backend sim --fast --video`) under commands: forward at 0.05, 0.10 and 0.15 m/s (within the
-tripod's stride limit, 0.155 m/s) and at 0.20 and 0.22 m/s (beyond it: stepping faster),
+tripod's stride limit, 0.155 m/s) and at 0.20 and 0.25 m/s (beyond it: stepping faster),
 sideways at 0.05 and 0.15 m/s, turning on the spot at 0.3 and 1.2 rad/s, an arc of 0.10 m/s and
 0.3 rad/s, and two scripted sequences (stand, forward, turn, sideways, stop; and one through the
-cadence: stand, forward 0.10, 0.22, turn 1.2, forward 0.10, stop). Each walk is measured by the
+cadence: stand, forward 0.10, 0.25, turn 1.2, forward 0.10, stop). Each walk is measured by the
 simulator's truth of the trunk and, on the nominal world (or with --camera), by the camera
 tracker on the rendered video (as `hexbot track` measures a real robot's). Speeds, turn rates and
 the arc's radius are taken over the walk after its first STEADY_AFTER seconds (the body settling
@@ -62,12 +62,12 @@ CASES = (
     Case("turn 0.3 rad/s", ((Command(wz=0.3), 10.0),), "turn", 0.3),
     Case("arc 0.10 m/s, 0.3 rad/s", ((Command(vx=0.10, wz=0.3), 6.0),), "arc", 0.10 / 0.3),
     Case("forward 0.20 m/s", ((Command(vx=0.20), 10.0),), "speed", 0.20),
-    Case("forward 0.22 m/s", ((Command(vx=0.22), 10.0),), "speed", 0.22),
+    Case("forward 0.25 m/s", ((Command(vx=0.25), 10.0),), "speed", 0.25),
     Case("sideways 0.15 m/s", ((Command(vy=0.15), 10.0),), "speed", 0.15),
     Case("turn 1.2 rad/s", ((Command(wz=1.2), 10.0),), "turn", 1.2),
     Case("sequence", ((STAND, 2.0), (Command(vx=0.10), 4.0), (Command(wz=0.3), 4.0), (Command(vy=0.05), 4.0),
                       (STAND, 3.0)), "sequence"),
-    Case("cadence sequence", ((STAND, 2.0), (Command(vx=0.10), 3.0), (Command(vx=0.22), 4.0), (Command(wz=1.2), 4.0),
+    Case("cadence sequence", ((STAND, 2.0), (Command(vx=0.10), 3.0), (Command(vx=0.25), 4.0), (Command(wz=1.2), 4.0),
                               (Command(vx=0.10), 3.0), (STAND, 3.0)), "sequence"),
 )
 

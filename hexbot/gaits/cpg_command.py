@@ -57,10 +57,10 @@ def _of_total(total: int) -> list[tuple[int, int, int]]:
     return sorted((i, j, total - i - j) for i, j in itertools.product(range(total + 1), repeat=2) if i + j <= total)[::-1]
 
 
-def features(drive: Tensor, powers: Tensor) -> Tensor:
+def features(variables: Tensor, powers: Tensor) -> Tensor:
     """phi(d, lambda) (B, P) for drives and lift deficits (B, 4): the product of each to its power
     (0 ** 0 = 1)."""
-    return torch.prod(drive.unsqueeze(1) ** powers, dim=2)
+    return torch.prod(variables.unsqueeze(1) ** powers, dim=2)
 
 
 def readout_weights(phi: Tensor, w_out: Tensor) -> Tensor:
@@ -183,7 +183,8 @@ class SteerableStep(nn.Module):
             deficit = 1.0 - command[:, 3:4].clamp(0.0, 1.0)
         else:
             deficit = torch.zeros_like(held[:, :1])
-        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held[:, :3], deficit, held[:, 3:]], 1))
+        variables = torch.cat([held[:, :3], deficit, held[:, 3:]], 1)  # (d, lambda, gamma)
+        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), variables)
 
     def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
         """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.
