@@ -251,7 +251,8 @@ def test_the_lift_terms_are_fitted_on_what_the_drive_terms_leave_and_leave_those
 # --- the grid ----------------------------------------------------------------------------------------
 
 
-SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(0.0, 0.5), transition_cycles=1)  # 26 and 7
+SMALL = GridSpec(trained_levels=(-1.0, 0.0, 1.0), held_out_levels=(0.0, 0.5), transition_cycles=1,
+                 lift_shares=(0.5,))  # 26 and 7, the lifts too
 
 
 def test_the_grid_lies_within_the_gait_limits_and_holds_out_no_trained_command():
