@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 import os
+from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
@@ -120,16 +121,39 @@ class Hands:
 class PatientBus(Ax12Bus):
     """The bus a command run in this process opens on a rig: as patient as the rig's own. The
     emulator's thread is this process's, and a loaded machine stalls it beyond the 4 ms a servo
-    takes to answer; what a test checks of a command does not hang on how busy the machine is."""
+    takes to answer; what a test checks of a command does not hang on how busy the machine is.
+
+    Patient with the ids a rig's servo answers to (`answering`, which rig_of sets), that is: an id
+    that none answers to gets no reply however long it is waited for, and a scan asks those with
+    the driver's own timeout, as the command does on the robot. Every one of the 254 ids asked
+    at 50 ms made a command's scan of the bus (a check's, for strangers) 12 s of waiting."""
+
+    answering: Callable[[], set[int]] = staticmethod(set)
 
     def __init__(self, *args, timeout: float = PATIENT, **options):
         super().__init__(*args, timeout=timeout, **options)
+
+    def scan(self, ids=range(0, ax12.MAX_ID + 1), expected=()) -> list:
+        answering, patient, expected = self.answering(), self.timeout, set(expected)
+        found = []
+        try:
+            for servo_id in ids:
+                self.timeout = patient if servo_id in answering else dynamixel.REPLY_TIMEOUT
+                found += super().scan([servo_id], expected)
+        finally:
+            self.timeout = patient
+        return found
 
 
 @pytest.fixture
 def rig_of(monkeypatch):
     monkeypatch.setattr(dynamixel, "Ax12Bus", PatientBus)  # where hexbot.cli.options opens the bus from
     rigs = []
+
+    def answering() -> set[int]:  # the ids the rigs' servos answer to now (a test may readdress one)
+        return {rig.emulator.read_register(i, "id") for rig in rigs for i in rig.emulator.ids}
+
+    monkeypatch.setattr(PatientBus, "answering", staticmethod(answering))
 
     def make(mounting=None, **options) -> Rig:
         rig = Rig(mounting or Mounting.build(ROBOT), **options)
