@@ -17,8 +17,6 @@ from hexbot.links import TRUNK, foot_mark
 from hexbot.robot import load_robot, parse_robot
 from hexbot.urdf import robot_urdf
 
-yourdfpy = pytest.importorskip("yourdfpy")
-
 ROBOT_FILE = Path(__file__).resolve().parents[1] / "calibration" / "phantomx.toml"
 ROBOT = load_robot(ROBOT_FILE)
 POSES = 1000
@@ -26,7 +24,14 @@ FK_TOLERANCE = 1e-6  # m
 
 
 def parsed(robot=ROBOT):
-    return yourdfpy.URDF.load(io.StringIO(robot_urdf(robot)), load_meshes=False, build_collision_scene_graph=False,
+    return read_urdf(robot_urdf(robot))
+
+
+def read_urdf(text: str):
+    """The URDF as yourdfpy reads it. Imported here, not with the module: it brings trimesh, a
+    second of the collection of every pytest-xdist worker, which collects every file."""
+    yourdfpy = pytest.importorskip("yourdfpy")
+    return yourdfpy.URDF.load(io.StringIO(text), load_meshes=False, build_collision_scene_graph=False,
                               load_collision_meshes=False)
 
 
@@ -105,8 +110,7 @@ def test_a_robot_without_masses_has_a_urdf_without_inertias(tmp_path, capsys):
     assert main(["urdf", "--robot", str(path)]) == 0
     out, err = capsys.readouterr()
     assert "no [mass] section" in err
-    urdf = yourdfpy.URDF.load(io.StringIO(out), load_meshes=False, build_collision_scene_graph=False,
-                              load_collision_meshes=False)
+    urdf = read_urdf(out)
     assert all(link.inertial is None for link in urdf.link_map.values())
     assert urdf.actuated_joint_names == list(ROBOT.joint_names)
 
