@@ -183,7 +183,15 @@ def test_a_stop_signal_during_a_calibration_by_motion_leaves_no_torque_on(tmp_pa
         process = subprocess.Popen([*HEXBOT, "calibrate", "--port", servos.device, "--out", str(tmp_path / "mine.toml"),
                                     "--answers", str(answers)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                    text=True)
-        wait_until(lambda: servos.log.exists() and servos.changes(), "a nudge to enable a servo's torque", timeout=60)
+
+        def first_nudge():
+            if servos.log.exists() and servos.changes():
+                return True
+            if process.poll() is not None:  # ended before its first nudge: say why now, not after 60 s
+                raise AssertionError(f"calibrate exited {process.returncode} before a nudge: {finish(process)[1]}")
+            return False
+
+        wait_until(first_nudge, "a nudge to enable a servo's torque", timeout=60)
         process.send_signal(signal.SIGHUP)
         _, err = finish(process)
         assert process.returncode == 128 + signal.SIGHUP, err
