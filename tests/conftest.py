@@ -17,12 +17,17 @@ The suite runs on two pytest-xdist workers (addopts in pyproject.toml), so two t
 A test marked `alone` changes or checks what belongs to the whole system, not to its processes
 (the kernel's own threads, say): it runs while no other test of the run does. It waits at the door
 for the test running on the other worker to end, and no test enters after it until it is done.
+
+What the test process holds when a test starts (the collected suite: every test module, torch,
+MuJoCo) is out of the garbage collector's reach for the test (gc.freeze), as a run puts what its
+process holds: a run in the test's process collects what the test made, not the whole harness.
 """
 
 from __future__ import annotations
 
 import compileall
 import fcntl
+import gc
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -45,6 +50,18 @@ def own_machine(tmp_path, monkeypatch):
     monkeypatch.setattr("serial.tools.list_ports.comports", lambda include_links=False: [])
     monkeypatch.setattr(adapters, "STABLE_SERVO_PORT", str(tmp_path / "no-hexbot-servos"))
     monkeypatch.setattr(adapters, "STABLE_IMU_PORT", str(tmp_path / "no-hexbot-imu"))
+
+
+@pytest.fixture(autouse=True)
+def harness_out_of_the_collectors_reach():
+    """A run (hexbot.runtime.Runtime.run, hexbot.sim.serve.SimulatedRobot) collects every
+    collectable object of its process before it freezes them for its loop. In a pytest worker
+    that is the whole collected suite, some 265,000 objects: 0.1-0.5 s a run, and tens of runs
+    are made in process. Frozen while the test runs, they are not walked; given back after it,
+    whatever a run of the test did with the freeze."""
+    gc.freeze()
+    yield
+    gc.unfreeze()
 
 
 @pytest.fixture(scope="session")

@@ -122,6 +122,8 @@ def test_the_loop_runs_with_what_the_process_holds_out_of_the_collectors_reach()
             return super().angles(t)
 
     runtime, _, _ = make(gait=WatchedGait())
+    gc.unfreeze()  # the harness's own freeze (tests/conftest.py): nothing is frozen but what the run freezes
+    assert gc.get_freeze_count() == 0
     runtime.run(duration=0.2)
     assert frozen and min(frozen) > 0
     assert gc.get_freeze_count() == 0  # handed back once the run is over
