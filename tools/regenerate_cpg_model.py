@@ -16,7 +16,7 @@ is and does instead:
 
 - parameters: SHA-256 of the model's tensors (name, dtype, shape, bytes, in name order) and of
   the metadata the runtime reads (format, version, joint_names, dt, steps_per_second, period,
-  warmup_steps);
+  warmup_steps, command_axes, command_limits, lifts);
 - outputs: SHA-256 of the joint angles of the first DIGEST_STEPS steps from initial_state(),
   computed here (hexbot.training.export.output_digest, the same fingerprint the training process
   stores in the file's training report as output_digest).
@@ -70,7 +70,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "hexbot" / "gaits" / "cpg_default.pt"
 SEED = 2
 METADATA = ("format", "version", "joint_names", "dt", "steps_per_second", "period", "warmup_steps", "command_axes",
-            "command_limits")
+            "command_limits", "lifts")
 MKL_SETTINGS = (None, "AVX512", "AVX2", "SSE4_2")  # None: MKL's own choice for this CPU
 DIGEST_CODE = """
 import json, sys, torch
