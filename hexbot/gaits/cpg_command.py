@@ -156,8 +156,9 @@ class SteerableStep(nn.Module):
         # ... and as the loop and the readout multiply by them.
         self.register_buffer("euler", euler_map(self.a, self.b, self.beta, self.inhibition, self.c))
         self.register_buffer("readout", gated_readout(self.w_out, self.b_out, self.stand))
-        self.register_buffer("gated_powers", torch.cat([torch.cat([self.powers, torch.ones(len(self.powers), 1)], 1),
-                                                        torch.zeros(1, 5)]))  # (P + 1, 5): of (d, lambda, gamma)
+        ones = torch.ones(len(self.powers), 1)
+        self.register_buffer("gated_powers", torch.cat([torch.cat([self.powers[:, :3], ones, self.powers[:, 3:]], 1),
+                                                        torch.zeros(1, 5)]))  # (P + 1, 5): of (d, gamma, lambda)
         self.register_buffer("one", torch.ones(1, 1))
         self.register_buffer("r", torch.tensor([float(self.stance_steps)]))  # R as a tensor: cheaper in a product
         drive_and_gate = torch.tensor([[0.0, 0.0, 0.0, 0.0 if takes_command else 1.0]])
@@ -183,8 +184,7 @@ class SteerableStep(nn.Module):
             deficit = 1.0 - command[:, 3:4].clamp(0.0, 1.0)
         else:
             deficit = torch.zeros_like(held[:, :1])
-        variables = torch.cat([held[:, :3], deficit, held[:, 3:]], 1)  # (d, lambda, gamma)
-        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), variables)
+        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held, deficit], 1))
 
     def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
         """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.
@@ -205,8 +205,8 @@ class SteerableStep(nn.Module):
         return torch.cat([drive, gate], 1) / self.r
 
     def _read(self, x_one: Tensor, variables: Tensor) -> Tensor:
-        """y (B, n_out) of the units' state with a 1 appended, at the drive, the lift deficit and
-        the gate (B, 5): every term of `gated_readout` at once, weighed by its monomial of them."""
+        """y (B, n_out) of the units' state with a 1 appended, at the drive, the gate and the lift
+        deficit (B, 5): every term of `gated_readout` at once, weighed by its monomial of them."""
         terms = torch.mm(x_one, self.readout).view(-1, self.n_features + 1, self.n_out)
         monomials = torch.prod(variables.reshape(-1, 1, 1, 5) ** self.gated_powers, dim=3)  # (B, 1, P + 1)
         return torch.bmm(monomials, terms).squeeze(1)

@@ -119,9 +119,11 @@ class CpgPolicy(nn.Module):
         self.register_buffer("lower", torch.as_tensor(lower, dtype=torch.float32).reshape(1, -1))
         self.register_buffer("span", torch.as_tensor(upper - lower, dtype=torch.float32).reshape(1, -1))
         self.register_buffer("command_scale", torch.as_tensor(command_scale, dtype=torch.float32).reshape(1, 3))
+        # What a command of 3 or 4 values is divided by: the scale, and 1 for the lift share.
+        self.register_buffer("divisor", torch.cat([self.command_scale, torch.ones(1, 1)], 1))
 
     def forward(self, state: Tensor, command: Tensor, steps: int = 1) -> tuple[Tensor, Tensor]:
-        state, y = self.step(state, torch.cat([command[:, :3] / self.command_scale, command[:, 3:]], 1), steps)
+        state, y = self.step(state, command / self.divisor[:, :command.shape[1]], steps)
         return state, torch.addcmul(self.lower, y, self.span)
 
     @torch.jit.export
