@@ -75,7 +75,8 @@ def test_it_is_a_feeling_gait_made_by_the_cpg_adaptive_setting():
     assert isinstance(gait, ReflexCpgGait) and isinstance(gait, FeelingGait)
     assert gait.period == gait.cpg.period
     # It keeps the network's own cadence, whose swings its reflexes are timed to: the stride limit.
-    assert gait.limits == gait.cpg.limits.one_cadence() and gait.cpg.limits.max_speed > 1.5 * gait.limits.max_speed
+    plain = make_gait("cpg", ROBOT).limits
+    assert gait.limits == gait.cpg.limits == plain.one_cadence() and plain.max_speed > 1.5 * gait.limits.max_speed
     gait.start(gait.default_command)
     for _ in range(50):
         gait.step(0.02, Command(vx=1.0))

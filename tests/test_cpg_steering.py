@@ -17,7 +17,7 @@ from hexbot.command import Command
 from hexbot.gaits.ik import IkGait
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import PeriodicTarget, scripted
-from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid
+from hexbot.training.ik_grid import CommandGrid, GridSpec, grid_commands, record_grid, record_lifts
 from hexbot.training.steering import CommandPathway, _samples, fit_readout, run_at
 
 from cpg_helpers import generator, one_thread  # noqa: F401  (one_thread: autouse fixture)
@@ -296,6 +296,10 @@ def test_a_recorded_grid_is_one_normalized_set_with_the_command_beside_every_sam
     assert lifts.signals.shape[1:] == grid.signals.shape[1:] and 0 <= lifts.signals.min() and lifts.signals.max() <= 1
     for name in ("commands", "shares", "held_out", "signals"):
         np.testing.assert_array_equal(getattr(loaded.lifts, name), getattr(lifts, name))
+    # Recorded alone with the grid's range (as a model's lifts are, tools/cpg_upgrade.py): the same.
+    again = record_lifts(ROBOT, grid.lower, grid.upper, SMALL)
+    for name in ("commands", "shares", "held_out", "signals"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(lifts, name))
 
 
 def test_a_grid_file_that_is_not_one_is_refused(tmp_path):

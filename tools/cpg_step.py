@@ -104,13 +104,14 @@ def time_calls(model, calls: int, steps_per_call: int, commands: list[torch.Tens
 def timings(model_path: str, calls: int) -> list[Timing]:
     """One Euler step a call and one 50 Hz tick a call under the walking command; for a model
     that takes a command, also ticks under a command that changes every tick."""
+    from hexbot.gaits.cpg_model import lifts
     from hexbot.training.export import digest_command
 
     torch.set_num_threads(1)
     model = load(model_path)
     tick = round(model.steps_per_second / 50.0)
     walk = digest_command(model)  # the fastest forward walk it was trained on (zero: takes none)
-    if getattr(model, "lifts", False):
+    if lifts(model):
         walk = torch.cat([walk, torch.ones(1, 1)], 1)
     found = [Timing("one Euler step a call", 1, time_calls(model, calls, 1, [walk])),
              Timing(f"one 50 Hz tick ({tick} steps) a call", tick, time_calls(model, calls, tick, [walk]))]

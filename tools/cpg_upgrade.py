@@ -8,7 +8,7 @@ cadence only. This script reads the file's buffers (the units' a = dt/Tr, b = dt
 inhibition and tonic inputs c; the readout polynomial; the standing pose), rebuilds them in a
 command pathway (hexbot.training.steering's CommandPathway.of_step, which checks they come through
 bit for bit), records the IK gait's lifts on the default robot as `hexbot record-ik --grid` does
-(hexbot.training.ik_grid's lift_commands, with the file's joint range and command scale), fits
+(hexbot.training.ik_grid's record_lifts, with the file's joint range), fits
 the lift terms on the trained ones at the phase shift of the file's training report
 (hexbot.training.steering's fit_lifts), judges the held-out ones (judge_lifts), and writes the
 version 5 policy with the file's training report, the lift fit and judgement added to its phase
@@ -31,38 +31,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from hexbot.gaits.cpg_model import CpgPolicy, command_limits, export_cpg
-from hexbot.gaits.ik import IkGait, IkParams
+from hexbot.gaits.ik import IkParams
 from hexbot.robot import load_robot
 from hexbot.training.evaluation import scripted
 from hexbot.training.export import DIGEST_STEPS, digest_command, output_digest
-from hexbot.training.ik_grid import GridSpec, Lifts, grid_commands, lift_commands, record_at
+from hexbot.training.ik_grid import record_lifts
 from hexbot.training.settings import SteeringConfig
 from hexbot.training.steering import CommandPathway, fit_lifts, judge_lifts
 
 from cpg_commands import draw_commands  # tools/ is the script's directory, first on sys.path
 
 TICK_STEPS = 10  # Euler steps of a 50 Hz tick of the 0.94 s gait
-
-
-def recorded_lifts(old, spec: GridSpec = GridSpec()) -> Lifts:
-    """The IK gait's lifts on the default robot (ik_grid's lift_commands), normalized with the file's range."""
-    robot, params = load_robot(), IkParams()
-    gait = IkGait(robot, params)
-    lifted = lift_commands(gait, *grid_commands(gait, spec), spec)
-    lower = old.lower[0].double().numpy()  # float32 values, whose sum and difference float64 keeps exact
-    upper = lower + old.span[0].double().numpy()
-    signals = [record_at(robot, [command], lower, upper, replace(params, step_height=share * params.step_height))[0]
-               for command, share, _ in lifted]
-    return Lifts(commands=np.array([[c.vx, c.vy, c.wz] for c, _, _ in lifted]),
-                 shares=np.array([share for _, share, _ in lifted]),
-                 held_out=np.array([held for _, _, held in lifted]), signals=np.stack(signals))
 
 
 def upgraded(old, config: SteeringConfig = SteeringConfig()) -> CpgPolicy:
@@ -75,7 +59,9 @@ def upgraded(old, config: SteeringConfig = SteeringConfig()) -> CpgPolicy:
     report = json.loads(old.training_report)
     (phase,) = [p for p in report["phases"] if p["name"] == "command"]
     pathway = CommandPathway.of_step(old.step, config.lift_degree)
-    lifts = recorded_lifts(old)
+    lower = old.lower[0].double().numpy()  # float32 values, whose sum and difference float64 keeps exact
+    upper = lower + old.span[0].double().numpy()
+    lifts = record_lifts(load_robot(), lower, upper)  # on the default robot, the file's range
     scale = old.command_scale[0].double().numpy()
     phase["notes"].update(fit_lifts(pathway, lifts, scale, int(phase["notes"]["shift_steps"]), config))
     step = pathway.freeze()
@@ -83,8 +69,7 @@ def upgraded(old, config: SteeringConfig = SteeringConfig()) -> CpgPolicy:
     report["upgraded"] = {"from_version": 4, "to_version": 5, "figures_measured_on_version": 4,
                           "measured_on_version_5": "the command phase's lift fit and its evaluation's lifts",
                           "before": report.get("upgraded")}
-    lower = old.lower[0].double().numpy()
-    policy = CpgPolicy(step, list(old.joint_names), lower, lower + old.span[0].double().numpy(),
+    policy = CpgPolicy(step, list(old.joint_names), lower, upper,
                        period=float(old.period), warmup_steps=int(old.warmup_steps), training_report=report,
                        command_scale=tuple(float(x) for x in old.command_scale[0]), command_limits=limits)
     report["output_digest"] = {"steps": DIGEST_STEPS, "sha256": output_digest(policy, DIGEST_STEPS)}

@@ -63,6 +63,14 @@ def features(variables: Tensor, powers: Tensor) -> Tensor:
     return torch.prod(variables.unsqueeze(1) ** powers, dim=2)
 
 
+def lift_deficit(command: Tensor) -> Tensor:
+    """lambda (B, 1) of commands (B, 3): 0, the own lift; or (B, 4): one less the lift share,
+    clamped to [0, 1]."""
+    if command.shape[1] > 3:
+        return 1.0 - command[:, 3:4].clamp(0.0, 1.0)
+    return torch.zeros_like(command[:, :1])
+
+
 def readout_weights(phi: Tensor, w_out: Tensor) -> Tensor:
     """The readout's weights (B, 2N, n_out) at features phi (B, P): sum_p phi_p W_p."""
     return torch.einsum("bp,pio->bio", phi, w_out)
@@ -151,7 +159,7 @@ class SteerableStep(nn.Module):
         self.register_buffer("c_span", torch.tensor([float(config.c_max - config.c_min)]))
         self.register_buffer("w_out", w_out.detach().clone())  # (P, 2N, n_out)
         self.register_buffer("b_out", b_out.detach().clone())  # (P, n_out)
-        self.register_buffer("powers", powers.detach().clone())  # (P, 3)
+        self.register_buffer("powers", powers.detach().clone())  # (P, 4)
         self.register_buffer("stand", stand.detach().reshape(1, -1).clone())
         # ... and as the loop and the readout multiply by them.
         self.register_buffer("euler", euler_map(self.a, self.b, self.beta, self.inhibition, self.c))
@@ -180,11 +188,7 @@ class SteerableStep(nn.Module):
             x = torch.mm(torch.cat([torch.relu(x), x, one], 1), self.euler)
         if self.takes_command:
             held = self._follow(held, command[:, :3], steps)
-        if command.shape[1] > 3:
-            deficit = 1.0 - command[:, 3:4].clamp(0.0, 1.0)
-        else:
-            deficit = torch.zeros_like(held[:, :1])
-        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held, deficit], 1))
+        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held, lift_deficit(command)], 1))
 
     def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
         """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.

@@ -193,6 +193,11 @@ def with_command(model):
     return Version2(model) if int(model.version) == 2 else model
 
 
+def lifts(model) -> bool:
+    """Whether a loaded model lowers its swings by the command's lift share (`lifts`, version 5 on)."""
+    return bool(getattr(model, "lifts", False))
+
+
 def command_limits(model) -> Optional[CommandLimits]:
     """What a loaded model follows (None: it takes no command)."""
     text = str(model.command_limits)
@@ -258,7 +263,7 @@ class CpgGait:
         torch.set_num_threads(1)  # one small network: threads only add wake-up latency
         self.model = model
         self.joint_names = robot.joint_names
-        self.lifts = bool(getattr(model, "lifts", False))
+        self.lifts = lifts(model)
         self.limits, self._stride_scale = stride_limits(model, robot)
         self.default_command = default_command if self.limits is None else self.limits.clip(default_command)[0]
         self.own_period = float(model.period)
@@ -288,9 +293,11 @@ class CpgGait:
     def step(self, dt: float, command: Command) -> np.ndarray:
         """Joint angles (18,) in radians after `dt` more seconds under `command`."""
         self._follow(command)
-        self.cadence = toward(self.cadence, self._aim, self._rate * dt)
-        if self.lifts:
-            self._command[0, 3] = 1.0 / self.cadence
+        cadence = toward(self.cadence, self._aim, self._rate * dt)
+        if cadence != self.cadence:
+            self.cadence = cadence
+            if self.lifts:
+                self._command[0, 3] = 1.0 / cadence
         self._time += dt * self.cadence
         # Steps are counted from the start, not added up a tick at a time, so the network keeps
         # its time exactly whatever the rate: its Euler step need not divide the tick.
@@ -341,7 +348,7 @@ def stride_limits(model, robot: Robot) -> tuple[Optional[CommandLimits], float]:
     from hexbot.gaits.ik import IkParams, derive_limits
 
     mine = derive_limits(robot, IkParams()).nominal()
-    if not getattr(model, "lifts", False):
+    if not lifts(model):
         mine = mine.one_cadence()
     ratios = np.array(_flat(mine.one_cadence().foot_speeds)) / np.array(_flat(trained.foot_speeds))
     same_feet = np.allclose(np.array(mine.feet), np.array(trained.feet), atol=1e-6)

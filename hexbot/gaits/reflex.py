@@ -66,10 +66,12 @@ class ReflexCpgGait:
         self.sense = ContactSense(robot, unloaded)
         self.joint_names = cpg.joint_names
         self.period = cpg.period
-        # It keeps the network's own cadence, as the adaptive IK gait does: its reflexes are timed
-        # to the own cadence's swings (SWING_TICKS), and stepping faster the network lowers them.
-        self.limits = None if cpg.limits is None else cpg.limits.one_cadence()
-        self._given = self._within = None
+        # The network keeps its own cadence, as the adaptive IK gait does: the reflexes are timed to
+        # its swings there (SWING_TICKS), and stepping faster it lowers them. The gait clips every
+        # command to its limits, so its limits are the stride limit.
+        if cpg.limits is not None:
+            cpg.limits = cpg.limits.one_cadence()
+        self.limits = cpg.limits
         self.default_command = cpg.default_command
         self.step_height = params.step_height
         self._stance = -params.stance_height  # the readout's stance level, body frame
@@ -80,12 +82,6 @@ class ReflexCpgGait:
         self._pace = params.step_height / (0.5 * (1.0 - PATTERNS["tripod"].duty) * cpg.period)
 
     # --- the Gait protocol ------------------------------------------------------------------
-
-    def _stride_limited(self, command: Command) -> Command:
-        """The command within the stride limit (clipped once for a command a source repeats)."""
-        if self.limits is not None and command != self._given:
-            self._given, self._within = command, self.limits.clip(command)[0]
-        return command if self.limits is None else self._within
 
     def start(self, command: Command) -> np.ndarray:
         n = len(self.robot.legs)
@@ -104,7 +100,7 @@ class ReflexCpgGait:
         self._rough = 0.0  # s it walks as on rough ground yet
         self._body = 0.0  # m the body stands above the stance level: its footholds' mean ground, approached
         self._felt: tuple[bool | None, ...] = (None,) * n  # what this tick's reads felt (felt())
-        network = self.cpg.start(self._stride_limited(command))
+        network = self.cpg.start(command)
         readout = body_fk(self.robot, network)
         self._lift = readout[:, 2] - self._stance
         self._air = self._lift > LIFTED
@@ -113,7 +109,7 @@ class ReflexCpgGait:
 
     def step(self, dt: float, command: Command) -> np.ndarray:
         self._rough = max(0.0, self._rough - dt)
-        network = self.cpg.step(dt, self._stride_limited(command))
+        network = self.cpg.step(dt, command)
         readout = body_fk(self.robot, network)
         before = self._lift
         self._lift = readout[:, 2] - self._stance

@@ -165,15 +165,12 @@ def grid_commands(gait: IkGait, spec: GridSpec = GridSpec()) -> tuple[list[Comma
     scale = np.array(limits.twist_scale)
 
     def clipped(levels) -> list[np.ndarray]:
-        found: list[np.ndarray] = []
+        twists = []
         for point in itertools.product(levels, repeat=3):
-            if not any(point):
-                continue
-            command, _ = limits.clip(Command(*(np.array(point) * scale)))
-            twist = np.array([command.vx, command.vy, command.wz]) / scale
-            if all(np.abs(twist - other).max() > 1e-9 for other in found):
-                found.append(twist)
-        return found
+            if any(point):
+                command, _ = limits.clip(Command(*(np.array(point) * scale)))
+                twists.append(_twist(command) / scale)
+        return _distinct(twists)
 
     trained = clipped(spec.trained_levels)
     held_out = [p for p in clipped(spec.held_out_levels)
@@ -202,15 +199,13 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
     transition_commands = np.concatenate([np.tile([c.vx, c.vy, c.wz], (ticks, 1)) for c, ticks in walk])
     stand = gait.start(STAND)
     lifted = lift_commands(gait, commands, held_out, spec)
-    lower_swings = {share: IkGait(robot, replace(gait_params, step_height=share * gait_params.step_height))
-                    for share in {share for _, share, _ in lifted}}
-    lifted_raw = [_steady(robot, lower_swings[share], command, recording) for command, share, _ in lifted]
+    lifted_raw = _lifted_walks(robot, lifted, gait_params, recording)
 
     everything = np.concatenate(raw + lifted_raw + [transition, stand[None]])
     lower, upper = everything.min(axis=0), everything.max(axis=0)
     upper = np.where(upper > lower, upper, lower + 1.0)  # a joint that never moves stays at 0
     return CommandGrid(
-        commands=np.array([[c.vx, c.vy, c.wz] for c in commands]),
+        commands=np.array([_twist(c) for c in commands]),
         held_out=np.array(held_out),
         signals=np.stack([_prepared(a, lower, upper, recording) for a in raw]),
         stand=(stand - lower) / (upper - lower),
@@ -226,11 +221,7 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
         recording=recording,
         limits=limits.nominal(),
         spec=spec,
-        lifts=None if not lifted else Lifts(
-            commands=np.array([[c.vx, c.vy, c.wz] for c, _, _ in lifted]),
-            shares=np.array([share for _, share, _ in lifted]),
-            held_out=np.array([held for _, _, held in lifted]),
-            signals=np.stack([_prepared(a, lower, upper, recording) for a in lifted_raw])),
+        lifts=_lifts(lifted, [_prepared(a, lower, upper, recording) for a in lifted_raw]),
     )
 
 
@@ -239,22 +230,50 @@ def lift_commands(gait: IkGait, commands: list[Command], held_out: list[bool],
     """(command, lift share, held out) of the grid's lifts (module docstring): each trained
     command on the stride limit at every one of spec.lift_shares, each held-out one scaled onto
     it at spec.held_out_lift_share."""
-    limits = gait.limits.one_cadence()
-    trained = [c for c, held in zip(commands, held_out) if not held and abs(limits.stride_load(c) - 1.0) < 1e-6]
-    scaled: list[Command] = []
-    for command in (c for c, held in zip(commands, held_out) if held):
-        load = limits.stride_load(command)
-        on_limit = Command(command.vx / load, command.vy / load, command.wz / load)
-        if all(max(abs(a - b) for a, b in zip(_twist(on_limit), _twist(other))) > 1e-9 for other in scaled):
-            scaled.append(on_limit)
     if not spec.lift_shares:
         return []
+    limits = gait.limits.one_cadence()
+    trained = [c for c, held in zip(commands, held_out) if not held and abs(limits.stride_load(c) - 1.0) < 1e-6]
+    scaled = _distinct([_twist(c) / limits.stride_load(c) for c, held in zip(commands, held_out) if held])
     return ([(c, share, False) for share in spec.lift_shares for c in trained]
-            + [(c, spec.held_out_lift_share, True) for c in scaled])
+            + [(Command(*twist), spec.held_out_lift_share, True) for twist in scaled])
 
 
-def _twist(command: Command) -> tuple[float, float, float]:
-    return (command.vx, command.vy, command.wz)
+def record_lifts(robot: Robot, lower: np.ndarray, upper: np.ndarray, spec: GridSpec = GridSpec(),
+                 gait_params: IkParams = IkParams(), recording: Recording = Recording()) -> Lifts | None:
+    """The lifts record_grid records, normalized with the range [lower, upper] (a model's)."""
+    gait = IkGait(robot, gait_params)
+    lifted = lift_commands(gait, *grid_commands(gait, spec), spec)
+    walks = _lifted_walks(robot, lifted, gait_params, recording)
+    return _lifts(lifted, [_prepared(a, lower, upper, recording) for a in walks])
+
+
+def _lifted_walks(robot: Robot, lifted: list[tuple[Command, float, bool]], gait_params: IkParams,
+                  recording: Recording) -> list[np.ndarray]:
+    """The raw angles of each lift: its command walked with the swings lifted its share of their height."""
+    gaits = {share: IkGait(robot, replace(gait_params, step_height=share * gait_params.step_height))
+             for share in {share for _, share, _ in lifted}}
+    return [_steady(robot, gaits[share], command, recording) for command, share, _ in lifted]
+
+
+def _lifts(lifted: list[tuple[Command, float, bool]], signals: list[np.ndarray]) -> Lifts | None:
+    if not lifted:
+        return None
+    return Lifts(commands=np.array([_twist(c) for c, _, _ in lifted]), shares=np.array([share for _, share, _ in lifted]),
+                 held_out=np.array([held for _, _, held in lifted]), signals=np.stack(signals))
+
+
+def _twist(command: Command) -> np.ndarray:
+    return np.array([command.vx, command.vy, command.wz])
+
+
+def _distinct(twists: list[np.ndarray]) -> list[np.ndarray]:
+    """The twists without repeats (within 1e-9 on every axis), in order."""
+    found: list[np.ndarray] = []
+    for twist in twists:
+        if all(np.abs(twist - other).max() > 1e-9 for other in found):
+            found.append(twist)
+    return found
 
 
 def record_at(robot: Robot, commands: list[Command], lower: np.ndarray, upper: np.ndarray,

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGConfig, CPGNetwork, CPGParams
-from hexbot.gaits.cpg_command import SteerableStep, exponents, features, readout_weights, stance_steps
+from hexbot.gaits.cpg_command import SteerableStep, exponents, features, lift_deficit, readout_weights, stance_steps
 from hexbot.gaits.ik import PATTERNS
 from hexbot.training.evaluation import PeriodicTarget, evaluate, free_run, scripted
 from hexbot.training.ik_grid import CommandGrid, Lifts
@@ -149,8 +149,7 @@ def _samples(windows: tuple[tuple[float, float], ...]) -> list[int]:
 
 def _variables(command: Tensor) -> Tensor:
     """(d, lambda) (B, 4) of commands (B, 3) (lambda 0) or (B, 4) (drive and lift share)."""
-    deficit = 1.0 - command[:, 3:] if command.shape[1] > 3 else torch.zeros_like(command[:, :1])
-    return torch.cat([command[:, :3], deficit], 1)
+    return torch.cat([command[:, :3], lift_deficit(command)], 1)
 
 
 @torch.no_grad()
@@ -167,7 +166,8 @@ def fit_readout(pathway: CommandPathway, commands: Tensor, targets: PeriodicTarg
     steps = STEPS_PER_SAMPLE * torch.tensor(samples)
     rows = pathway.powers[:, 3] > 0 if commands.shape[1] > 3 else pathway.powers[:, 3] == 0
     pathway.w_out[rows], pathway.b_out[rows] = 0.0, 0.0
-    y = targets.at(steps, torch.full((len(drives),), shift)) - pathway.readout(states, commands).double()  # (C, T, J)
+    target = targets.at(steps, torch.full((len(drives),), shift))  # (C, T, J)
+    y = target - pathway.readout(states, commands).double()  # what the rows fitted are to add
     n2 = 2 * pathway.n_units
     u = states[..., :n2].double()
     phi = features(_variables(commands), pathway.powers[rows]).double()  # (C, P of the rows)
@@ -185,7 +185,7 @@ def fit_readout(pathway: CommandPathway, commands: Tensor, targets: PeriodicTarg
         w_out[:, cols[:, None], joints] = solution[:, :-1]
         b_out[:, joints] = solution[:, -1]
     pathway.w_out[rows], pathway.b_out[rows] = w_out.float(), b_out.float()
-    error = pathway.readout(states, commands).double() - targets.at(steps, torch.full((len(drives),), shift))
+    error = pathway.readout(states, commands).double() - target
     return float(error.pow(2).mean().sqrt())
 
 
