@@ -13,7 +13,7 @@ import pytest
 
 from hexbot.assembly import SIM_IMU_BODY, FAKE_IMU_BODY
 from hexbot.robot import default_robot_path
-from process_helpers import after_robot_line
+from process_helpers import after_robot_line, command_line, descendants
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
 
@@ -73,13 +73,14 @@ def test_the_standalone_simulator_stops_on_sigterm_with_its_records_and_its_serv
     from hexbot.fakes.process import EmulatorProcess
 
     with EmulatorProcess("sim", ["--record", str(tmp_path)], start_timeout=60.0, devices=2) as simulator:
-        servos = simulator.devices[0]
-        assert Path(servos).exists()
+        assert Path(simulator.devices[0]).exists()
+        (servos,) = [pid for pid in descendants(simulator.pid) if "hexbot.sim.shared" in command_line(pid)]
     # Stopped by SIGTERM (the run's way, and kill's): cleanly, the states to render saved, the
-    # servo bus's own process gone with its pty.
+    # servo bus's own process gone. (Not judged by its pty's path: another test's pty may take
+    # the freed number at once.)
     assert simulator.returncode == 0
     assert (tmp_path / "frames.npz").is_file() and (tmp_path / "truth.csv").is_file()
-    assert not Path(servos).exists()
+    assert command_line(servos) == ""
 
 
 def test_a_robot_file_without_masses_is_one_line(tmp_path):

@@ -67,6 +67,11 @@ class EmulatorProcess:
     def __exit__(self, *exc_info) -> None:
         self._stop()
 
+    @property
+    def pid(self) -> int | None:
+        """The emulator's process id while it runs (None before it starts and once it stopped)."""
+        return self._process.pid if self._process is not None else None
+
     def _read_devices(self) -> list[str]:
         stdout = self._process.stdout.fileno()
         deadline = time.monotonic() + self.start_timeout
