@@ -13,10 +13,10 @@ one line). Where the environment says not to write bytecode (PYTHONDONTWRITEBYTE
 them would compile the hexbot modules it imports from source; they are compiled once, before the
 first test, and every process reads them.
 
-The suite runs on two pytest-xdist workers (addopts in pyproject.toml), so two tests run at once.
+The suite runs on three pytest-xdist workers (addopts in pyproject.toml), so three tests run at once.
 A test marked `alone` changes or checks what belongs to the whole system, not to its processes
 (the kernel's own threads, say): it runs while no other test of the run does. It waits at the door
-for the test running on the other worker to end, and no test enters after it until it is done.
+for the tests running on the other workers to end, and no test enters after it until it is done.
 
 What the test process holds when a test starts (the collected suite: every test module, torch,
 MuJoCo) is out of the garbage collector's reach for the test (gc.freeze), as a run puts what its
@@ -84,7 +84,7 @@ def pytest_runtest_protocol(item, nextitem):
 
 @contextmanager
 def turn(config, alone: bool):
-    """A test's turn: beside the other worker's test, or, `alone`, with the run to itself. Two
+    """A test's turn: beside the other workers' tests, or, `alone`, with the run to itself. Two
     file locks in the run's temporary folder, which the workers share: the room, which every test
     holds while it runs (shared, or exclusive if alone), and the door, which a test passes to
     enter and an alone test holds while it waits for the room and runs, so a test that keeps
