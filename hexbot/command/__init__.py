@@ -41,12 +41,17 @@ class Command:
     pitch: float = 0.0  # rad, about the body's y axis (positive: nose down)
 
     def __post_init__(self):
-        for field in fields(self):
-            value = getattr(self, field.name)
-            # bool is a numbers.Real too, but {"vx": true} is a mistake, not a speed.
-            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-                raise CommandError(f"command {field.name} must be a finite number, got {value!r}")
-            object.__setattr__(self, field.name, float(value))
+        # A gait makes a few of these a tick: a float, the common case, is only checked finite.
+        for name in COMMAND_FIELDS:
+            value = getattr(self, name)
+            if type(value) is not float:
+                # bool is a numbers.Real too, but {"vx": true} is a mistake, not a speed.
+                if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                    raise CommandError(f"command {name} must be a finite number, got {value!r}")
+                value = float(value)
+                object.__setattr__(self, name, value)
+            if not math.isfinite(value):
+                raise CommandError(f"command {name} must be a finite number, got {value!r}")
 
     @property
     def walking(self) -> bool:
@@ -65,16 +70,18 @@ class Command:
     def parse(cls, text: str) -> Command:
         """`vx,vy,wz` or `vx,vy,wz,height,roll,pitch` (m/s, rad/s, m, rad), as `--cmd` takes it."""
         parts = [part.strip() for part in text.split(",")]
-        names = [field.name for field in fields(cls)]
-        if len(parts) not in (3, len(names)):
+        if len(parts) not in (3, len(COMMAND_FIELDS)):
             raise CommandError(f"command {text!r}: give vx,vy,wz (m/s, m/s, rad/s), or those and height,roll,pitch "
                                "(m, rad)")
         try:
             values = [float(part) for part in parts]
         except ValueError:
             raise CommandError(f"command {text!r}: every part must be a number") from None
-        return cls(**dict(zip(names, values)))
+        return cls(**dict(zip(COMMAND_FIELDS, values)))
 
+
+COMMAND_FIELDS = tuple(field.name for field in fields(Command))
+"""The names of a command's values, in order: the keys a script or a stream of commands gives."""
 
 STAND = Command()
 """Standing still at the gait's own pose: what a lost command source falls back to."""

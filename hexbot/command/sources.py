@@ -23,12 +23,11 @@ from __future__ import annotations
 import bisect
 import math
 import tomllib
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-from hexbot.command import STAND, Command, CommandError, CommandLimits
+from hexbot.command import COMMAND_FIELDS, STAND, Command, CommandError, CommandLimits
 
-COMMAND_FIELDS = tuple(field.name for field in fields(Command))
 
 
 @dataclass(frozen=True)

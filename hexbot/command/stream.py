@@ -39,11 +39,11 @@ import struct
 import tempfile
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Collection
 
-from hexbot.command import STAND, Command, CommandLimits
+from hexbot.command import COMMAND_FIELDS, STAND, Command, CommandLimits
 from hexbot.errors import HexbotError
 
 MAX_LINE = 4096
@@ -57,7 +57,6 @@ MAX_TIMEOUT = 5.0
 """s: the longest timeout `hexbot run` takes; a robot walking blind on a lost sender's last command
 for longer than a few strides is a hazard."""
 
-FIELDS = tuple(field.name for field in fields(Command))
 
 SEND_TIMEOUT = 1.0
 """s a socket client may keep its receive buffer full before it is dropped: a client that reads no
@@ -111,9 +110,9 @@ def _parse(line: bytes, limits: CommandLimits) -> Command:
         raise _Refused(f"not JSON: {reason}") from None
     if not isinstance(message, dict):
         raise _Refused(f"not a JSON object but {_json_type(message)}; send e.g. {{\"vx\": 0.1}}")
-    unknown = [key for key in message if key not in FIELDS]
+    unknown = [key for key in message if key not in COMMAND_FIELDS]
     if unknown:
-        raise _Refused(f"unknown key {unknown[0][:40]!r}; the keys are: {', '.join(FIELDS)}")
+        raise _Refused(f"unknown key {unknown[0][:40]!r}; the keys are: {', '.join(COMMAND_FIELDS)}")
     values = {key: _number(key, value) for key, value in message.items()}
     command = Command(**values)
     beyond = limits.beyond(command)
