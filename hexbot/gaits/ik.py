@@ -483,18 +483,20 @@ def derive_limits(robot: Robot, params: IkParams) -> CommandLimits:
 
     def fits(i: int, stance: np.ndarray, poses: list[Command]) -> np.ndarray:
         """Per direction, whether leg i can make a stance of stance[k] m in direction k at every pose."""
-        flat = neutral[i, :2] + stance[:, None, None] * reach[None, :, None] * along[:, None, :]  # (k, 11, 2)
+        flat = neutral[i, :2] + stance[:, None, None] * reach[None, :, None] * along[:, None, :]  # (k, 17, 2)
         ground = np.concatenate([flat, np.full(flat.shape[:2] + (1,), neutral[i, 2])], axis=2)
         swing = ground[:, ::-1].copy()  # from the rearmost point to the foremost, lifted
         swing[..., 2] += lift
-        path = np.concatenate([ground, swing], axis=1)  # (k, 22, 3)
-        posed = np.concatenate([_in_body(path.reshape(-1, 3), pose) for pose in poses])  # every pose at once
-        angles = leg_ik_many(robot.geometry, robot.legs[i], posed)
-        inside = np.all((angles >= lower[i] - 1e-9) & (angles <= upper[i] + 1e-9), axis=1)  # NaN: False
-        ok = inside.reshape(len(poses), len(stance), -1).all(axis=(0, 2))
+        # The swing's joint speeds first, at the nominal pose alone (NaN, out of reach: too fast);
+        # then, for the directions whose swing is not too fast, the reach at every pose at once.
         angles = leg_ik_many(robot.geometry, robot.legs[i], swing.reshape(-1, 3)).reshape(len(stance), len(lift), 3)
         with np.errstate(invalid="ignore"):
-            ok &= np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) <= max_move
+            ok = np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) <= max_move
+        path = np.concatenate([ground[ok], swing[ok]], axis=1)  # (those directions, 34, 3)
+        posed = np.concatenate([_in_body(path.reshape(-1, 3), pose) for pose in poses])
+        angles = leg_ik_many(robot.geometry, robot.legs[i], posed)
+        inside = np.all((angles >= lower[i] - 1e-9) & (angles <= upper[i] + 1e-9), axis=1)  # NaN: False
+        ok[ok] = inside.reshape(len(poses), *path.shape[:2]).all(axis=(0, 2))
         return ok
 
     for i in range(len(robot.legs)):
