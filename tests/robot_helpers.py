@@ -27,14 +27,21 @@ from hexbot.robot import load_robot
 HEXBOT = [sys.executable, "-m", "hexbot"]
 ROBOT = load_robot()
 
+BESIDE_A_RUN = ("--realtime", "try")
+"""The scheduling an emulator asks for beside a run on the hardware backend: SCHED_FIFO where the
+machine grants it, as the run's loop asks (--realtime try, a run's default) and as a fake run
+gives its own emulators. Beside a run on SCHED_FIFO, an emulator at normal priority is starved on
+a loaded machine and its servos miss their replies; a robot's servos are never starved."""
+
 
 class Servos:
-    """`hexbot emulate servos --torque-log` for the length of a `with` block; `device` is its port.
+    """`hexbot emulate servos --torque-log` (BESIDE_A_RUN) for the length of a `with` block; `device` is its port.
     `options` are more of the emulator's (e.g. --pose reference)."""
 
     def __init__(self, folder: Path, *options: str):
         self.log = folder / "torque.jsonl"
-        self.process = subprocess.Popen([*HEXBOT, "emulate", "servos", "--torque-log", str(self.log), *options],
+        self.process = subprocess.Popen([*HEXBOT, "emulate", "servos", *BESIDE_A_RUN, "--torque-log", str(self.log),
+                                         *options],
                                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         self.device = read_line(self.process.stdout, "the servo emulator's device path").strip()
 

@@ -9,6 +9,7 @@ import sys
 
 from hexbot.drivers import ax12
 from hexbot.robot import load_robot
+from robot_helpers import BESIDE_A_RUN
 from waiting import read_line
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
@@ -26,7 +27,7 @@ def test_help_lists_the_calibration_commands():
 
 
 def test_calibrate_check_setup_check_then_walk(tmp_path):
-    emulator = subprocess.Popen([*HEXBOT, "emulate", "servos", "--mounting", MOUNTING, "--pose", "reference"],
+    emulator = subprocess.Popen([*HEXBOT, "emulate", "servos", *BESIDE_A_RUN, "--mounting", MOUNTING, "--pose", "reference"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     mine = tmp_path / "mine.toml"
     try:

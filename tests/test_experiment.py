@@ -16,6 +16,7 @@ from hexbot.experiment.runner import ExperimentResult
 from hexbot.experiment.table import PAPER, ExperimentTable, GaitRow, Spread
 from hexbot.vision.intrinsics import CameraCalibration
 from process_helpers import after_robot_line
+from robot_helpers import BESIDE_A_RUN
 
 HEXBOT = [sys.executable, "-m", "hexbot"]
 
@@ -207,7 +208,7 @@ def test_a_hardware_experiment_tracks_the_camera_live_over_the_walk_and_asks_the
     SyntheticCamera(calibration, StraightLine(start=(-0.5, 0.0), speed=0.1), fps=30, duration=9,
                     tag=TagOnRobot(height=0.12)).write_video(video, "FFV1")
     out = tmp_path / "exp"
-    with EmulatorProcess("servos") as servos, EmulatorProcess("imu") as imu:
+    with EmulatorProcess("servos", BESIDE_A_RUN) as servos, EmulatorProcess("imu", BESIDE_A_RUN) as imu:
         result = hexbot("experiment", "--backend", "hardware", "--port", servos.device, "--imu-port", imu.device,
                         "--gaits", "ik", "--trials", "2", "--duration", "2", "--camera-source", str(video),
                         "--camera", str(camera), "--tag-id", "0", "--tag-size", "0.08", "--tag-height", "0.12",

@@ -21,6 +21,7 @@ from hexbot.errors import HexbotError
 from hexbot.fakes.process import EmulatorProcess
 from hexbot.fakes.imu_emulator import DEVICE_ID, PRODUCT_CODE, ImuEmulator, adjust_rate
 
+from robot_helpers import BESIDE_A_RUN
 from test_imu_emulator import Wire  # the raw Xbus wire of the emulator tests
 from test_imu_emulator import idle as wire  # noqa: F401  (the fixture: an emulator in config mode, its wire)
 
@@ -183,7 +184,8 @@ def test_a_run_says_at_start_that_the_mti_lowered_its_rate():
     import subprocess
     import sys
 
-    with EmulatorProcess("servos") as servos, EmulatorProcess("imu", ["--max-output-rate", "50"]) as imu:
+    with EmulatorProcess("servos", BESIDE_A_RUN) as servos, \
+            EmulatorProcess("imu", [*BESIDE_A_RUN, "--max-output-rate", "50"]) as imu:
         result = subprocess.run([sys.executable, "-m", "hexbot", "run", "--backend", "hardware", "--port",
                                  servos.device, "--imu-port", imu.device, "--duration", "1"],
                                 capture_output=True, text=True, timeout=120)
