@@ -89,13 +89,14 @@ class Ports:
 
 
 class Backend(Protocol):
-    """Where a run's devices are. Built from the spec before anything starts (a bad option is a
-    one-line HexbotError then); start() brings the devices up for the duration of `stack`."""
+    """Where a run's devices are. Built from the spec and the robot before anything starts, the
+    gait included (a bad option is a one-line HexbotError then, at once); start() brings the
+    devices up for the duration of `stack`."""
 
     name: ClassVar[str]
 
-    def start(self, stack: ExitStack, realtime: Realtime) -> Ports:
-        """Bring the devices up; emulated ones are given `realtime`, the scheduling the run got."""
+    def start(self, stack: ExitStack, realtime: Realtime, gait: Gait) -> Ports:
+        """Bring the devices up for `gait`; emulated ones are given `realtime`, the scheduling the run got."""
         ...
 
     def on_phase(self, phase: str) -> None:
@@ -127,7 +128,7 @@ class HardwareBackend:
 
     name = "hardware"
 
-    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
+    def __init__(self, spec: RunSpec, robot: Robot):
         if not spec.port:
             raise HexbotError("--backend hardware needs --port, e.g. --port /dev/ttyUSB0")
         if spec.faults or spec.wire_time or spec.mounting or spec.adapter_latency:
@@ -138,7 +139,7 @@ class HardwareBackend:
         _refuse_sim_options(spec, "hardware")
         self.spec = spec
 
-    def start(self, stack: ExitStack, realtime: Realtime) -> Ports:
+    def start(self, stack: ExitStack, realtime: Realtime, gait: Gait) -> Ports:
         return Ports(self.spec.port, self.spec.imu_port)
 
     def on_phase(self, phase: str) -> None:
@@ -177,18 +178,17 @@ class FakeBackend:
 
     name = "fake"
 
-    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
+    def __init__(self, spec: RunSpec, robot: Robot):
         _check_emulated(spec)
         _refuse_sim_options(spec, "fake")
         self.spec = spec
-        self.gait = gait
         self.video = None
         if spec.video or spec.camera:
             from hexbot.fakes.run_video import RunVideo
 
             self.video = RunVideo.prepare(spec.video, spec.camera)
 
-    def start(self, stack: ExitStack, realtime: Realtime) -> Ports:
+    def start(self, stack: ExitStack, realtime: Realtime, gait: Gait) -> Ports:
         from hexbot.drivers.dynamixel import REPLY_TIMEOUT
         from hexbot.fakes.process import EmulatorProcess
 
@@ -207,7 +207,7 @@ class FakeBackend:
         servos = stack.enter_context(EmulatorProcess("servos", servo_args))
         # The emulated body sways once a gait cycle (FAKE_IMU_BODY), so its variances are not noise alone.
         imu_args = ["--baudrate", str(spec.imu_baudrate), "--rate", str(spec.imu_rate),
-                    "--sway", f"{1.0 / self.gait.period:.4f}", *realtime.emulator_args()]
+                    "--sway", f"{1.0 / gait.period:.4f}", *realtime.emulator_args()]
         imu = stack.enter_context(EmulatorProcess("imu", imu_args))
         # A reply held by the emulated adapter is late by up to its latency timer, as on the robot,
         # where the bus reads the timer from Linux and waits that long on top of its own timeout;
@@ -243,9 +243,7 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, spec: RunSpec, robot: Robot, gait: Gait):
-        import tempfile
-
+    def __init__(self, spec: RunSpec, robot: Robot):
         from hexbot.sim import import_mujoco
         from hexbot.sim.terrain import parse_terrain
 
@@ -264,25 +262,27 @@ class SimBackend:
             from hexbot.sim.run_video import SimVideo
 
             self.video = SimVideo.prepare(spec.video, spec.camera)
-        # The simulator's records: where the spec says, else beside the video when there is one
-        # (the user may want the truth), else in a directory of the run's own.
-        if spec.records or self.video:
-            self.records = spec.records or self.video.path.with_name(self.video.path.name + ".sim")
-            self.records.mkdir(parents=True, exist_ok=True)
-        else:
-            self._tmp = tempfile.TemporaryDirectory(prefix="hexbot-sim-")
-            self.records = Path(self._tmp.name)
+        self.records: Path | None = None  # made as the simulator starts
         self.clock = None
         self.walk: dict[str, float] = {}
         self._truth_tail = None  # the trunk's recent motion, once the simulator writes its truth
 
-    def start(self, stack: ExitStack, realtime: Realtime) -> Ports:
+    def start(self, stack: ExitStack, realtime: Realtime, gait: Gait) -> Ports:
+        import tempfile
         import time
 
         from hexbot.fakes.process import EmulatorProcess
         from hexbot.sim.measured import TruthTail
 
         spec = self.spec
+        # The simulator's records: where the spec says, else beside the video when there is one
+        # (the user may want the truth), else in a directory of the run's own, until after_run.
+        if spec.records or self.video:
+            self.records = spec.records or self.video.path.with_name(self.video.path.name + ".sim")
+            self.records.mkdir(parents=True, exist_ok=True)
+        else:
+            self._tmp = tempfile.TemporaryDirectory(prefix="hexbot-sim-")
+            self.records = Path(self._tmp.name)
         args = ["--seed", str(spec.seed), "--terrain", spec.terrain, "--record", str(self.records),
                 "--imu-baudrate", str(spec.imu_baudrate), "--imu-rate", str(spec.imu_rate), *realtime.emulator_args()]
         args += [f"--fault={fault}" for fault in spec.faults]
@@ -368,7 +368,7 @@ class SimBackend:
         return AfterRun(lines, film, {"sim": section})
 
 
-BACKENDS: dict[str, Callable[[RunSpec, Robot, Gait], Backend]] = {
+BACKENDS: dict[str, Callable[[RunSpec, Robot], Backend]] = {
     backend.name: backend for backend in (FakeBackend, HardwareBackend, SimBackend)
 }
 
@@ -419,17 +419,17 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
         raise HexbotError("--model applies to --gait cpg only")
     if spec.pattern and spec.gait != "ik":
         raise HexbotError("--pattern applies to --gait ik only")
-    settings = {"model": spec.model} if spec.model else ({"pattern": spec.pattern} if spec.pattern else {})
-    if spec.adaptive:
-        settings["adaptive"] = True
-    gait = gait(robot) if gait is not None else make_gait(spec.gait, robot, **settings)
     if spec.backend not in BACKENDS:
         raise HexbotError(f"unknown backend {spec.backend!r}; choose one of: {', '.join(BACKENDS)}")
     if spec.live_view:
         from hexbot.telemetry.live import require_foxglove
 
         require_foxglove()
-    backend = BACKENDS[spec.backend](spec, robot, gait)
+    backend = BACKENDS[spec.backend](spec, robot)  # before the gait, which takes a while to make
+    settings = {"model": spec.model} if spec.model else ({"pattern": spec.pattern} if spec.pattern else {})
+    if spec.adaptive:
+        settings["adaptive"] = True
+    gait = gait(robot) if gait is not None else make_gait(spec.gait, robot, **settings)
     scheduling = _scheduling(spec, warn)
 
     with ExitStack() as stack:
@@ -438,7 +438,7 @@ def run(spec: RunSpec, warn: Callable[[str], None], on_phase: Callable[[str], No
         source = commands(gait) if commands else None
         if hasattr(source, "__enter__"):
             source = stack.enter_context(source)
-        ports = backend.start(stack, scheduling.got)
+        ports = backend.start(stack, scheduling.got, gait)
         timeout = {"timeout": ports.servo_timeout} if ports.servo_timeout else {}
         bus = stack.enter_context(Ax12Bus(ports.servos, spec.baudrate or robot.baudrate, names=robot.servo_names,
                                           **timeout))

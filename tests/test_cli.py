@@ -236,6 +236,23 @@ def test_bad_input_gives_one_line_and_exit_code_2(args, text):
     assert_one_line_error(hexbot(*args), text)
 
 
+@pytest.mark.parametrize("args, text", [
+    (["--video", "walk.gif"], "use a .mp4, .avi or .mkv file"),
+    (["--backend", "hardware", "--port", "/dev/null", "--fault", "silent:7"], "--backend fake only"),
+    (["--seed", "3"], "they need --backend sim"),
+])
+def test_a_backend_option_is_refused_before_the_gait_is_made(monkeypatch, capsys, args, text):
+    from hexbot import assembly
+    from hexbot.cli import main
+
+    def gait_made(*_, **__):
+        raise AssertionError("the gait was made before the backend's options were checked")
+
+    monkeypatch.setattr(assembly, "make_gait", gait_made)
+    assert main(["run", *args]) == 2
+    assert text in capsys.readouterr().err
+
+
 def test_broken_robot_file_gives_one_line_and_exit_code_2(tmp_path):
     from hexbot.robot import default_robot_path
 
