@@ -454,16 +454,17 @@ class SyntheticCamera:
         """Record all frames to a video file and the truth to `<path>.truth.csv`; returns the CSV's path.
 
         FFV1 is lossless (no compression artefacts in a benchmark); MJPG or mp4v give files
-        closer to what a webcam records.
+        closer to what a webcam records. The camera is monochrome and so is its video (FFV1:
+        one 8-bit plane, half the time to write of three colour channels and an alpha).
         """
         path = Path(path)
         size = (self.calibration.width, self.calibration.height)
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), self.fps, size, True)
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), self.fps, size, False)
         if not writer.isOpened():
             raise OSError(f"OpenCV cannot write {path} with codec {fourcc}")
         try:
             for frame in self:
-                writer.write(cv2.cvtColor(frame.image, cv2.COLOR_GRAY2BGR))
+                writer.write(frame.image)
         finally:
             writer.release()
         return self.write_truth(path.with_name(path.name + ".truth.csv"))
