@@ -541,33 +541,34 @@ def cadence_table(robot: Robot, params: IkParams, neutral: np.ndarray, strides: 
     triangle = np.array([_triangle(s) for s in progress])
     stance_time, swing_time = pattern.duty * params.period, (1.0 - pattern.duty) * params.period
     cap = SWING_SPEED_SHARE * robot.max_joint_speed
+    # Every stride share and direction of a leg at once, a row each: (share, direction) flattened.
+    shares = np.repeat(STRIDE_SHARES, DIRECTIONS)
+    along = np.tile(along, (len(STRIDE_SHARES), 1))  # (rows, 2)
     table = []
     for i, leg in enumerate(robot.legs):
 
         def fastest(path: np.ndarray, seconds: float) -> np.ndarray:
-            """Per direction, rad/s of the fastest joint along the path (k, p, 3) at an even pace."""
-            angles = leg_ik_many(robot.geometry, leg, path.reshape(-1, 3)).reshape(len(directions), len(progress), 3)
+            """Per row, rad/s of the fastest joint along the path (rows, p, 3) at an even pace."""
+            angles = leg_ik_many(robot.geometry, leg, path.reshape(-1, 3)).reshape(len(path), len(progress), 3)
             return np.abs(np.diff(angles, axis=1)).max(axis=(1, 2)) * (len(progress) - 1) / seconds
 
-        shares = []
-        for share in STRIDE_SHARES:
-            stance = share * np.asarray(strides[i]) * stance_time * robot.stride_gain  # m, per direction
-            ahead = neutral[i, :2] + 0.5 * stance[:, None] * along  # (k, 2): the foothold
-            line = ahead[:, None, :] - progress[None, :, None] * stance[:, None, None] * along[:, None, :]  # (k, p, 2)
-            ground = np.concatenate([line, np.full(line.shape[:2] + (1,), neutral[i, 2])], axis=2)
-            with np.errstate(divide="ignore"):  # a stance of no length turns no joint
-                top = cap / fastest(ground, stance_time)
-            # The swing's joint speeds grow with k, if less than k times (its lift shrinks): the
-            # fastest k it allows, to 1e-5 by bisection.
-            fits, fails = np.ones(len(directions)), np.full(len(directions), TOP_CADENCE + 1e-6)
-            for _ in range(17):
-                k = 0.5 * (fits + fails)
-                swing = ground[:, ::-1].copy()
-                swing[..., 2] += (params.step_height / k)[:, None] * triangle
-                ok = k * fastest(swing, swing_time) <= cap
-                fits, fails = np.where(ok, k, fits), np.where(ok, fails, k)
-            shares.append(tuple(float(k) for k in np.clip(np.minimum(top, fits), 1.0, TOP_CADENCE)))
-        table.append(tuple(shares))
+        stance = shares * np.tile(strides[i], len(STRIDE_SHARES)) * stance_time * robot.stride_gain  # m, per row
+        ahead = neutral[i, :2] + 0.5 * stance[:, None] * along  # (rows, 2): the foothold
+        line = ahead[:, None, :] - progress[None, :, None] * stance[:, None, None] * along[:, None, :]  # (rows, p, 2)
+        ground = np.concatenate([line, np.full(line.shape[:2] + (1,), neutral[i, 2])], axis=2)
+        with np.errstate(divide="ignore"):  # a stance of no length turns no joint
+            top = cap / fastest(ground, stance_time)
+        # The swing's joint speeds grow with k, if less than k times (its lift shrinks): the
+        # fastest k it allows, to 1e-5 by bisection.
+        fits, fails = np.ones(len(shares)), np.full(len(shares), TOP_CADENCE + 1e-6)
+        for _ in range(17):
+            k = 0.5 * (fits + fails)
+            swing = ground[:, ::-1].copy()
+            swing[..., 2] += (params.step_height / k)[:, None] * triangle
+            ok = k * fastest(swing, swing_time) <= cap
+            fits, fails = np.where(ok, k, fits), np.where(ok, fails, k)
+        cadences = np.clip(np.minimum(top, fits), 1.0, TOP_CADENCE).reshape(len(STRIDE_SHARES), DIRECTIONS)
+        table.append(tuple(tuple(float(k) for k in row) for row in cadences))
     return tuple(table)
 
 
