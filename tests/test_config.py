@@ -157,8 +157,9 @@ def test_a_fake_run_walks_the_configured_robot_file_and_names_it_first(tmp_path)
     hexbot = [sys.executable, "-m", "hexbot"]
     assert subprocess.run([*hexbot, "config", "--robot", str(mine)], capture_output=True, timeout=60).returncode == 0
     report = tmp_path / "run.json"
-    result = subprocess.run([*hexbot, "run", "--backend", "fake", "--duration", "0.5", "--realtime", "off",
-                             "--report", str(report)], capture_output=True, text=True, timeout=120)
+    # At the default --realtime try: at normal priority a fake robot's servos miss replies on a loaded machine.
+    result = subprocess.run([*hexbot, "run", "--backend", "fake", "--duration", "0.5", "--report", str(report)],
+                            capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stderr.splitlines()[0] == f"hexbot: robot file {mine} (from the configuration {config_path()})"
     assert json.loads(report.read_text())["robot"] == str(mine)
