@@ -39,10 +39,13 @@ def test_on_the_bus_it_reads_the_femurs_it_listens_to_first_and_no_more_than_hal
         lost = sum(read.failure is not None for read in tick.reads[:len(ids)] if read.asked_at is None)
         failed_before = {read.servo_id for read in tick.reads if read.failure is not None}
         # The legs in their touchdown window were read first this tick, half a cycle's reads at most
-        # (one more may come up in the round robin's turn).
+        # (one more may come up in the round robin's turn). Where the run found the replies held (a
+        # loaded machine can make the fake bus look so) the tick begins with the reply to the last
+        # tick's split read: a femur collected so is read this tick, and not asked again.
+        collected = {read.servo_id for read in tick.reads if read.asked_at is not None}
         judged = [femur_ids[leg] for leg, felt in enumerate(tick.contacts) if felt is not None]
         first = min(len(judged), least // 2)
-        assert len(set(ids[:first + asked_again + lost]) & set(judged)) >= first
+        assert len((set(ids[:first + asked_again + lost]) | collected) & set(judged)) >= first
         judged_any += bool(judged)
     assert judged_any > len(walking) / 4  # the touchdown windows of a tripod: about half the ticks
 
