@@ -161,12 +161,12 @@ def fit_readout(pathway: CommandPathway, commands: Tensor, targets: PeriodicTarg
     others leave. Each leg's outputs read only the units its mask allows (solved together, as they
     share it)."""
     samples = _samples(windows)
-    drives = commands[:, :3]
-    states = run_at(scripted(pathway.freeze()), drives, samples)  # the units' run is the same at every command
+    # The units never see the command (hexbot.gaits.cpg_command): one free run is every command's.
+    states = run_at(scripted(pathway.freeze()), commands[:1, :3], samples).expand(len(commands), -1, -1)
     steps = STEPS_PER_SAMPLE * torch.tensor(samples)
     rows = pathway.powers[:, 3] > 0 if commands.shape[1] > 3 else pathway.powers[:, 3] == 0
     pathway.w_out[rows], pathway.b_out[rows] = 0.0, 0.0
-    target = targets.at(steps, torch.full((len(drives),), shift))  # (C, T, J)
+    target = targets.at(steps, torch.full((len(commands),), shift))  # (C, T, J)
     y = target - pathway.readout(states, commands).double()  # what the rows fitted are to add
     n2 = 2 * pathway.n_units
     u = states[..., :n2].double()
