@@ -189,8 +189,8 @@ def fit_readout(pathway: CommandPathway, commands: Tensor, targets: PeriodicTarg
     return float(error.pow(2).mean().sqrt())
 
 
-def lift_commands(lifts: Lifts, scale: np.ndarray) -> Tensor:
-    """The lifts' commands as a step takes them (L, 4): the twist normalized by `scale`, the share."""
+def step_commands(lifts: Lifts, scale: np.ndarray) -> Tensor:
+    """The lifts as a step takes them (L, 4): the twist normalized by `scale`, then the lift share."""
     return torch.as_tensor(np.column_stack([lifts.commands / scale, lifts.shares]), dtype=torch.float32)
 
 
@@ -198,7 +198,7 @@ def fit_lifts(pathway: CommandPathway, lifts: Lifts, scale: np.ndarray, shift: i
     """Fit the readout's terms in the lift deficit on the trained lifts (`fit_readout`); notes."""
     trained = np.flatnonzero(~lifts.held_out)
     targets = PeriodicTarget.from_signals_batch(lifts.signals[trained])
-    rmse = fit_readout(pathway, lift_commands(lifts, scale)[trained], targets, shift, config.fit_windows)
+    rmse = fit_readout(pathway, step_commands(lifts, scale)[trained], targets, shift, config.fit_windows)
     return {"lift_fit_rmse": rmse, "lifts_trained": len(trained), "lifts_held_out": int(lifts.held_out.sum())}
 
 
@@ -208,9 +208,8 @@ def fit_lifts(pathway: CommandPathway, lifts: Lifts, scale: np.ndarray, shift: i
 def judge_lifts(step: SteerableStep, lifts: Lifts, scale: np.ndarray, config: SteeringConfig) -> dict:
     """The held-out lifts judged as the held-out commands are (`judge_commands`)."""
     held = np.flatnonzero(lifts.held_out)
-    return judge_commands(step, lift_commands(lifts, scale)[held], PeriodicTarget.from_signals_batch(lifts.signals[held]),
+    return judge_commands(step, step_commands(lifts, scale)[held], PeriodicTarget.from_signals_batch(lifts.signals[held]),
                           config)
-
 
 
 @torch.no_grad()
