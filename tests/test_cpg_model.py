@@ -201,7 +201,7 @@ def test_a_robot_with_other_legs_is_refused_and_another_stride_gain_followed(mod
     gait = CpgGait(model, slipping, Command(vx=0.1))
     # Its stances are the same for a command 1.1 times slower: the network is given 1.1 times the twist.
     assert gait.limits.max_speed == pytest.approx(LIMITS.max_speed / 1.1, rel=1e-9)
-    assert gait._stride_command(Command(vx=0.1), 1.0)[0, 0] == pytest.approx(0.11)
+    assert gait.cadence == 1.0 and gait._stride_command(Command(vx=0.1))[0, 0] == pytest.approx(0.11)
     shorter = dataclasses.replace(ROBOT, geometry=dataclasses.replace(ROBOT.geometry, tibia=ROBOT.geometry.tibia * 0.8))
     with pytest.raises(HexbotError, match="trained on legs that walk .* train a model for this robot"):
         CpgGait(model, shorter, Command(vx=0.1))

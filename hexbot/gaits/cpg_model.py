@@ -272,7 +272,7 @@ class CpgGait:
         self._state = model.initial_state()
         self._given = self.default_command
         self._aim = self.cadence = self._cadence_of(self.default_command)
-        self._command = self._stride_command(self.default_command, self.cadence)
+        self._command = self._stride_command(self.default_command)
         self._step(max(1, int(model.warmup_steps)))
         self._time = 0.0  # s of network time since the start: wall time times the cadence
         self._steps_done = 0
@@ -312,15 +312,16 @@ class CpgGait:
             self._given = command
             clipped = self.limits.clip(command)[0]
             self._aim = self._cadence_of(clipped)
-            self._command = self._stride_command(clipped, self._aim)
+            self._command = self._stride_command(clipped)
 
     def _cadence_of(self, command: Command) -> float:
         return 1.0 if self.limits is None else self.limits.cadence(command)
 
-    def _stride_command(self, command: Command, cadence: float) -> Tensor:
-        """What the network is given for `command` at `cadence`: its twist at the own cadence, in
-        the model's terms, and for a model that lifts, the lift share (of the cadence now)."""
-        k = cadence * self._stride_scale
+    def _stride_command(self, command: Command) -> Tensor:
+        """What the network is given for `command`, whose cadence the gait approaches (`_aim`): its
+        twist at the own cadence, in the model's terms, and for a model that lifts, the lift share
+        of the cadence now (`step` moves it with the cadence)."""
+        k = self._aim * self._stride_scale
         twist = [command.vx / k, command.vy / k, command.wz / k]
         return torch.tensor([twist + [1.0 / self.cadence] if self.lifts else twist], dtype=torch.float32)
 
