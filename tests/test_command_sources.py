@@ -25,7 +25,7 @@ from waiting import read_line, wait_until
 
 from hexbot.cli import build_parser, main
 from hexbot.cli.run import command_source
-from hexbot.command import STAND, Command, CommandLimits
+from hexbot.command import COMMAND_FIELDS, STAND, Command, CommandError, CommandLimits
 from hexbot.command.sources import Script, ScriptError
 from hexbot.command.stream import (MAX_LINE, MAX_TIMEOUT, Lines, SocketStream, StdinStream, StreamSource, may_drive,
                                    read_message, socket_group)
@@ -44,6 +44,17 @@ def within(command: Command) -> bool:
 
 def hexbot(*args, **kwargs):
     return subprocess.run([*HEXBOT, *args], capture_output=True, text=True, timeout=120, **kwargs)
+
+
+def test_a_command_holds_floats_whatever_numbers_it_was_given_and_refuses_the_rest():
+    import numpy as np
+
+    command = Command(vx=1, vy=np.float32(0.5), wz=np.int64(-2), height=0.01)
+    assert all(type(getattr(command, name)) is float for name in COMMAND_FIELDS)
+    assert (command.vx, command.vy, command.wz, command.height) == (1.0, 0.5, -2.0, 0.01)
+    for bad in (True, "0.1", None, math.inf, -math.inf, math.nan, np.float64("nan"), np.float32("inf")):
+        with pytest.raises(CommandError, match="command vx must be a finite number"):
+            Command(vx=bad)
 
 
 # --- timed scripts ---------------------------------------------------------------------------
