@@ -71,6 +71,18 @@ def test_exported_file_keeps_the_step_contract(model_file):
     assert torch.equal(tick_state, state) and torch.equal(tick_angles, angles)
 
 
+def test_a_file_is_saved_without_the_readout_its_step_kept(tmp_path):
+    walked = policy()
+    with torch.no_grad():
+        state = walked.initial_state()
+        for _ in range(60):  # 600 Euler steps: the drive and the gate settle in 470
+            state, _ = walked(state, WALK, 10)
+    assert torch.equal(walked.step.settled_held, state[:, -4:])
+    export_cpg(walked, tmp_path / "walked.pt")
+    saved = torch.jit.load(str(tmp_path / "walked.pt")).step
+    assert torch.isnan(saved.settled_held).all() and torch.isnan(saved.settled_command).all()
+
+
 def test_angles_undo_the_normalization_and_the_command_scale(model_file):
     model = load_cpg(model_file, ROBOT)
     original = policy()

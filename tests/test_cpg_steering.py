@@ -106,6 +106,27 @@ def test_one_call_of_ten_steps_is_ten_calls_of_one_during_a_change_of_command():
     assert torch.equal(one, state) and torch.equal(y_one, y)
 
 
+def test_a_settled_drive_is_read_through_the_readout_kept_as_a_step_that_keeps_none_reads_it():
+    """Once the drive and the gate settle on a command the step keeps the readout's matrix there
+    (settled_*) and reads through it while they stay: the output is the one a step that kept
+    nothing computes, to the bit, and a command changed in place (as CpgGait changes its lift
+    share) is not taken for the one kept."""
+    path = pathway(lift_degree=2)
+    keeping, computing = scripted(path.freeze()), scripted(path.freeze())
+    command = torch.tensor([[0.4, -0.2, 0.1, 0.7]])
+    with torch.no_grad():
+        state, _ = keeping(keeping.initial_state(), command, 2 * R)  # the drive on the command, the gate open
+        for lift in (0.7, 0.7, 0.5, 0.5):
+            command[0, 3] = lift
+            computing.forget()
+            expected_state, expected_y = computing(state, command, 10)
+            state, y = keeping(state, command, 10)
+            assert torch.equal(state, expected_state) and torch.equal(y, expected_y)
+        assert torch.equal(keeping.settled_held, state[:, -4:]) and torch.equal(keeping.settled_command, command)
+        keeping.settled_weights = torch.zeros_like(keeping.settled_weights)
+        assert not keeping(state, command, 10)[1].any()  # it is the matrix read through
+
+
 def test_calls_of_any_length_step_as_calls_of_one_through_starts_changes_and_stops():
     """The drive and the gate move in closed form over a call: cut anyhow into calls, a walk
     through starts, changes of command and stops (where the gate begins to close within a call,

@@ -100,20 +100,22 @@ def euler_map(a: Tensor, b: Tensor, beta: Tensor, inhibition: Tensor, c: Tensor)
 
 
 def gated_readout(w_out: Tensor, b_out: Tensor, stand: Tensor) -> Tensor:
-    """The readout and the gate as one matrix G (4N + 1, (P + 1) n_out) of [x, 1] for the units'
-    state x = (u, v), given W_p (P, 2N, n_out), b_p (P, n_out) and the standing pose (1, n_out).
+    """The readout and the gate as one matrix G (P + 1, (4N + 1) n_out), term by term, given W_p
+    (P, 2N, n_out), b_p (P, n_out) and the standing pose (1, n_out).
 
     The blend is one more term of the polynomial, in (d, gamma): with phi_0 = 1,
 
         y = stand + gamma (y_walk - stand)
           = sum_p gamma phi_p(d) (W_p u + b_p - [p = 0] stand) + 1 stand,
 
-    so [x, 1] G holds every term's W_p u + b_p (the first less the stand) and the stand last,
-    to be weighed by gamma phi_p(d) and 1. At gamma = 0 that is the stand exactly."""
+    so row p of G is the (4N + 1, n_out) matrix of term p of [x, 1] for the units' state x = (u,
+    v): W_p over u, zeros over v, and b_p (the first less the stand) under the 1; the last row
+    holds the stand alone. Weighed by the monomials gamma phi_p(d) and 1 and summed, they are the
+    readout's matrix at (d, gamma); at gamma = 0 that reads the stand exactly."""
     n2, n_out = w_out.shape[1], w_out.shape[2]
-    weights = torch.cat([w_out, torch.zeros(1, n2, n_out)]).permute(1, 0, 2).reshape(n2, -1)
-    biases = torch.cat([b_out[:1] - stand, b_out[1:], stand]).reshape(1, -1)
-    return torch.cat([weights, torch.zeros_like(weights), biases])
+    weights = torch.cat([w_out, torch.zeros(1, n2, n_out)])
+    biases = torch.cat([b_out[:1] - stand, b_out[1:], stand]).unsqueeze(1)
+    return torch.cat([weights, torch.zeros_like(weights), biases], 1).reshape(len(weights), -1)
 
 
 class SteerableStep(nn.Module):
@@ -124,13 +126,18 @@ class SteerableStep(nn.Module):
     of 1/R), then the lift share (clamped to [0, 1]; 1 if not given); y (B, n_out) in the [0, 1]
     units of training. A call runs `steps` Euler steps of the units
     (one matrix product each, `euler_map`), moves the drive and the gate as far as those steps
-    take them (`_follow`), and reads the output once, at the end (`gated_readout`).
+    take them (`_follow`), and reads the output once, at the end, through the readout's matrix at
+    the drive, the gate and the lift deficit (`_weights`).
 
     A call costs about a microsecond for each torch operation it runs, whatever their size, so it
     runs few: a ReLU, a concatenation and a product an Euler step, with a 1 appended to the state
-    for the constant terms; one comparison, under a command the drive and the gate have settled
-    on (the drive on it, the gate at its end), where they stay as they are; and two products for
-    the readout and the gate together.
+    for the constant terms, and one product for the readout. Where the drive and the gate have
+    settled on the command (the drive on it, the gate at its end) they stay as they are, and so
+    does the readout's matrix: the step keeps the last settled drive and gate, the command they
+    settled under and that matrix (`settled_*`), and a call that finds the same ones (two
+    comparisons) reads through the kept matrix. That is the matrix the call would compute, so the
+    output is the same to the bit whether or not it was kept; a call under a command that changes
+    computes it: the drive's and the gate's closed form, the monomials and one product more.
     """
 
     def __init__(self, params: CPGParams, config: CPGConfig, w_out: Tensor, b_out: Tensor, powers: Tensor,
@@ -167,6 +174,11 @@ class SteerableStep(nn.Module):
         ones = torch.ones(len(self.powers), 1)
         self.register_buffer("gated_powers", torch.cat([torch.cat([self.powers[:, :3], ones, self.powers[:, 3:]], 1),
                                                         torch.zeros(1, 5)]))  # (P + 1, 5): of (d, gamma, lambda)
+        # The last settled drive and gate (B, 4), their command and the readout's matrix there
+        # (B, 4N + 1, n_out): none yet (NaN equals nothing).
+        self.register_buffer("settled_held", torch.full((1, 4), float("nan")))
+        self.register_buffer("settled_command", torch.full((1, 4), float("nan")))
+        self.register_buffer("settled_weights", torch.zeros(1, 4 * n + 1, self.n_out))
         self.register_buffer("one", torch.ones(1, 1))
         self.register_buffer("r", torch.tensor([float(self.stance_steps)]))  # R as a tensor: cheaper in a product
         drive_and_gate = torch.tensor([[0.0, 0.0, 0.0, 0.0 if takes_command else 1.0]])
@@ -186,9 +198,15 @@ class SteerableStep(nn.Module):
         one = self.one.expand(x.shape[0], 1)
         for _ in range(steps):
             x = torch.mm(torch.cat([torch.relu(x), x, one], 1), self.euler)
-        if self.takes_command:
-            held = self._follow(held, command[:, :3], steps)
-        return torch.cat([x, held], 1), self._read(torch.cat([x, one], 1), torch.cat([held, lift_deficit(command)], 1))
+        if torch.equal(held, self.settled_held) and torch.equal(command, self.settled_command):
+            weights = self.settled_weights
+        else:
+            moved = self._follow(held, command[:, :3], steps) if self.takes_command else held
+            weights = self._weights(torch.cat([moved, lift_deficit(command)], 1))
+            if torch.equal(moved, held):  # settled: kept (copies: a caller may change its tensors in place)
+                self.settled_held, self.settled_command, self.settled_weights = held.clone(), command.clone(), weights
+            held = moved
+        return torch.cat([x, held], 1), torch.bmm(torch.cat([x, one], 1).unsqueeze(1), weights).squeeze(1)
 
     def _follow(self, held: Tensor, command: Tensor, steps: int) -> Tensor:
         """The drive and the gate (B, 4) after `steps` Euler steps under the command, in one go.
@@ -199,8 +217,6 @@ class SteerableStep(nn.Module):
         under a stop, until the step that brings the drive to zero (its largest axis's count)."""
         target = torch.round(command.clamp(-1.0, 1.0) * self.r)
         walks = _largest(target).clamp(max=1.0)  # 1 under a walking command, else 0
-        if torch.equal(held, torch.cat([target / self.r, walks], 1)):  # settled: nothing moves
-            return held
         drive, gate = torch.round(held * self.r).split([3, 1], dim=1)
         s, r = float(max(steps, 0)), float(self.stance_steps)
         walked = torch.maximum(_largest(drive) - 1.0, walks * s).clamp(0.0, s)
@@ -208,12 +224,18 @@ class SteerableStep(nn.Module):
         gate = ((gate + walked).clamp(max=r) + walked - s).clamp(min=0.0)
         return torch.cat([drive, gate], 1) / self.r
 
-    def _read(self, x_one: Tensor, variables: Tensor) -> Tensor:
-        """y (B, n_out) of the units' state with a 1 appended, at the drive, the gate and the lift
-        deficit (B, 5): every term of `gated_readout` at once, weighed by its monomial of them."""
-        terms = torch.mm(x_one, self.readout).view(-1, self.n_features + 1, self.n_out)
-        monomials = torch.prod(variables.reshape(-1, 1, 1, 5) ** self.gated_powers, dim=3)  # (B, 1, P + 1)
-        return torch.bmm(monomials, terms).squeeze(1)
+    def _weights(self, variables: Tensor) -> Tensor:
+        """The readout's matrices (B, 4N + 1, n_out) of [x, 1] at the drive, the gate and the lift
+        deficit (B, 5): every term of `gated_readout` weighed by its monomial of them."""
+        monomials = torch.prod(variables.unsqueeze(1) ** self.gated_powers, dim=2)  # (B, P + 1)
+        return torch.mm(monomials, self.readout).view(-1, 4 * self.n_units + 1, self.n_out)
+
+    @torch.jit.export
+    def forget(self) -> None:
+        """Drop the settled readout kept (`settled_*`): what a file is saved without."""
+        self.settled_held = torch.full_like(self.settled_held[:1], float("nan"))
+        self.settled_command = torch.full_like(self.settled_command[:1], float("nan"))
+        self.settled_weights = torch.zeros_like(self.settled_weights[:1])
 
     @torch.jit.export
     def initial_state(self, batch: int = 1) -> Tensor:

@@ -132,7 +132,9 @@ class CpgPolicy(nn.Module):
 
 
 def export_cpg(policy: CpgPolicy, path: str | Path) -> None:
-    """Compile the policy with TorchScript and write it to path."""
+    """Compile the policy with TorchScript and write it to path (without the readout its step kept
+    from the runs before, SteerableStep.forget)."""
+    policy.step.forget()
     with warnings.catch_warnings():
         # TorchScript is deprecated in favour of torch.export, but it is what a small robot
         # computer can load with torch.jit.load alone and step without Python-side graphs.

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from hexbot.gaits.cpg import STEPS_PER_PERIOD, STEPS_PER_SAMPLE, CPGConfig, CPGNetwork, CPGParams
 from hexbot.gaits.cpg_command import SteerableStep, exponents, features, lift_deficit, readout_weights, stance_steps
@@ -89,25 +89,27 @@ class CommandPathway:
 
     @classmethod
     def of_step(cls, step, lift_degree: int) -> CommandPathway:
-        """The pathway of a frozen step (a loaded file's, version 4 or 5) with its units and its
-        readout's terms in the drive as they are, bit for bit, and room for terms in the lift
-        deficit up to lift_degree; each output reads the units its readout reads."""
+        """The pathway of a frozen step (a loaded file's, version 4 or 5) with its units and every
+        term of its readout as they are, bit for bit, and room for terms in the lift deficit up to
+        lift_degree (a version 4 file has none); each output reads the units its readout reads."""
         n, dt = int(step.n_units), float(step.dt)
         inhibition = step.inhibition
         units = CPGParams(ta=(dt / step.b)[None], tr=(dt / step.a)[None], w_fe=inhibition[0, n].reshape(1, 1),
                           beta=step.beta[None], w=inhibition[:n, :n][None], c=step.c.reshape(1, 2, n),
                           w_out=step.w_out[None], b_out=step.b_out[None])
         config = CPGConfig(parametrization="raw", dt=dt, c_min=float(step.c_min), c_max=float(step.c_min + step.c_span))
-        powers = step.powers[step.powers[:, 3] == 0] if step.powers.shape[1] > 3 else step.powers
-        degree = int(powers.sum(1).max())
+        powers = step.powers if step.powers.shape[1] > 3 else nn.functional.pad(step.powers, (0, 1))
+        degree = int(powers[powers[:, 3] == 0].sum(1).max())
         path = cls(units, config, (step.w_out != 0).any(0).T, degree, step.stand, lift_degree=lift_degree)
-        own = path.powers[:, 3] == 0
-        if not torch.equal(path.powers[own, :3], powers[:, :3]):
-            raise ValueError("its readout's monomials are not those of a polynomial of its degree, in order")
-        path.w_out[own], path.b_out[own] = step.w_out[:len(powers)], step.b_out[:len(powers)]
+        if not torch.equal(path.powers[:len(powers)], powers):
+            raise ValueError(f"its readout's monomials are not the first of a polynomial of degree {degree} "
+                             f"and lift degree {lift_degree}, in order")
+        path.w_out[:len(powers)], path.b_out[:len(powers)] = step.w_out, step.b_out
         frozen = path.freeze()
-        for name in ("a", "b", "beta", "inhibition", "c", "c_min", "c_span"):
-            if not torch.equal(getattr(frozen, name), getattr(step, name)):
+        kept = {name: getattr(frozen, name) for name in ("a", "b", "beta", "inhibition", "c", "c_min", "c_span")}
+        kept.update(w_out=frozen.w_out[:len(powers)], b_out=frozen.b_out[:len(powers)])
+        for name, value in kept.items():
+            if not torch.equal(value, getattr(step, name)):
                 raise ValueError(f"its {name} did not come through bit for bit")
         return path
 
