@@ -9,14 +9,18 @@ vx, the command its digest is taken under; for a file that lifts, with the lift 
 CpgGait gives it at the own cadence); a version 2 file forward(state, steps), as it takes
 no command. For a model that takes a command, ticks are also timed under a command that changes
 every tick (full and half speed in turn, and a lift share of 1 and 0.5), so that the drive and the
-gate never settle: a version 4 or 5 file then moves them in closed form once a call, where a steady command leaves them as they
-are after one comparison; a version 3 file moves them, and recomputes its tonic inputs, at every
-Euler step. Median and p99 per call, and per Euler step, against targets of median <= 30 us and
+gate never settle: a version 4 or 5 file then moves them in closed form once a call (and a version
+5 file of the current step computes its readout's matrix there), where under a steady command they
+stay as they are (after two comparisons, reading through the matrix kept, in a version 5 file of
+the current step; one, and the readout computed, in older ones); a version 3 file moves them, and
+recomputes its tonic inputs, at every Euler step. Median and p99 per call, and per Euler step, against targets of median <= 30 us and
 p99 <= 150 us a step: a 50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99)
 of the 20 ms tick, which the bus cycle (3.5 ms of wire time at least) and the rest of the loop
 share. The same figures are taken of other files (--compare, default the model shipped before
-steering, tests/data/cpg_v2.pt, and the one shipped before version 4, tests/data/cpg_v3.pt), in
-turn in the same run, and printed beside them; the targets are judged on --model.
+steering, tests/data/cpg_v2.pt, and the one shipped before version 4, tests/data/cpg_v3.pt) in the
+same run, and printed beside them; the targets are judged on --model. The files take turns, ROUNDS
+rounds of a share of each row's calls each, so that a machine whose speed wanders over the run
+(a loaded one, or one whose clock moves) slows them alike.
 Then, for each file, a fresh Python process loads it and runs DIGEST_STEPS steps from
 initial_state() (under the same walking command for a file that takes one:
 hexbot.training.export.output_digest); the SHA-256 of its angles must equal the one the exporting
@@ -47,12 +51,13 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_MODEL = ROOT / "hexbot" / "gaits" / "cpg_default.pt"
 COMPARED = [ROOT / "tests" / "data" / "cpg_v2.pt", ROOT / "tests" / "data" / "cpg_v3.pt"]
 WARMUP_STEPS = 1000
+ROUNDS = 10
 MEDIAN_TARGET_US, P99_TARGET_US = 30.0, 150.0
 
 
 @dataclass
 class Timing:
-    """Wall times of one way of calling a model, sorted, microseconds a call."""
+    """Wall times of one way of calling a model, microseconds a call (sorted once all are taken)."""
 
     what: str
     steps_per_call: int
@@ -85,41 +90,58 @@ def trace_digest(model_path: str, steps: int) -> str:
     return output_digest(load(model_path), steps)
 
 
-def time_calls(model, calls: int, steps_per_call: int, commands: list[torch.Tensor]) -> list[float]:
-    """Wall time (microseconds) of each of `calls` calls of `steps_per_call` steps, after a warm-up,
-    sorted; call i runs under commands[i % len(commands)]."""
-    times = []
-    with torch.no_grad():
-        state = model.initial_state()
-        for i in range(WARMUP_STEPS):  # TorchScript profiles and optimizes the first runs
-            state, _ = model(state, commands[i % len(commands)], steps_per_call)
-        for i in range(calls):
-            command = commands[i % len(commands)]
+class Caller:
+    """One way of calling a model, timed a share at a time: its state goes on from share to share."""
+
+    def __init__(self, what: str, model, steps_per_call: int, commands: list[torch.Tensor]):
+        self.model, self.steps_per_call, self.commands = model, steps_per_call, commands
+        self.timing = Timing(what, steps_per_call, [])
+        with torch.no_grad():
+            self.state = model.initial_state()
+            for i in range(WARMUP_STEPS):  # TorchScript profiles and optimizes the first runs
+                self.state, _ = model(self.state, commands[i % len(commands)], steps_per_call)
+
+    @torch.no_grad()
+    def time(self, calls: int) -> None:
+        """Time `calls` more calls, each under the next of the commands in turn (microseconds)."""
+        for _ in range(calls):
+            command = self.commands[len(self.timing.times) % len(self.commands)]
             start = time.perf_counter_ns()
-            state, _ = model(state, command, steps_per_call)
-            times.append((time.perf_counter_ns() - start) / 1e3)
-    return sorted(times)
+            self.state, _ = self.model(self.state, command, self.steps_per_call)
+            self.timing.times.append((time.perf_counter_ns() - start) / 1e3)
 
 
-def timings(model_path: str, calls: int) -> list[Timing]:
+def callers(model_path: str) -> list[Caller]:
     """One Euler step a call and one 50 Hz tick a call under the walking command; for a model
     that takes a command, also ticks under a command that changes every tick."""
     from hexbot.gaits.cpg_model import lifts
     from hexbot.training.export import digest_command
 
-    torch.set_num_threads(1)
     model = load(model_path)
     tick = round(model.steps_per_second / 50.0)
     walk = digest_command(model)  # the fastest forward walk it was trained on (zero: takes none)
     if lifts(model):
         walk = torch.cat([walk, torch.ones(1, 1)], 1)
-    found = [Timing("one Euler step a call", 1, time_calls(model, calls, 1, [walk])),
-             Timing(f"one 50 Hz tick ({tick} steps) a call", tick, time_calls(model, calls, tick, [walk]))]
+    found = [Caller("one Euler step a call", model, 1, [walk]),
+             Caller(f"one 50 Hz tick ({tick} steps) a call", model, tick, [walk])]
     if model.command_limits:
         # Full and half speed in turn: the drive never reaches its target.
-        found.append(Timing("one tick a call, the command changing every tick", tick,
-                            time_calls(model, calls, tick, [walk, walk / 2])))
+        found.append(Caller("one tick a call, the command changing every tick", model, tick, [walk, walk / 2]))
     return found
+
+
+def timings(paths: list[str], calls: int) -> dict[str, list[Timing]]:
+    """Each file's timings (`callers`), the files taking turns over ROUNDS rounds."""
+    torch.set_num_threads(1)
+    found = {path: callers(path) for path in paths}
+    for round_ in range(ROUNDS):
+        share = calls * (round_ + 1) // ROUNDS - calls * round_ // ROUNDS
+        for caller in (c for path in paths for c in found[path]):
+            caller.time(share)
+    for row in found.values():
+        for caller in row:
+            caller.timing.times.sort()
+    return {path: [caller.timing for caller in row] for path, row in found.items()}
 
 
 def fresh_process_digest(model_path: str, steps: int) -> str:
@@ -147,7 +169,7 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=10000, help="calls timed per row")
     args = parser.parse_args()
     paths = [str(args.model)] + [str(path) for path in args.compare]
-    rows = {path: timings(path, args.steps) for path in paths}
+    rows = timings(paths, args.steps)
 
     print(f"{args.steps} calls a row on 1 thread, microseconds; targets per Euler step: median <= "
           f"{MEDIAN_TARGET_US:g}, p99 <= {P99_TARGET_US:g} (met is judged on --model)")
