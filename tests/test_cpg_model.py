@@ -261,7 +261,8 @@ def test_a_version_3_file_still_loads_and_walks_with_the_step_it_was_saved_with(
 
 def test_the_shipped_model_walks_as_the_version_3_file_it_was_exported_from():
     """The shipped file is the trained network of tests/data/cpg_v3.pt written as version 4, then
-    as version 5 with its lift terms (tools/cpg_upgrade.py): at its own lift the same joints but
+    as version 5 with its lift terms, then re-saved with the step that keeps its settled readout
+    (tools/cpg_upgrade.py): at its own lift the same joints but
     for rounding, under a command on the drive's grid (the fastest forward walk at the own
     cadence, five periods), and both on the standing pose after a stop."""
     old, new = torch.jit.load(str(VERSION_3)), torch.jit.load(str(DEFAULT_MODEL))
