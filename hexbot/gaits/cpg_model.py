@@ -18,7 +18,9 @@ The step contract of a hexbot CPG file (format "hexbot-cpg", version 5), loadabl
                                         results.
 
 The command reaches the readout and the gate, not the units: their rhythm is the same under every
-command. Its metadata, attributes of the module:
+command. A step keeps the readout it read through at the last settled drive and gate (a file saved
+by this hexbot: hexbot.gaits.cpg_command), which changes how long a call takes, never what it gives.
+Its metadata, attributes of the module:
 
     format, version      "hexbot-cpg", 5
     joint_names          the canonical joint order the angles follow
