@@ -140,9 +140,13 @@ def hexbot(args: list[str], cwd: Path) -> None:
 
 
 def parameter_digest(model) -> str:
-    """SHA-256 of the model's tensors and of the metadata the runtime reads."""
+    """SHA-256 of the model's tensors and of the metadata the runtime reads; not of the readout a
+    step keeps at its last settled drive (`settled_*`, hexbot.gaits.cpg_command), which is what
+    it last ran, not what it is."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
+        if ".settled_" in name:
+            continue
         tensor = tensor.detach().cpu().contiguous()
         digest.update(f"{name} {tensor.dtype} {tuple(tensor.shape)}\n".encode())
         digest.update(tensor.numpy().tobytes())
