@@ -185,6 +185,7 @@ class RunReport:
     bus_cycle_ms: dict[str, float] = field(default_factory=lambda: percentiles_ms([]))
     clamped_ticks: int = 0
     reads_per_s: float = 0.0  # feedback reads attempted per second of driven ticks
+    least_reads: int = 0  # the reads every tick makes whatever they cost, planned at start (0: not yet)
     feedback_age: list[FeedbackAge] = field(default_factory=list)  # each servo's, canonical order
     warnings: list[str] = field(default_factory=list)  # said at start, before torque came on
     faults: list[FaultRecord] = field(default_factory=list)
@@ -359,6 +360,7 @@ class Runtime:
         cpu0, wall0 = time.process_time(), time.perf_counter()
         present = self.hardware.read_pose()
         report.warnings = self._plan_reads()
+        report.least_reads = self._least_reads
         for warning in report.warnings:
             if self.warn is not None:
                 self.warn(warning)

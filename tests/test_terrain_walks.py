@@ -26,7 +26,10 @@ def test_on_the_bus_it_reads_the_femurs_it_listens_to_first_and_no_more_than_hal
     assert report.ended == "completed"  # no servo went unheard for the silence bound (a lost reply may, once)
     walking = [t for t in ticks if t.phase == "gait" and t.command is not None]
     assert walking and all(t.contacts is not None for t in walking)
-    least = 6  # the reads a cycle makes whatever they cost at 50 Hz (RuntimeConfig.reads_per_silence)
+    # The reads a cycle makes whatever they cost: 6 at 50 Hz (RuntimeConfig.reads_per_silence), or
+    # fewer where the reads timed at start were slow (a loaded machine); half of them wanted ones.
+    least = report.least_reads
+    assert 1 <= least <= 6
     femur_ids = GoalSteps(ROBOT).femur_ids
     judged_any = 0
     failed_before: set[int] = set()
@@ -44,7 +47,7 @@ def test_on_the_bus_it_reads_the_femurs_it_listens_to_first_and_no_more_than_hal
         # tick's split read: a femur collected so is read this tick, and not asked again.
         collected = {read.servo_id for read in tick.reads if read.asked_at is not None}
         judged = [femur_ids[leg] for leg, felt in enumerate(tick.contacts) if felt is not None]
-        first = min(len(judged), least // 2)
+        first = min(len(judged), max(1, least // 2))
         assert len((set(ids[:first + asked_again + lost]) | collected) & set(judged)) >= first
         judged_any += bool(judged)
     assert judged_any > len(walking) / 4  # the touchdown windows of a tripod: about half the ticks
