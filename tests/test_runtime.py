@@ -453,8 +453,8 @@ def test_the_bus_gets_the_share_of_the_period_that_the_ticks_own_work_leaves():
 def test_every_tick_makes_the_reads_the_silence_bound_was_planned_on_whatever_they_cost(fits, rate, least):
     runtime, hardware, _ = make(config=RuntimeConfig(rate=rate))
     hardware.reads_per_tick = fits
-    runtime.run(duration=0.3)
-    assert {budget.least for budget in hardware.budgets} == {least}
+    report = runtime.run(duration=0.3)
+    assert {budget.least for budget in hardware.budgets} == {least} and report.least_reads == least
 
 
 def test_a_servo_that_cannot_be_read_within_the_silence_bound_is_refused_before_torque():
