@@ -9,11 +9,10 @@ vx, the command its digest is taken under; for a file that lifts, with the lift 
 CpgGait gives it at the own cadence); a version 2 file forward(state, steps), as it takes
 no command. For a model that takes a command, ticks are also timed under a command that changes
 every tick (full and half speed in turn, and a lift share of 1 and 0.5), so that the drive and the
-gate never settle: a version 4 or 5 file then moves them in closed form once a call (and a version
-5 file of the current step computes its readout's matrix there), where under a steady command they
-stay as they are (after two comparisons, reading through the matrix kept, in a version 5 file of
-the current step; one, and the readout computed, in older ones); a version 3 file moves them, and
-recomputes its tonic inputs, at every Euler step. Median and p99 per call, and per Euler step, against targets of median <= 30 us and
+gate never settle: a version 4 or 5 file then moves them in closed form once a call, and a version
+3 file at every Euler step, recomputing its tonic inputs (a steady command leaves them as they
+are, and a file saved by this hexbot reads through the readout it kept there:
+hexbot.gaits.cpg_command). Median and p99 per call, and per Euler step, against targets of median <= 30 us and
 p99 <= 150 us a step: a 50 Hz tick's 10 steps then take at most 0.3 ms (median) and 1.5 ms (p99)
 of the 20 ms tick, which the bus cycle (3.5 ms of wire time at least) and the rest of the loop
 share. The same figures are taken of other files (--compare, default the model shipped before
@@ -57,7 +56,7 @@ MEDIAN_TARGET_US, P99_TARGET_US = 30.0, 150.0
 
 @dataclass
 class Timing:
-    """Wall times of one way of calling a model, microseconds a call (sorted once all are taken)."""
+    """Wall times of one way of calling a model, microseconds a call, in the order taken."""
 
     what: str
     steps_per_call: int
@@ -69,7 +68,7 @@ class Timing:
 
     @property
     def p99(self) -> float:
-        return self.times[min(len(self.times) - 1, int(0.99 * len(self.times)))]
+        return sorted(self.times)[min(len(self.times) - 1, int(0.99 * len(self.times)))]
 
     def met(self) -> bool:
         return self.median / self.steps_per_call <= MEDIAN_TARGET_US and self.p99 / self.steps_per_call <= P99_TARGET_US
@@ -138,9 +137,6 @@ def timings(paths: list[str], calls: int) -> dict[str, list[Timing]]:
         share = calls * (round_ + 1) // ROUNDS - calls * round_ // ROUNDS
         for caller in (c for path in paths for c in found[path]):
             caller.time(share)
-    for row in found.values():
-        for caller in row:
-            caller.timing.times.sort()
     return {path: [caller.timing for caller in row] for path, row in found.items()}
 
 
