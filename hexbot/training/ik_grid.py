@@ -196,7 +196,7 @@ def record_grid(robot: Robot, spec: GridSpec = GridSpec(), gait_params: IkParams
     walk = [(commands[i], spec.transition_cycles * per_cycle) for i in order]
     walk.insert(len(walk) // 2, (STAND, spec.transition_cycles * per_cycle))
     transition = _walk(robot, gait, walk, dt)
-    transition_commands = np.concatenate([np.tile([c.vx, c.vy, c.wz], (ticks, 1)) for c, ticks in walk])
+    transition_commands = np.concatenate([np.tile(_twist(c), (ticks, 1)) for c, ticks in walk])
     stand = gait.start(STAND)
     lifted = lift_commands(gait, commands, held_out, spec)
     lifted_raw = _lifted_walks(robot, lifted, gait_params, recording)
